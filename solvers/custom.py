@@ -1,0 +1,76 @@
+"""``register``: how a user adds a method of their own."""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+
+from . import registry
+from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
+from .registry import ADJOINT_MODES, Method, MethodInfo
+from .stats import SolveStats
+from .tableaux import ButcherTableau
+
+
+def register(
+    name: str,
+    integrate: Optional[Callable] = None,
+    *,
+    tableau: Optional[ButcherTableau] = None,
+    order: Optional[int] = None,
+    adaptive: bool = False,
+    implicit: bool = False,
+    per_sample: bool = False,
+    adjoint_modes: tuple = ADJOINT_MODES,
+    options: tuple = (),
+    description: str = "",
+    replace: bool = False,
+) -> MethodInfo:
+    """Adds a method to the registry and returns its :class:`MethodInfo`.
+
+    Either give a ``tableau`` (an explicit Runge-Kutta method, run by the in-house
+    fixed-grid stepper with its ``steps``/``step_size`` controls), or an
+    ``integrate(func, y0, t, config)`` function returning the solution of shape
+    ``(len(t), *y0.shape)``, or ``(solution, SolveStats)``. ``config`` is a
+    :class:`SolveConfig` with ``rtol``, ``atol``, ``step_size`` and the checked
+    ``options``. Every adjoint mode works for a user method as long as its solve is
+    differentiable by autograd (``adjoint=None``/``"checkpoint"``) and it can solve
+    a flat 1-D state backwards in time (``"backsolve"``).
+    """
+    if (integrate is None) == (tableau is None):
+        raise ValueError("register needs exactly one of integrate= (a function) or tableau= (a ButcherTableau)")
+    if tableau is not None:
+        if not isinstance(tableau, ButcherTableau):
+            raise TypeError(f"tableau must be a ButcherTableau, got {type(tableau).__name__}")
+        if order is not None and order != tableau.order:
+            raise ValueError(f"order={order} disagrees with the tableau's order {tableau.order}")
+        stepper = FixedGridRK(tableau)
+        info = MethodInfo(name=name, backend="user", order=tableau.order, adaptive=False,
+                          options=tuple(options) or FIXED_GRID_OPTIONS,
+                          description=description or f"user explicit Runge-Kutta, {tableau.stages} stages")
+        method = Method(info=info, integrate=stepper, split=stepper.split)
+    else:
+        if not callable(integrate):
+            raise TypeError(f"integrate must be callable as integrate(func, y0, t, config), got {type(integrate).__name__}")
+        if not isinstance(order, int) or order < 0:
+            raise ValueError(f"order must be a non-negative int (0 if it varies), got {order!r}")
+        info = MethodInfo(name=name, backend="user", order=order, adaptive=adaptive, implicit=implicit,
+                          per_sample=per_sample, adjoint_modes=tuple(adjoint_modes), options=tuple(options),
+                          description=description)
+        method = Method(info=info, integrate=_checked(integrate, name))
+    registry.add(method, replace=replace)
+    return info
+
+
+def _checked(integrate: Callable, name: str) -> Callable:
+    def run(func, y0, t, config):
+        out = integrate(func, y0, t, config)
+        ys, stats = out if isinstance(out, tuple) else (out, SolveStats(nfe=None, steps=None, rejected=None))
+        expected = (len(t), *y0.shape)
+        if not isinstance(ys, torch.Tensor) or tuple(ys.shape) != expected:
+            got = tuple(ys.shape) if isinstance(ys, torch.Tensor) else type(ys).__name__
+            raise ValueError(f"method {name!r} returned {got}; a solution must have shape {expected}")
+        return ys, stats
+
+    return run

@@ -1,0 +1,24 @@
+"""The one exception a solve raises when it cannot finish."""
+
+from __future__ import annotations
+
+
+class SolverError(RuntimeError):
+    """A solve stopped before the last requested time.
+
+    Raised for step-size underflow, an exhausted step budget, a state that became
+    non-finite, or a backend reporting failure. Never returned silently: a solve
+    either reaches every requested time or raises this.
+
+    Attributes:
+        method: registry name of the method that failed.
+        t: the time the solver had reached (a float), or None when unknown.
+        cause: a short description of what went wrong.
+    """
+
+    def __init__(self, method: str, t: float | None, cause: str):
+        self.method = method
+        self.t = t
+        self.cause = cause
+        where = "at an unknown time" if t is None else f"at t={t:.10g}"
+        super().__init__(f"{method}: solve stopped {where}: {cause}")

@@ -1,0 +1,135 @@
+"""One fixed-grid explicit Runge-Kutta stepper that runs any Butcher tableau.
+
+Each output interval ``[t[i], t[i+1]]`` is cut into ``n`` equal steps, so every
+requested time is hit exactly (no interpolation at outputs). ``n`` comes from
+``options={"steps": n}`` (per interval) or from ``step_size=`` (the largest step
+allowed); with neither, one step per interval, as torchdiffeq does.
+
+The step arithmetic is fused: each stage input and the step's result are built
+with ``torch.add(y, k, alpha=h*a)`` followed by in-place ``add_`` for further
+terms, so nothing is allocated besides the stages themselves. That is what keeps
+a solve within a few percent of the bare vector-field evaluations it needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+
+from .errors import SolverError
+from .registry import SolveConfig
+from .stats import SolveStats
+from .tableaux import ButcherTableau
+from .validation import check_derivative
+
+FIXED_GRID_OPTIONS = ("steps", "max_steps")
+
+
+def steps_per_interval(times: list[float], config: SolveConfig) -> list[int]:
+    """How many equal steps each output interval gets."""
+    steps = config.options.get("steps")
+    if steps is not None:
+        return [steps] * (len(times) - 1)
+    if config.step_size is None:
+        return [1] * (len(times) - 1)
+    # The small slack keeps an interval that is an exact multiple of step_size
+    # from getting one extra step through rounding.
+    return [max(1, math.ceil(abs(b - a) / config.step_size - 1e-9)) for a, b in zip(times, times[1:])]
+
+
+class FixedGridRK:
+    """Integrates with a fixed-grid explicit Runge-Kutta method given by its tableau."""
+
+    def __init__(self, tableau: ButcherTableau):
+        self.tableau = tableau
+        self.stages = tableau.stages
+        # Only the non-zero coefficients cost an operation.
+        self._stage_terms = [[(j, float(a)) for j, a in enumerate(row) if a != 0] for row in tableau.a]
+        self._weight_terms = [(j, float(b)) for j, b in enumerate(tableau.b) if b != 0]
+        self._nodes = torch.tensor([float(c) for c in tableau.c], dtype=torch.float64)
+
+    def __call__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
+        times = t.tolist()
+        counts = steps_per_interval(times, config)
+        total = sum(counts)
+        max_steps = config.options.get("max_steps")
+        if max_steps is not None and total > max_steps:
+            raise SolverError(
+                config.method, times[0],
+                f"the grid needs {total} steps but max_steps={max_steps}; raise max_steps or the step size",
+            )
+        ys = [y0]
+        y = y0
+        for i, n in enumerate(counts):
+            y_start = y
+            y = self.advance(func, y, times[i], times[i + 1], n, t, check_first=(i == 0), method=config.method)
+            # One finiteness check per output keeps the hot loop free of syncs;
+            # the failing step is located only when something went wrong.
+            if not bool(torch.isfinite(y).all()):
+                self._raise_non_finite(func, y_start, times[i], times[i + 1], n, t, config.method)
+            ys.append(y)
+        stats = SolveStats(nfe=self.stages * total, steps=total, rejected=0)
+        return torch.stack(ys), stats
+
+    def split(self, ta: float, tb: float, config: SolveConfig):
+        """Runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states."""
+        (n,) = steps_per_interval([ta, tb], config)
+        run = max(1, math.isqrt(n - 1) + 1)
+        h = (tb - ta) / n
+        pieces = []
+        for first in range(0, n, run):
+            count = min(run, n - first)
+            end = tb if first + count == n else ta + (first + count) * h
+            options = {**config.options, "steps": count}
+            pieces.append((ta + first * h, end, replace(config, step_size=None, options=options)))
+        return pieces
+
+    def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
+        """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
+        h = (tb - ta) / n
+        stage_terms = [[(j, a * h) for j, a in row] for row in self._stage_terms]
+        weight_terms = [(j, b * h) for j, b in self._weight_terms]
+        stage_times = self._stage_times(ta, tb, n, h, like)
+        s = self.stages
+        for step in range(n):
+            y = self._step(func, y, stage_times[step * s:(step + 1) * s], stage_terms, weight_terms,
+                           check_first and step == 0, method)
+        return y
+
+    def _stage_times(self, ta, tb, n, h, like):
+        # Built once per interval as one tensor and split into 0-d views, instead of
+        # creating a tensor per stage inside the loop.
+        starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
+        grid = starts[:, None] + self._nodes[None, :] * h
+        return grid.to(dtype=like.dtype, device=like.device).reshape(-1).unbind(0)
+
+    @staticmethod
+    def _combine(y, k, terms):
+        """``y + sum(coef * k[j])`` with one allocation."""
+        if not terms:
+            return y
+        (j, coef), *rest = terms
+        out = torch.add(y, k[j], alpha=coef)
+        for j, coef in rest:
+            out.add_(k[j], alpha=coef)
+        return out
+
+    def _step(self, func, y, ts, stage_terms, weight_terms, check, method):
+        k = []
+        for i in range(self.stages):
+            k.append(func(ts[i], self._combine(y, k, stage_terms[i])))
+            if check and i == 0:
+                check_derivative(k[0], y, method)
+        return self._combine(y, k, weight_terms)
+
+    def _raise_non_finite(self, func, y, ta, tb, n, like, method):
+        h = (tb - ta) / n
+        with torch.no_grad():
+            for step in range(n):
+                y = self.advance(func, y, ta + step * h, ta + (step + 1) * h, 1, like)
+                if not bool(torch.isfinite(y).all()):
+                    raise SolverError(method, ta + (step + 1) * h,
+                                      f"the state became non-finite (nan or inf) in the step from t={ta + step * h:.10g}")
+        raise SolverError(method, tb, "the state became non-finite (nan or inf)")

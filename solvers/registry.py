@@ -1,0 +1,116 @@
+"""The method registry: every integrator node-rl can run, by name.
+
+A method is an ``integrate`` function plus a :class:`MethodInfo` record. The
+public ``solve`` looks the name up here, checks the request against the record
+(options, adjoint mode), and calls ``integrate``. Backends register themselves
+when ``node_rl.solvers`` is imported; users add their own with :func:`register`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import torch
+
+from .stats import SolveStats
+
+ADJOINT_MODES = (None, "backsolve", "checkpoint")
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    """What an ``integrate`` function receives besides ``func``, ``y0`` and ``t``.
+
+    ``options`` holds only keys the method declared in ``MethodInfo.options``.
+    """
+
+    method: str
+    rtol: float
+    atol: float
+    step_size: Optional[float]
+    options: dict = field(default_factory=dict)
+
+
+# integrate(func, y0, t, config) -> ys of shape (len(t), *y0.shape), and stats
+Integrate = Callable[[Callable, torch.Tensor, torch.Tensor, SolveConfig], tuple[torch.Tensor, SolveStats]]
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """What a method is and what it can do.
+
+    Attributes:
+        name: registry name, e.g. ``"rk4"`` or ``"torchdiffeq:dopri5"``.
+        backend: ``"node_rl"``, ``"torchdiffeq"``, ``"torchode"``, ``"scipy"`` or ``"user"``.
+        order: order of accuracy of the solution (0 where it varies).
+        adaptive: the step size is chosen by an error estimate (rtol/atol apply).
+        implicit: stage equations are solved by Newton's method; suited to stiff problems.
+        per_sample: each batch row steps with its own step size; stats are per-row tensors.
+        adjoint_modes: the ``adjoint=`` values this method supports.
+        options: the keys this method accepts in ``options=``.
+        description: one line for listings and docs.
+    """
+
+    name: str
+    backend: str
+    order: int
+    adaptive: bool
+    implicit: bool = False
+    per_sample: bool = False
+    adjoint_modes: tuple = ADJOINT_MODES
+    options: tuple = ()
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Method:
+    info: MethodInfo
+    integrate: Integrate
+    # A backend's own O(1)-memory adjoint, used instead of the generic one when set:
+    # backsolve(func, y0, t, config, adjoint_params) -> (ys, stats)
+    backsolve: Optional[Callable] = None
+    # For checkpointing: split(ta, tb, config) -> [(ta, tb, config), ...], pieces whose
+    # solves chain to exactly the solve of [ta, tb] (fixed grids split between steps).
+    split: Optional[Callable] = None
+
+
+_METHODS: dict[str, Method] = {}
+
+
+def add(method: Method, *, replace: bool = False) -> None:
+    """Put a fully built :class:`Method` in the registry (used by the backends)."""
+    name = method.info.name
+    if not isinstance(name, str) or not name or name != name.strip():
+        raise ValueError(f"method name must be a non-empty string without surrounding spaces, got {name!r}")
+    if name in _METHODS and not replace:
+        raise ValueError(f"method {name!r} is already registered; pass replace=True to override it")
+    bad = [mode for mode in method.info.adjoint_modes if mode not in ADJOINT_MODES]
+    if bad:
+        raise ValueError(f"unknown adjoint modes {bad}; allowed: {list(ADJOINT_MODES)}")
+    _METHODS[name] = method
+
+
+def get(name: str) -> Method:
+    """The registered method called ``name``; ValueError listing what exists otherwise."""
+    if not isinstance(name, str):
+        raise TypeError(f"method must be a string naming a registered method, got {type(name).__name__}")
+    try:
+        return _METHODS[name]
+    except KeyError:
+        close = difflib.get_close_matches(name, _METHODS, n=3)
+        hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
+        raise ValueError(
+            f"unknown method {name!r}.{hint} Available methods: {', '.join(available())}"
+        ) from None
+
+
+def available() -> list[str]:
+    """Names of every registered method, sorted."""
+    return sorted(_METHODS)
+
+
+def info(name: str) -> MethodInfo:
+    """The :class:`MethodInfo` record of a registered method."""
+    return get(name).info

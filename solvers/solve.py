@@ -1,0 +1,75 @@
+"""``solve``: one call over every registered integrator."""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable, Optional
+
+import torch
+
+from . import registry
+from .adjoint import backsolve, checkpointed
+from .registry import SolveConfig
+from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
+                         check_times, check_tolerances, check_y0)
+
+
+def solve(
+    func: Callable,
+    y0: torch.Tensor,
+    t,
+    method: str = "dopri5",
+    *,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+    step_size: Optional[float] = None,
+    adjoint: Optional[str] = None,
+    adjoint_params: Optional[Iterable[torch.Tensor]] = None,
+    options: Optional[dict] = None,
+    return_stats: bool = False,
+):
+    """Integrates ``dy/dt = func(t, y)`` from ``y(t[0]) = y0`` and returns ``y`` at every time in ``t``.
+
+    Args:
+        func: the vector field, ``func(t, y) -> dy/dt`` with the shape and dtype of ``y``.
+            ``t`` is a 0-d tensor (for per-sample methods, a ``(B, 1, ...)`` tensor).
+        y0: initial state, a floating-point tensor of any shape.
+        t: 1-D tensor (or list) of strictly increasing or strictly decreasing times,
+            same dtype and device as ``y0``.
+        method: a name from ``node_rl.solvers.available()``.
+        rtol, atol: error tolerances of adaptive methods.
+        step_size: largest step of a fixed-step method (each output interval is cut
+            into equal steps no longer than this).
+        adjoint: ``None`` backpropagates through the solver; ``"backsolve"`` solves the
+            adjoint ODE backwards (memory independent of the step count);
+            ``"checkpoint"`` stores a few states and recomputes between them.
+        adjoint_params: the tensors to differentiate with ``"backsolve"`` when ``func``
+            is not an ``nn.Module`` (``()`` if none).
+        options: method-specific settings; ``info(method).options`` lists the keys.
+        return_stats: also return a :class:`SolveStats` (``nfe``, ``steps``, ``rejected``).
+
+    Returns:
+        A tensor of shape ``(len(t), *y0.shape)``, or ``(ys, stats)`` with ``return_stats``.
+
+    Raises:
+        ValueError, TypeError: bad input, before any work is done.
+        SolverError: the solve could not reach the last time.
+    """
+    check_func(func)
+    check_y0(y0)
+    t = as_time_tensor(t, y0)
+    check_times(t, y0)
+    chosen = registry.get(method)
+    info = chosen.info
+    options = check_options(info, options)
+    check_tolerances(info, rtol, atol)
+    check_step_controls(info, step_size, options)
+    params = check_adjoint(info, adjoint, func, adjoint_params)
+    config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
+
+    if adjoint == "backsolve":
+        ys, stats = backsolve(chosen, func, y0, t, config, params)
+    elif adjoint == "checkpoint":
+        ys, stats = checkpointed(chosen, func, y0, t, config)
+    else:
+        ys, stats = chosen.integrate(func, y0, t, config)
+    return (ys, stats) if return_stats else ys

@@ -1,0 +1,41 @@
+"""Solve statistics, returned by ``solve(..., return_stats=True)``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Union
+
+import torch
+
+Count = Union[int, torch.Tensor, None]
+
+
+@dataclass
+class SolveStats:
+    """How much work a solve did.
+
+    For methods that step every batch row on its own (``info(name).per_sample``),
+    each field is an integer tensor with one entry per row; otherwise a plain int.
+    A field is None only where the backend does not report it.
+
+    Attributes:
+        nfe: evaluations of the vector field.
+        steps: accepted steps.
+        rejected: steps tried and rejected by the error control (0 for fixed-step).
+    """
+
+    nfe: Count = 0
+    steps: Count = 0
+    rejected: Count = 0
+
+    def __getitem__(self, key: str) -> Count:
+        # Also readable as a mapping, for code that logs stats generically.
+        if key not in self.keys():
+            raise KeyError(f"{key!r}: SolveStats has {', '.join(self.keys())}")
+        return getattr(self, key)
+
+    def keys(self) -> list[str]:
+        return [f.name for f in fields(self)]
+
+    def as_dict(self) -> dict[str, Count]:
+        return {key: getattr(self, key) for key in self.keys()}

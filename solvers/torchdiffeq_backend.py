@@ -1,0 +1,161 @@
+"""Every torchdiffeq method behind the registry, results unchanged.
+
+``solve(func, y0, t, "torchdiffeq:<name>", ...)`` calls ``torchdiffeq.odeint``
+with the same arguments, so it returns exactly what odeint returns. The only
+addition is a thin observer around ``func`` that counts evaluations, remembers
+the last time reached (for error messages) and checks the first output, and
+torchdiffeq's own step callbacks for the accepted/rejected counts.
+"""
+
+from __future__ import annotations
+
+import torch
+import torchdiffeq
+from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
+from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
+
+from .errors import SolverError
+from .registry import Method, MethodInfo, SolveConfig
+from .stats import SolveStats
+from .validation import check_derivative
+
+# Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
+_ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
+                     "safety", "ifactor", "dfactor", "max_num_steps", "dtype")
+_FIXED_OPTIONS = ("grid_constructor", "interp", "perturb")
+_ADAMS_OPTIONS = _FIXED_OPTIONS + ("implicit", "max_iters", "max_order")
+_SCIPY_OPTIONS = ("min_step", "max_step", "solver")
+
+# Plain names that mean the torchdiffeq implementation (the design's list).
+PLAIN_NAMES = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+
+
+class _ObservedFunc:
+    """Wraps ``func`` for torchdiffeq: counts calls, tracks time, checks the first output.
+
+    A plain class, not an nn.Module, to keep the per-evaluation cost to one
+    Python call; parameters reach the adjoint through ``adjoint_params``.
+    """
+
+    def __init__(self, func, method: str):
+        self.func = func
+        self.method = method
+        self.nfe = 0
+        self.steps = 0
+        self.rejected = 0
+        self.last_t = None
+        self._checked = False
+
+    def __call__(self, t, y):
+        self.nfe += 1
+        self.last_t = t
+        dy = self.func(t, y)
+        if not self._checked:
+            check_derivative(dy, y, self.method)
+            self._checked = True
+        return dy
+
+    def time_reached(self):
+        return None if self.last_t is None else float(self.last_t)
+
+
+class _ObservedFixedGrid(_ObservedFunc):
+    def callback_step(self, t0, y0, dt):
+        self.steps += 1
+
+
+class _ObservedAdaptive(_ObservedFunc):
+    def callback_accept_step(self, t0, y0, dt):
+        self.steps += 1
+
+    def callback_reject_step(self, t0, y0, dt):
+        self.rejected += 1
+
+
+def _kind(solver_class) -> str:
+    if solver_class.__name__ == "ScipyWrapperODESolver":
+        return "scipy"
+    if issubclass(solver_class, AdaptiveStepsizeODESolver):
+        return "adaptive"
+    return "fixed"
+
+
+def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
+    options = dict(config.options)
+    if config.step_size is not None:
+        options["step_size"] = config.step_size
+    return dict(rtol=config.rtol, atol=config.atol, method=config.method.split(":")[-1], options=options or None)
+
+
+def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
+    observer = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)(func, config.method)
+    try:
+        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config, kind), **extra)
+    except AssertionError as error:
+        message = str(error)
+        if "underflow" in message:
+            raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})") from error
+        if "max_num_steps" in message:
+            raise SolverError(config.method, observer.time_reached(),
+                              f"step budget exhausted ({message}); raise options['max_num_steps']") from error
+        if "non-finite" in message:
+            raise SolverError(config.method, observer.time_reached(), "the state became non-finite (nan or inf)") from error
+        raise ValueError(f"{config.method}: torchdiffeq rejected the request: {message}") from error
+    _raise_if_non_finite(ys, t, config.method)
+    steps = None if kind == "scipy" else observer.steps
+    rejected = None if kind == "scipy" else observer.rejected
+    return ys, SolveStats(nfe=observer.nfe, steps=steps, rejected=rejected)
+
+
+def _raise_if_non_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None:
+    # Fixed-grid torchdiffeq solvers do not check the state, so check the outputs once.
+    finite = torch.isfinite(ys.reshape(len(t), -1)).all(dim=1)
+    if not bool(finite.all()):
+        first_bad = int((~finite).nonzero()[0])
+        raise SolverError(method, float(t[first_bad - 1]),
+                          f"the state became non-finite (nan or inf) before t={float(t[first_bad]):.10g}")
+
+
+def _make_method(name: str, solver_class) -> Method:
+    kind = _kind(solver_class)
+    options = {"adaptive": _ADAPTIVE_OPTIONS, "fixed": _FIXED_OPTIONS, "scipy": _SCIPY_OPTIONS}[kind]
+    if name in ("implicit_adams", "explicit_adams", "fixed_adams"):
+        options = _ADAMS_OPTIONS
+
+    def integrate(func, y0, t, config):
+        return _run(torchdiffeq.odeint, func, y0, t, config, kind)
+
+    def backsolve(func, y0, t, config, adjoint_params):
+        return _run(torchdiffeq.odeint_adjoint, func, y0, t, config, kind, adjoint_params=adjoint_params)
+
+    # torchdiffeq's scipy wrapper goes through numpy, so only its adjoint gives gradients.
+    adjoint_modes = ("backsolve",) if kind == "scipy" else (None, "backsolve", "checkpoint")
+    description = f"torchdiffeq's {name}" + (" (scipy.integrate through torchdiffeq)" if kind == "scipy" else "")
+    if "adams" in name:
+        description += "; predictor-corrector with functional iteration, not for stiff problems"
+    info = MethodInfo(
+        name=f"torchdiffeq:{name}",
+        backend="torchdiffeq",
+        order=int(getattr(solver_class, "order", 0) or 0),
+        adaptive=kind != "fixed",
+        adjoint_modes=adjoint_modes,
+        options=options,
+        description=description,
+    )
+    return Method(info=info, integrate=integrate, backsolve=backsolve)
+
+
+def methods() -> list[Method]:
+    """A Method for every torchdiffeq solver, plus the design's plain-name aliases."""
+    out = [_make_method(name, cls) for name, cls in TORCHDIFFEQ_SOLVERS.items()]
+    by_name = {m.info.name: m for m in out}
+    for plain in PLAIN_NAMES:
+        prefixed = by_name[f"torchdiffeq:{plain}"]
+        out.append(Method(info=_rename(prefixed.info, plain), integrate=prefixed.integrate, backsolve=prefixed.backsolve))
+    return out
+
+
+def _rename(info: MethodInfo, name: str) -> MethodInfo:
+    from dataclasses import replace
+
+    return replace(info, name=name)

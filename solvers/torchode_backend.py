@@ -1,0 +1,113 @@
+"""torchode's solvers behind the registry: every batch row steps on its own.
+
+torchode integrates a batch of independent problems, each row with its own step
+size and error control, so one hard sample does not slow the others down. The
+state is ``(B, D)`` (or any ``(B, ...)``, flattened per row), or ``(D,)`` for a
+single problem. Because rows sit at different times, ``func`` receives ``t`` as
+a tensor of shape ``(B, 1, ...)`` that broadcasts against ``y`` row by row (a
+0-d tensor for an unbatched ``y0``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torchode
+
+from .errors import SolverError
+from .registry import Method, MethodInfo, SolveConfig
+from .stats import SolveStats
+from .validation import check_derivative
+
+_STEPPERS = {"dopri5": (torchode.Dopri5, 5), "tsit5": (torchode.Tsit5, 5)}
+_OPTIONS = ("max_steps", "first_step", "min_step", "max_step", "safety", "factor_min", "factor_max",
+            "pcoeff", "icoeff", "dcoeff")
+_STATUS = {int(s.value): s.name.lower().replace("_", " ") for s in torchode.Status}
+
+
+class _RowwiseField:
+    """Presents torchode's ``(B, F)`` state and ``(B,)`` times to ``func`` in the user's shapes."""
+
+    def __init__(self, func, state_shape, batched: bool, method: str):
+        self.func = func
+        self.state_shape = state_shape
+        self.batched = batched
+        self.method = method
+        self._checked = False
+
+    def __call__(self, t, y):
+        if self.batched:
+            rows = y.shape[0]
+            y_user = y.reshape(rows, *self.state_shape)
+            t_user = t.reshape(rows, *([1] * len(self.state_shape)))
+        else:
+            y_user = y.reshape(self.state_shape)
+            t_user = t.reshape(())
+        dy = self.func(t_user, y_user)
+        if not self._checked:
+            check_derivative(dy, y_user, self.method)
+            self._checked = True
+        return dy.reshape(y.shape)
+
+
+def _controller(term, config: SolveConfig):
+    options = config.options
+    common = dict(term=term, dt_min=options.get("min_step"), dt_max=options.get("max_step"),
+                  safety=options.get("safety", 0.9), factor_min=options.get("factor_min", 0.2),
+                  factor_max=options.get("factor_max", 10.0))
+    if any(key in options for key in ("pcoeff", "icoeff", "dcoeff")):
+        return torchode.PIDController(config.atol, config.rtol, options.get("pcoeff", 0.0),
+                                      options.get("icoeff", 1.0), options.get("dcoeff", 0.0), **common)
+    return torchode.IntegralController(config.atol, config.rtol, **common)
+
+
+def _make_integrate(stepper_class):
+    def integrate(func, y0, t, config: SolveConfig):
+        batched = y0.ndim >= 2
+        state_shape = tuple(y0.shape[1:]) if batched else tuple(y0.shape)
+        rows = y0.shape[0] if batched else 1
+        flat = y0.reshape(rows, -1)
+        term = torchode.ODETerm(_RowwiseField(func, state_shape, batched, config.method))
+        solver = torchode.AutoDiffAdjoint(stepper_class(term=term), _controller(term, config),
+                                          max_steps=config.options.get("max_steps"))
+        problem = torchode.InitialValueProblem(y0=flat, t_eval=t.expand(rows, -1))
+        dt0 = config.options.get("first_step")
+        if dt0 is not None:
+            direction = 1.0 if float(t[-1]) > float(t[0]) else -1.0
+            dt0 = torch.full((rows,), direction * dt0, dtype=t.dtype, device=t.device)
+        solution = solver.solve(problem, term=term, dt0=dt0)
+        _raise_on_failure(solution, t, config.method)
+        ys = solution.ys.transpose(0, 1).reshape(len(t), *y0.shape)
+        accepted = solution.stats["n_accepted"].cpu()
+        attempted = solution.stats["n_steps"].cpu()
+        nfe = solution.stats["n_f_evals"].cpu()
+        if not batched:
+            accepted, attempted, nfe = accepted[0], attempted[0], nfe[0]
+        return ys, SolveStats(nfe=nfe, steps=accepted, rejected=attempted - accepted)
+
+    return integrate
+
+
+def _raise_on_failure(solution, t: torch.Tensor, method: str) -> None:
+    status = solution.status.cpu()
+    failed = (status != 0).nonzero().flatten()
+    if len(failed):
+        row = int(failed[0])
+        reached = int(solution.stats["n_initialized"][row]) - 1
+        code = int(status[row])
+        cause = _STATUS.get(code, f"status {code}")
+        if code == int(torchode.Status.REACHED_MAX_STEPS.value):
+            cause += "; raise options['max_steps']"
+        raise SolverError(method, float(t[max(reached, 0)]),
+                          f"torchode reported {cause} for batch row {row} ({len(failed)} of {len(status)} rows failed)")
+
+
+def methods() -> list[Method]:
+    out = []
+    for name, (stepper_class, order) in _STEPPERS.items():
+        info = MethodInfo(
+            name=f"torchode:{name}", backend="torchode", order=order, adaptive=True, per_sample=True,
+            options=_OPTIONS,
+            description=f"torchode's {name}: each batch row with its own adaptive step size",
+        )
+        out.append(Method(info=info, integrate=_make_integrate(stepper_class)))
+    return out
