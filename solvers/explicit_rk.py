@@ -13,6 +13,7 @@ a solve within a few percent of the bare vector-field evaluations it needs.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -22,7 +23,7 @@ from .errors import SolverError
 from .registry import SolveConfig
 from .stats import SolveStats
 from .tableaux import ButcherTableau
-from .validation import check_derivative
+from .validation import all_finite, check_derivative
 
 FIXED_GRID_OPTIONS = ("steps", "max_steps")
 
@@ -48,7 +49,7 @@ class FixedGridRK:
         # Only the non-zero coefficients cost an operation.
         self._stage_terms = [[(j, float(a)) for j, a in enumerate(row) if a != 0] for row in tableau.a]
         self._weight_terms = [(j, float(b)) for j, b in enumerate(tableau.b) if b != 0]
-        self._nodes = torch.tensor([float(c) for c in tableau.c], dtype=torch.float64)
+        self._nodes = tuple(float(c) for c in tableau.c)
 
     def __call__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
         times = t.tolist()
@@ -67,7 +68,7 @@ class FixedGridRK:
             y = self.advance(func, y, times[i], times[i + 1], n, t, check_first=(i == 0), method=config.method)
             # One finiteness check per output keeps the hot loop free of syncs;
             # the failing step is located only when something went wrong.
-            if not bool(torch.isfinite(y).all()):
+            if not all_finite(y):
                 self._raise_non_finite(func, y_start, times[i], times[i + 1], n, t, config.method)
             ys.append(y)
         stats = SolveStats(nfe=self.stages * total, steps=total, rejected=0)
@@ -89,47 +90,58 @@ class FixedGridRK:
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
         h = (tb - ta) / n
-        stage_terms = [[(j, a * h) for j, a in row] for row in self._stage_terms]
-        weight_terms = [(j, b * h) for j, b in self._weight_terms]
-        stage_times = self._stage_times(ta, tb, n, h, like)
-        s = self.stages
+        # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
+        later_stages = [_plan(terms, h) for terms in self._stage_terms[1:]]
+        weights = _plan(self._weight_terms, h)
+        times = iter(_stage_times(ta, tb, n, self._nodes, like.dtype, like.device))
         for step in range(n):
-            y = self._step(func, y, stage_times[step * s:(step + 1) * s], stage_terms, weight_terms,
-                           check_first and step == 0, method)
-        return y
-
-    def _stage_times(self, ta, tb, n, h, like):
-        # Built once per interval as one tensor and split into 0-d views, instead of
-        # creating a tensor per stage inside the loop.
-        starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
-        grid = starts[:, None] + self._nodes[None, :] * h
-        return grid.to(dtype=like.dtype, device=like.device).reshape(-1).unbind(0)
-
-    @staticmethod
-    def _combine(y, k, terms):
-        """``y + sum(coef * k[j])`` with one allocation."""
-        if not terms:
-            return y
-        (j, coef), *rest = terms
-        out = torch.add(y, k[j], alpha=coef)
-        for j, coef in rest:
-            out.add_(k[j], alpha=coef)
-        return out
-
-    def _step(self, func, y, ts, stage_terms, weight_terms, check, method):
-        k = []
-        for i in range(self.stages):
-            k.append(func(ts[i], self._combine(y, k, stage_terms[i])))
-            if check and i == 0:
+            k = [func(next(times), y)]
+            if check_first and step == 0:
                 check_derivative(k[0], y, method)
-        return self._combine(y, k, weight_terms)
+            for plan in later_stages:
+                k.append(func(next(times), _combine(y, k, plan)))
+            y = _combine(y, k, weights)
+        return y
 
     def _raise_non_finite(self, func, y, ta, tb, n, like, method):
         h = (tb - ta) / n
         with torch.no_grad():
             for step in range(n):
                 y = self.advance(func, y, ta + step * h, ta + (step + 1) * h, 1, like)
-                if not bool(torch.isfinite(y).all()):
+                if not all_finite(y):
                     raise SolverError(method, ta + (step + 1) * h,
                                       f"the state became non-finite (nan or inf) in the step from t={ta + step * h:.10g}")
         raise SolverError(method, tb, "the state became non-finite (nan or inf)")
+
+
+@functools.lru_cache(maxsize=64)
+def _stage_times(ta: float, tb: float, n: int, nodes: tuple, dtype: torch.dtype, device: torch.device) -> tuple:
+    """The time of every stage of every step, as 0-d tensors for ``func``.
+
+    Made once as one tensor and split into views; cached because a neural ODE
+    solves the same grid on every forward pass, and making dozens of 0-d
+    tensors costs more than the step arithmetic.
+    """
+    starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
+    h = (tb - ta) / n
+    grid = starts[:, None] + torch.tensor(nodes, dtype=torch.float64)[None, :] * h
+    return grid.to(dtype=dtype, device=device).reshape(-1).unbind(0)
+
+
+def _plan(terms, h):
+    """``(first index, first coefficient, [(index, coefficient), ...])`` scaled by ``h``; None if no terms."""
+    if not terms:
+        return None
+    (j, coef), *rest = terms
+    return j, coef * h, [(i, c * h) for i, c in rest]
+
+
+def _combine(y, k, plan):
+    """``y + sum(coef * k[j])`` with a single allocation (``y`` itself when there are no terms)."""
+    if plan is None:
+        return y
+    j, coef, rest = plan
+    out = y.add(k[j], alpha=coef)
+    for j, coef in rest:
+        out.add_(k[j], alpha=coef)
+    return out

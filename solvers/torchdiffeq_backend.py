@@ -9,6 +9,8 @@ torchdiffeq's own step callbacks for the accepted/rejected counts.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
@@ -80,7 +82,7 @@ def _kind(solver_class) -> str:
     return "fixed"
 
 
-def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
+def _torchdiffeq_kwargs(config: SolveConfig) -> dict:
     options = dict(config.options)
     if config.step_size is not None:
         options["step_size"] = config.step_size
@@ -90,7 +92,7 @@ def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     observer = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)(func, config.method)
     try:
-        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config, kind), **extra)
+        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config), **extra)
     except AssertionError as error:
         message = str(error)
         if "underflow" in message:
@@ -151,11 +153,5 @@ def methods() -> list[Method]:
     by_name = {m.info.name: m for m in out}
     for plain in PLAIN_NAMES:
         prefixed = by_name[f"torchdiffeq:{plain}"]
-        out.append(Method(info=_rename(prefixed.info, plain), integrate=prefixed.integrate, backsolve=prefixed.backsolve))
+        out.append(replace(prefixed, info=replace(prefixed.info, name=plain)))
     return out
-
-
-def _rename(info: MethodInfo, name: str) -> MethodInfo:
-    from dataclasses import replace
-
-    return replace(info, name=name)

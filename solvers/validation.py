@@ -12,6 +12,18 @@ import torch
 from .registry import ADJOINT_MODES, MethodInfo
 
 
+def all_finite(x: torch.Tensor) -> bool:
+    """True when no entry is nan or inf.
+
+    A finite sum proves every entry finite (nan and inf propagate through a sum),
+    and costs one reduction; only a non-finite sum, which overflow can also
+    cause, needs the exact elementwise test.
+    """
+    if math.isfinite(abs(x.sum().item())):
+        return True
+    return bool(torch.isfinite(x).all())
+
+
 def check_func(func) -> None:
     if not callable(func):
         raise TypeError(f"func must be callable as func(t, y) -> dy/dt, got {type(func).__name__}")
@@ -22,7 +34,7 @@ def check_y0(y0) -> None:
         raise TypeError(f"y0 must be a torch.Tensor, got {type(y0).__name__}")
     if not (y0.is_floating_point() or y0.is_complex()):
         raise TypeError(f"y0 must have a floating-point dtype (float32, float64, ...), got {y0.dtype}")
-    if y0.numel() and not bool(torch.isfinite(y0).all()):
+    if not all_finite(y0):
         raise ValueError("y0 contains nan or inf; the initial state must be finite")
 
 
