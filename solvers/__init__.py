@@ -14,7 +14,7 @@ from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
-from .registry import MethodInfo, SolveConfig, available, info
+from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
 from .stats import SolveStats
 from .tableaux import ButcherTableau
@@ -38,4 +38,4 @@ def _register_builtin_methods() -> None:
 _register_builtin_methods()
 
 __all__ = ["ButcherTableau", "MethodInfo", "SolveConfig", "SolveStats", "SolverError", "available", "info",
-           "register", "solve", "tableaux"]
+           "register", "solve", "tableaux", "unregister"]

@@ -106,6 +106,14 @@ def get(name: str) -> Method:
         ) from None
 
 
+def unregister(name: str) -> None:
+    """Removes a method added with ``register`` (built-in methods stay)."""
+    method = get(name)
+    if method.info.backend != "user":
+        raise ValueError(f"{name!r} is a built-in {method.info.backend} method and cannot be removed")
+    del _METHODS[name]
+
+
 def available() -> list[str]:
     """Names of every registered method, sorted."""
     return sorted(_METHODS)

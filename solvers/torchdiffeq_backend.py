@@ -118,6 +118,12 @@ def _raise_if_non_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None
                           f"the state became non-finite (nan or inf) before t={float(t[first_bad]):.10g}")
 
 
+def _wants_gradient(func, y0) -> bool:
+    if y0.requires_grad:
+        return True
+    return isinstance(func, torch.nn.Module) and any(p.requires_grad for p in func.parameters())
+
+
 def _make_method(name: str, solver_class) -> Method:
     kind = _kind(solver_class)
     options = {"adaptive": _ADAPTIVE_OPTIONS, "fixed": _FIXED_OPTIONS, "scipy": _SCIPY_OPTIONS}[kind]
@@ -125,16 +131,22 @@ def _make_method(name: str, solver_class) -> Method:
         options = _ADAMS_OPTIONS
 
     def integrate(func, y0, t, config):
+        if kind == "scipy" and torch.is_grad_enabled() and _wants_gradient(func, y0):
+            raise ValueError(f"{config.method} solves through numpy, so adjoint=None would return no gradient; "
+                             "use adjoint='backsolve'")
         return _run(torchdiffeq.odeint, func, y0, t, config, kind)
 
     def backsolve(func, y0, t, config, adjoint_params):
         return _run(torchdiffeq.odeint_adjoint, func, y0, t, config, kind, adjoint_params=adjoint_params)
 
-    # torchdiffeq's scipy wrapper goes through numpy, so only its adjoint gives gradients.
-    adjoint_modes = ("backsolve",) if kind == "scipy" else (None, "backsolve", "checkpoint")
+    # torchdiffeq's scipy wrapper goes through numpy: only its adjoint gives gradients, and a
+    # plain solve is refused where a gradient is visibly wanted (see integrate).
+    adjoint_modes = (None, "backsolve") if kind == "scipy" else (None, "backsolve", "checkpoint")
     description = f"torchdiffeq's {name}" + (" (scipy.integrate through torchdiffeq)" if kind == "scipy" else "")
     if "adams" in name:
-        description += "; predictor-corrector with functional iteration, not for stiff problems"
+        description += "; multistep with functional iteration, not for stiff problems"
+    if name == "explicit_adams":
+        description += "; inaccurate in torchdiffeq 0.2.5 (its error grows as the step shrinks)"
     info = MethodInfo(
         name=f"torchdiffeq:{name}",
         backend="torchdiffeq",
