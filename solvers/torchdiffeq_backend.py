@@ -39,9 +39,11 @@ class _ObservedFunc:
     Python call; parameters reach the adjoint through ``adjoint_params``.
     """
 
-    def __init__(self, func, method: str):
+    def __init__(self, func, method: str, direction: float):
         self.func = func
         self.method = method
+        self.direction = direction
+        self.accepted_t = None
         self.nfe = 0
         self.steps = 0
         self.rejected = 0
@@ -58,6 +60,9 @@ class _ObservedFunc:
         return dy
 
     def time_reached(self):
+        """The end of the last accepted step where known, else the last time evaluated."""
+        if self.accepted_t is not None:
+            return self.accepted_t
         return None if self.last_t is None else float(self.last_t)
 
 
@@ -68,7 +73,9 @@ class _ObservedFixedGrid(_ObservedFunc):
 
 class _ObservedAdaptive(_ObservedFunc):
     def callback_accept_step(self, t0, y0, dt):
+        # torchdiffeq hands over the real t0 but dt of its (possibly negated) time axis.
         self.steps += 1
+        self.accepted_t = float(t0) + self.direction * float(dt)
 
     def callback_reject_step(self, t0, y0, dt):
         self.rejected += 1
@@ -90,7 +97,8 @@ def _torchdiffeq_kwargs(config: SolveConfig) -> dict:
 
 
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
-    observer = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)(func, config.method)
+    observer_class = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)
+    observer = observer_class(func, config.method, 1.0 if float(t[-1]) > float(t[0]) else -1.0)
     try:
         ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config), **extra)
     except AssertionError as error:
