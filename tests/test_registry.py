@@ -110,3 +110,11 @@ def test_stats_read_as_attributes_and_keys():
     assert stats.as_dict() == {"nfe": 4, "steps": 1, "rejected": 0}
     with pytest.raises(KeyError, match="nfe, steps, rejected"):
         stats["nope"]
+
+
+def test_the_solvers_guide_names_every_method():
+    from pathlib import Path
+
+    guide = (Path(__file__).resolve().parent.parent / "docs" / "solvers.md").read_text()
+    missing = [name for name in solvers.available() if f"`{name}`" not in guide]
+    assert not missing, f"docs/solvers.md does not mention {missing}"
