@@ -12,6 +12,7 @@ allocator bytes), not from timings.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -36,12 +37,8 @@ class MLPField(torch.nn.Module):
         return self.net(y)
 
 
-def paired_ratios(contenders: dict, baseline: str, repeats: int, inner: int) -> tuple[dict, dict]:
-    """Median over interleaved rounds of (contender time / baseline time in the same round).
-
-    Pairing each measurement with the baseline taken moments before cancels the
-    slow drifts of a shared machine; also returns the median seconds per call.
-    """
+def interleaved_seconds(contenders: dict, repeats: int, inner: int) -> dict[str, list[float]]:
+    """Seconds per call of each contender, one sample per round, the contenders taking turns."""
     seconds = {name: [] for name in contenders}
     for fn in contenders.values():
         fn()  # warm-up (and fills the time-grid cache, as in any training loop)
@@ -51,9 +48,16 @@ def paired_ratios(contenders: dict, baseline: str, repeats: int, inner: int) -> 
             for _ in range(inner):
                 fn()
             seconds[name].append((time.perf_counter() - start) / inner)
-    ratios = {name: statistics.median(a / b for a, b in zip(values, seconds[baseline]))
-              for name, values in seconds.items()}
-    return ratios, {name: statistics.median(values) for name, values in seconds.items()}
+    return seconds
+
+
+def paired_ratio(seconds: dict, numerator: str, denominator: str) -> float:
+    """Median over rounds of numerator/denominator within the round.
+
+    Pairing each measurement with the other taken moments before cancels the
+    slow drifts of a shared machine.
+    """
+    return statistics.median(a / b for a, b in zip(seconds[numerator], seconds[denominator]))
 
 
 def peak_bytes(fn) -> int:
@@ -68,94 +72,105 @@ def peak_bytes(fn) -> int:
     return peak
 
 
-def run(repeats: int, inner: int) -> list[tuple[str, float, str, bool]]:
+def hand_unrolled_rk4(field, y0, eval_times, h):
+    """Classical RK4 written out by hand with the same fused operations: the floor any
+    solver with this arithmetic can reach (no registry, no checks, no time grid)."""
+    y = y0
+    for n in range(STEPS):
+        t0, t1, _, t3 = eval_times[4 * n:4 * n + 4]
+        k1 = field(t0, y)
+        k2 = field(t1, y.add(k1, alpha=h / 2))
+        k3 = field(t1, y.add(k2, alpha=h / 2))
+        k4 = field(t3, y.add(k3, alpha=h))
+        y_next = y.add(k1, alpha=h / 6)
+        y_next.add_(k2, alpha=h / 3)
+        y_next.add_(k3, alpha=h / 3)
+        y_next.add_(k4, alpha=h / 6)
+        y = y_next
+    return y
+
+
+def run(repeats: int, inner: int):
     torch.manual_seed(0)
     field = MLPField()
     y0 = torch.randn(BATCH, DIM)
     t = torch.tensor([0.0, 1.0])
-    eval_times = torch.linspace(0.0, 1.0, 4 * STEPS).unbind(0)
+    h = 1.0 / STEPS
+    # The times rk4 evaluates at, made once, as the solver's cached grid is.
+    eval_times = (torch.arange(STEPS)[:, None] * h + torch.tensor([0.0, 0.5, 0.5, 1.0]) * h).reshape(-1).unbind(0)
 
-    def bare_forward():
+    def bare(y0):
         y = y0
         for ti in eval_times:
             y = field(ti, y)
         return y
 
-    def rk4_forward():
-        return solve(field, y0, t, "rk4", options={"steps": STEPS})
-
-    def torchdiffeq_rk4_forward():
-        return torchdiffeq.odeint(field, y0, t, method="rk4", options={"step_size": 1.0 / STEPS})
-
-    def dopri5_ours():
-        return solve(field, y0, t, "dopri5", rtol=1e-6, atol=1e-8)
-
-    def dopri5_raw():
-        return torchdiffeq.odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8)
+    def rk4(y0):
+        return solve(field, y0, t, "rk4", options={"steps": STEPS})[-1]
 
     with torch.no_grad():
-        forward, forward_s = paired_ratios(
-            {"bare": bare_forward, "rk4": rk4_forward, "torchdiffeq_rk4": torchdiffeq_rk4_forward}, "rk4",
-            repeats, inner)
-        forward["rk4/bare"] = 1.0 / forward["bare"]
-        dopri5, dopri5_s = paired_ratios({"dopri5_raw": dopri5_raw, "dopri5_ours": dopri5_ours}, "dopri5_raw",
-                                         repeats, inner)
+        forward = interleaved_seconds({
+            "bare": lambda: bare(y0),
+            "rk4": lambda: rk4(y0),
+            "hand_rk4": lambda: hand_unrolled_rk4(field, y0, eval_times, h),
+            "torchdiffeq_rk4": lambda: torchdiffeq.odeint(field, y0, t, method="rk4", options={"step_size": h}),
+        }, repeats, inner)
+        dopri5 = interleaved_seconds({
+            "raw": lambda: torchdiffeq.odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8),
+            "ours": lambda: solve(field, y0, t, "dopri5", rtol=1e-6, atol=1e-8),
+        }, repeats, inner)
 
     y0_grad = y0.clone().requires_grad_(True)
+    backward = interleaved_seconds({
+        "bare": lambda: bare(y0_grad).sum().backward(),
+        "rk4": lambda: rk4(y0_grad).sum().backward(),
+        "hand_rk4": lambda: hand_unrolled_rk4(field, y0_grad, eval_times, h).sum().backward(),
+    }, repeats, inner)
 
-    def bare_backward():
-        y = y0_grad
-        for ti in eval_times:
-            y = field(ti, y)
-        y.sum().backward()
+    def gradient(steps, adjoint):
+        return lambda: solve(field, y0_grad, t, "rk4", options={"steps": steps}, adjoint=adjoint)[-1].sum().backward()
 
-    def rk4_backward():
-        solve(field, y0_grad, t, "rk4", options={"steps": STEPS})[-1].sum().backward()
+    backsolve_memory = peak_bytes(gradient(1000, "backsolve")) / peak_bytes(gradient(10, "backsolve"))
+    backprop_memory = peak_bytes(gradient(1000, None)) / peak_bytes(gradient(10, None))
 
-    backward, backward_s = paired_ratios({"bare": bare_backward, "rk4": rk4_backward}, "bare", repeats, inner)
-
-    def backsolve_gradient(steps):
-        def fn():
-            solve(field, y0_grad, t, "rk4", options={"steps": steps}, adjoint="backsolve")[-1].sum().backward()
-        return fn
-
-    def backprop_gradient(steps):
-        def fn():
-            solve(field, y0_grad, t, "rk4", options={"steps": steps})[-1].sum().backward()
-        return fn
-
-    backsolve_ratio = peak_bytes(backsolve_gradient(1000)) / peak_bytes(backsolve_gradient(10))
-    backprop_ratio = peak_bytes(backprop_gradient(1000)) / peak_bytes(backprop_gradient(10))
+    def row(name, value, target=None):
+        if target is None:
+            return name, value, "-", None
+        bound = float(target.split()[1])
+        return name, value, target, value <= bound if target.startswith("<=") else value >= bound
 
     rows = [
-        ("rk4 forward / 64 bare f-evals (no grad)", forward["rk4/bare"], "<= 1.20", forward["rk4/bare"] <= 1.20),
-        ("rk4 fwd+bwd / 64 bare f-evals fwd+bwd", backward["rk4"], "<= 1.30", backward["rk4"] <= 1.30),
-        ("torchdiffeq:rk4 / in-house rk4 (forward)", forward["torchdiffeq_rk4"], ">= 1.5",
-         forward["torchdiffeq_rk4"] >= 1.5),
-        ("dopri5 via node_rl.solve / raw torchdiffeq.odeint", dopri5["dopri5_ours"], "<= 1.05",
-         dopri5["dopri5_ours"] <= 1.05),
-        ("backsolve gradient peak memory, 1000 / 10 steps", backsolve_ratio, "<= 1.2", backsolve_ratio <= 1.2),
-        ("(control) backprop gradient peak memory, 1000 / 10 steps", backprop_ratio, "-", True),
+        row("rk4 forward / 64 bare f-evals (no grad)", paired_ratio(forward, "rk4", "bare"), "<= 1.20"),
+        row("  (reference) hand-unrolled rk4 / 64 bare f-evals", paired_ratio(forward, "hand_rk4", "bare")),
+        row("rk4 fwd+bwd / 64 bare f-evals fwd+bwd", paired_ratio(backward, "rk4", "bare"), "<= 1.30"),
+        row("  (reference) hand-unrolled rk4 fwd+bwd / bare", paired_ratio(backward, "hand_rk4", "bare")),
+        row("torchdiffeq:rk4 / in-house rk4 (forward)", paired_ratio(forward, "torchdiffeq_rk4", "rk4"), ">= 1.5"),
+        row("dopri5 via node_rl.solve / raw torchdiffeq.odeint", paired_ratio(dopri5, "ours", "raw"), "<= 1.05"),
+        row("backsolve gradient peak memory, 1000 / 10 steps", backsolve_memory, "<= 1.2"),
+        row("  (control) backprop gradient peak memory, 1000 / 10", backprop_memory),
     ]
-    return rows, {**forward_s, **dopri5_s}, backward_s
+    medians = {f"{group}:{name}": statistics.median(values) for group, table in
+               (("fwd", forward), ("dopri5", dopri5), ("fwd+bwd", backward)) for name, values in table.items()}
+    return rows, medians
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=30, help="interleaved timing rounds (median is reported)")
-    parser.add_argument("--inner", type=int, default=10, help="calls per timing round")
+    parser.add_argument("--repeats", type=int, default=40, help="interleaved timing rounds (medians are reported)")
+    parser.add_argument("--inner", type=int, default=5, help="calls per contender per round")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    rows, forward, backward = run(args.repeats, args.inner)
-    print(f"machine: {platform.processor() or platform.machine()}, {platform.system()}, python {platform.python_version()}, "
-          f"torch {torch.__version__}, torchdiffeq {torchdiffeq.__version__}, threads {torch.get_num_threads()}")
-    print(f"field: 2-layer tanh MLP, batch {BATCH}, dim {DIM}, hidden {HIDDEN}; rk4 with {STEPS} steps")
-    print("median ms per call: " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in forward.items())
-          + " | fwd+bwd: " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in backward.items()))
-    print(f"{'measure':58s} {'ratio':>8s}  {'target':>8s}  met")
-    for name, ratio, target, met in rows:
-        print(f"{name:58s} {ratio:8.3f}  {target:>8s}  {'yes' if met else 'NO'}")
-    return 0 if all(met for *_, met in rows) else 1
+    rows, medians = run(args.repeats, args.inner)
+    print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} cores, python "
+          f"{platform.python_version()}, torch {torch.__version__}, torchdiffeq {torchdiffeq.__version__}, "
+          f"threads {torch.get_num_threads()}")
+    print(f"field: 2-layer tanh MLP, batch {BATCH}, dim {DIM}, hidden {HIDDEN}; rk4 with {STEPS} steps over [0, 1]")
+    print("median ms per call: " + ", ".join(f"{name} {value * 1e3:.3f}" for name, value in medians.items()))
+    print(f"{'measure':56s} {'ratio':>8s}  {'target':>8s}  met")
+    for name, value, target, met in rows:
+        verdict = "" if met is None else ("yes" if met else "NO")
+        print(f"{name:56s} {value:8.3f}  {target:>8s}  {verdict}")
+    return 0 if all(met is not False for *_, met in rows) else 1
 
 
 if __name__ == "__main__":
