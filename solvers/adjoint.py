@@ -25,13 +25,20 @@ from .stats import SolveStats
 
 
 class _AdjointDynamics:
-    """The augmented vector field ``z = [y, a, g]`` of the backward pass, as one flat tensor."""
+    """The augmented vector field ``z = [y, a, g]`` of the backward pass, as one flat tensor.
 
-    def __init__(self, func, state_shape, params):
+    The backward pass is one solve of the whole flattened system, so for a
+    per-sample method the time is broadcast back to the ``(B, 1, ...)`` shape
+    its ``func`` expects.
+    """
+
+    def __init__(self, func, state_shape, params, per_sample: bool):
         self.func = func
         self.state_shape = state_shape
         self.numel = state_shape.numel()
         self.params = params
+        batched = per_sample and len(state_shape) >= 2
+        self.time_shape = (state_shape[0],) + (1,) * (len(state_shape) - 1) if batched else ()
 
     def __call__(self, t, z):
         n = self.numel
@@ -39,8 +46,11 @@ class _AdjointDynamics:
         a = z[n:2 * n].view(self.state_shape)
         with torch.enable_grad():
             y = y.detach().requires_grad_(True)
-            dy = self.func(t, y)
-            vjps = torch.autograd.grad(dy, (y, *self.params), -a, allow_unused=True)
+            dy = self.func(t.reshape(()).expand(self.time_shape), y)
+            inputs = (y, *self.params)
+            # A field that ignores y and the parameters (a function of t only) has no graph.
+            vjps = (torch.autograd.grad(dy, inputs, -a, allow_unused=True) if dy.requires_grad
+                    else (None,) * len(inputs))
         pieces = [dy.detach().reshape(-1)]
         for vjp, like in zip(vjps, (y, *self.params)):
             pieces.append((torch.zeros_like(like) if vjp is None else vjp).reshape(-1).to(z.dtype))
@@ -61,7 +71,7 @@ class _Backsolve(torch.autograd.Function):
         t, ys, *params = ctx.saved_tensors
         state_shape = ys.shape[1:]
         n = state_shape.numel()
-        dynamics = _AdjointDynamics(ctx.func, state_shape, params)
+        dynamics = _AdjointDynamics(ctx.func, state_shape, params, ctx.method.info.per_sample)
         adj_y = grad_ys[-1].reshape(-1)
         adj_params = [torch.zeros(p.numel(), dtype=ys.dtype, device=ys.device) for p in params]
         for i in range(len(t) - 1, 0, -1):
@@ -96,10 +106,13 @@ def checkpointed(method: Method, func, y0, t, config: SolveConfig):
         stats_seen.append(stats)
         return ys[-1]
 
+    if method.split is not None:
+        pieces_per_interval = method.split(times, config)
+    else:
+        pieces_per_interval = [[(ta, tb, config)] for ta, tb in zip(times, times[1:])]
     outputs = [y0]
     y = y0
-    for i in range(len(times) - 1):
-        pieces = method.split(times[i], times[i + 1], config) if method.split else [(times[i], times[i + 1], config)]
+    for pieces in pieces_per_interval:
         for ta, tb, piece_config in pieces:
             piece_t = torch.tensor([ta, tb], dtype=t.dtype, device=t.device)
             y = checkpoint(solve_piece, y, piece_t, piece_config, use_reentrant=False)

@@ -10,6 +10,7 @@ from . import registry
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
 from .registry import ADJOINT_MODES, Method, MethodInfo
 from .stats import SolveStats
+from .validation import check_outputs_finite
 from .tableaux import ButcherTableau
 
 
@@ -45,9 +46,12 @@ def register(
             raise TypeError(f"tableau must be a ButcherTableau, got {type(tableau).__name__}")
         if order is not None and order != tableau.order:
             raise ValueError(f"order={order} disagrees with the tableau's order {tableau.order}")
+        if adaptive or implicit or per_sample or tuple(adjoint_modes) != ADJOINT_MODES:
+            raise ValueError("a tableau method is explicit, fixed-step and supports every adjoint mode; "
+                             "adaptive=, implicit=, per_sample= and adjoint_modes= apply to integrate= methods")
         stepper = FixedGridRK(tableau)
         info = MethodInfo(name=name, backend="user", order=tableau.order, adaptive=False,
-                          options=tuple(options) or FIXED_GRID_OPTIONS,
+                          options=FIXED_GRID_OPTIONS + tuple(o for o in options if o not in FIXED_GRID_OPTIONS),
                           description=description or f"user explicit Runge-Kutta, {tableau.stages} stages")
         method = Method(info=info, integrate=stepper, split=stepper.split)
     else:
@@ -71,6 +75,7 @@ def _checked(integrate: Callable, name: str) -> Callable:
         if not isinstance(ys, torch.Tensor) or tuple(ys.shape) != expected:
             got = tuple(ys.shape) if isinstance(ys, torch.Tensor) else type(ys).__name__
             raise ValueError(f"method {name!r} returned {got}; a solution must have shape {expected}")
+        check_outputs_finite(ys, t, name)
         return ys, stats
 
     return run

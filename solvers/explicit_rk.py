@@ -53,14 +53,7 @@ class FixedGridRK:
 
     def __call__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
         times = t.tolist()
-        counts = steps_per_interval(times, config)
-        total = sum(counts)
-        max_steps = config.options.get("max_steps")
-        if max_steps is not None and total > max_steps:
-            raise SolverError(
-                config.method, times[0],
-                f"the grid needs {total} steps but max_steps={max_steps}; raise max_steps or the step size",
-            )
+        counts = self._checked_steps(times, config)
         ys = [y0]
         y = y0
         for i, n in enumerate(counts):
@@ -71,21 +64,39 @@ class FixedGridRK:
             if not all_finite(y):
                 self._raise_non_finite(func, y_start, times[i], times[i + 1], n, t, config.method)
             ys.append(y)
-        stats = SolveStats(nfe=self.stages * total, steps=total, rejected=0)
+        stats = SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
         return torch.stack(ys), stats
 
-    def split(self, ta: float, tb: float, config: SolveConfig):
-        """Runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states."""
-        (n,) = steps_per_interval([ta, tb], config)
-        run = max(1, math.isqrt(n - 1) + 1)
-        h = (tb - ta) / n
-        pieces = []
-        for first in range(0, n, run):
-            count = min(run, n - first)
-            end = tb if first + count == n else ta + (first + count) * h
-            options = {**config.options, "steps": count}
-            pieces.append((ta + first * h, end, replace(config, step_size=None, options=options)))
-        return pieces
+    @staticmethod
+    def _checked_steps(times: list[float], config: SolveConfig) -> list[int]:
+        counts = steps_per_interval(times, config)
+        max_steps = config.options.get("max_steps")
+        if max_steps is not None and sum(counts) > max_steps:
+            raise SolverError(
+                config.method, times[0],
+                f"the grid needs {sum(counts)} steps but max_steps={max_steps}; raise max_steps or the step size",
+            )
+        return counts
+
+    def split(self, times: list[float], config: SolveConfig) -> list[list[tuple]]:
+        """Per output interval, runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states.
+
+        Each run is ``(ta, tb, config)`` with ``steps`` set so that the runs chain
+        to the same grid as the whole solve; the step budget applies to the whole grid.
+        """
+        pieces_per_interval = []
+        for ta, tb, n in zip(times, times[1:], self._checked_steps(times, config)):
+            run = max(1, math.isqrt(n - 1) + 1)
+            h = (tb - ta) / n
+            pieces = []
+            for first in range(0, n, run):
+                count = min(run, n - first)
+                end = tb if first + count == n else ta + (first + count) * h
+                options = {key: value for key, value in config.options.items() if key != "max_steps"}
+                options["steps"] = count
+                pieces.append((ta + first * h, end, replace(config, step_size=None, options=options)))
+            pieces_per_interval.append(pieces)
+        return pieces_per_interval
 
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
@@ -120,12 +131,15 @@ def _stage_times(ta: float, tb: float, n: int, nodes: tuple, dtype: torch.dtype,
 
     Made once as one tensor and split into views; cached because a neural ODE
     solves the same grid on every forward pass, and making dozens of 0-d
-    tensors costs more than the step arithmetic.
+    tensors costs more than the step arithmetic. Always made outside inference
+    mode: a cached inference tensor would break a later solve with autograd
+    (rollouts under inference_mode, then training, is the usual RL pattern).
     """
-    starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
-    h = (tb - ta) / n
-    grid = starts[:, None] + torch.tensor(nodes, dtype=torch.float64)[None, :] * h
-    return grid.to(dtype=dtype, device=device).reshape(-1).unbind(0)
+    with torch.inference_mode(False), torch.no_grad():
+        starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
+        h = (tb - ta) / n
+        grid = starts[:, None] + torch.tensor(nodes, dtype=torch.float64)[None, :] * h
+        return grid.to(dtype=dtype, device=device).reshape(-1).unbind(0)
 
 
 def _plan(terms, h):

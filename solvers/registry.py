@@ -50,6 +50,7 @@ class MethodInfo:
         per_sample: each batch row steps with its own step size; stats are per-row tensors.
         adjoint_modes: the ``adjoint=`` values this method supports.
         options: the keys this method accepts in ``options=``.
+        time_gradient_modes: the adjoint modes under which gradients reach ``t``.
         description: one line for listings and docs.
     """
 
@@ -61,6 +62,7 @@ class MethodInfo:
     per_sample: bool = False
     adjoint_modes: tuple = ADJOINT_MODES
     options: tuple = ()
+    time_gradient_modes: tuple = ()
     description: str = ""
 
 
@@ -71,8 +73,9 @@ class Method:
     # A backend's own O(1)-memory adjoint, used instead of the generic one when set:
     # backsolve(func, y0, t, config, adjoint_params) -> (ys, stats)
     backsolve: Optional[Callable] = None
-    # For checkpointing: split(ta, tb, config) -> [(ta, tb, config), ...], pieces whose
-    # solves chain to exactly the solve of [ta, tb] (fixed grids split between steps).
+    # For checkpointing: split(times, config) -> for each output interval a list of
+    # (ta, tb, config) pieces whose solves chain to the solve of that interval
+    # (fixed grids split between steps). Without it, each interval is one piece.
     split: Optional[Callable] = None
 
 
@@ -84,8 +87,11 @@ def add(method: Method, *, replace: bool = False) -> None:
     name = method.info.name
     if not isinstance(name, str) or not name or name != name.strip():
         raise ValueError(f"method name must be a non-empty string without surrounding spaces, got {name!r}")
-    if name in _METHODS and not replace:
-        raise ValueError(f"method {name!r} is already registered; pass replace=True to override it")
+    if name in _METHODS:
+        if _METHODS[name].info.backend != "user":
+            raise ValueError(f"{name!r} is a built-in {_METHODS[name].info.backend} method and cannot be replaced")
+        if not replace:
+            raise ValueError(f"method {name!r} is already registered; pass replace=True to override it")
     bad = [mode for mode in method.info.adjoint_modes if mode not in ADJOINT_MODES]
     if bad:
         raise ValueError(f"unknown adjoint modes {bad}; allowed: {list(ADJOINT_MODES)}")

@@ -10,7 +10,7 @@ from . import registry
 from .adjoint import backsolve, checkpointed
 from .registry import SolveConfig
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
-                         check_times, check_tolerances, check_y0)
+                         check_time_gradient, check_times, check_tolerances, check_y0)
 
 
 def solve(
@@ -64,6 +64,7 @@ def solve(
     check_tolerances(info, rtol, atol)
     check_step_controls(info, step_size, options)
     params = check_adjoint(info, adjoint, func, adjoint_params)
+    check_time_gradient(info, adjoint, t)
     config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
 
     if adjoint == "backsolve":

@@ -9,6 +9,7 @@ torchdiffeq's own step callbacks for the accepted/rejected counts.
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 
 import torch
@@ -19,7 +20,7 @@ from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
 from .stats import SolveStats
-from .validation import check_derivative
+from .validation import check_derivative, check_numeric_options, check_outputs_finite
 
 # Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
 _ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
@@ -63,7 +64,7 @@ class _ObservedFunc:
         """The end of the last accepted step where known, else the last time evaluated."""
         if self.accepted_t is not None:
             return self.accepted_t
-        return None if self.last_t is None else float(self.last_t)
+        return None if self.last_t is None else float(self.last_t.detach())
 
 
 class _ObservedFixedGrid(_ObservedFunc):
@@ -75,10 +76,20 @@ class _ObservedAdaptive(_ObservedFunc):
     def callback_accept_step(self, t0, y0, dt):
         # torchdiffeq hands over the real t0 but dt of its (possibly negated) time axis.
         self.steps += 1
-        self.accepted_t = float(t0) + self.direction * float(dt)
+        self.accepted_t = float(t0.detach()) + self.direction * float(dt.detach())
 
     def callback_reject_step(self, t0, y0, dt):
         self.rejected += 1
+
+
+def _check_options(config: SolveConfig) -> None:
+    options = config.options
+    check_numeric_options(config.method, options, positive=("first_step", "max_step", "safety", "ifactor", "dfactor"),
+                          non_negative=("min_step",))
+    if "max_num_steps" in options:
+        value = options["max_num_steps"]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{config.method}: options['max_num_steps'] must be a positive int, got {value!r}")
 
 
 def _kind(solver_class) -> str:
@@ -98,10 +109,12 @@ def _torchdiffeq_kwargs(config: SolveConfig) -> dict:
 
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     observer_class = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)
-    observer = observer_class(func, config.method, 1.0 if float(t[-1]) > float(t[0]) else -1.0)
+    observer = observer_class(func, config.method, 1.0 if float(t.detach()[-1]) > float(t.detach()[0]) else -1.0)
     try:
         ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config), **extra)
     except AssertionError as error:
+        if not _raised_by_torchdiffeq(error):
+            raise  # the user's own assertion inside func
         message = str(error)
         if "underflow" in message:
             raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})") from error
@@ -111,25 +124,33 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
         if "non-finite" in message:
             raise SolverError(config.method, observer.time_reached(), "the state became non-finite (nan or inf)") from error
         raise ValueError(f"{config.method}: torchdiffeq rejected the request: {message}") from error
-    _raise_if_non_finite(ys, t, config.method)
+    if ys.shape[0] != len(t):
+        # torchdiffeq's scipy wrapper returns only the times solve_ivp reached.
+        raise SolverError(config.method, float(t.detach()[ys.shape[0] - 1]) if ys.shape[0] else None,
+                          f"scipy.integrate.solve_ivp stopped early (reached {ys.shape[0]} of {len(t)} times)")
+    # Fixed-grid torchdiffeq solvers do not check the state.
+    check_outputs_finite(ys, t, config.method)
     steps = None if kind == "scipy" else observer.steps
     rejected = None if kind == "scipy" else observer.rejected
     return ys, SolveStats(nfe=observer.nfe, steps=steps, rejected=rejected)
 
 
-def _raise_if_non_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None:
-    # Fixed-grid torchdiffeq solvers do not check the state, so check the outputs once.
-    finite = torch.isfinite(ys.reshape(len(t), -1)).all(dim=1)
-    if not bool(finite.all()):
-        first_bad = int((~finite).nonzero()[0])
-        raise SolverError(method, float(t[first_bad - 1]),
-                          f"the state became non-finite (nan or inf) before t={float(t[first_bad]):.10g}")
+def _raised_by_torchdiffeq(error: AssertionError) -> bool:
+    frame = error.__traceback__
+    while frame.tb_next is not None:
+        frame = frame.tb_next
+    return f"{os.sep}torchdiffeq{os.sep}" in frame.tb_frame.f_code.co_filename
 
 
-def _wants_gradient(func, y0) -> bool:
+def _gradient_would_be_lost(func, y0, t) -> bool:
+    """True when the solve should carry a gradient: y0 needs one, or func's output does
+    (parameters of a module or tensors captured by a closure), probed with one evaluation."""
+    if not torch.is_grad_enabled():
+        return False
     if y0.requires_grad:
         return True
-    return isinstance(func, torch.nn.Module) and any(p.requires_grad for p in func.parameters())
+    with torch.enable_grad():
+        return bool(func(t[0], y0).requires_grad)
 
 
 def _make_method(name: str, solver_class) -> Method:
@@ -139,12 +160,14 @@ def _make_method(name: str, solver_class) -> Method:
         options = _ADAMS_OPTIONS
 
     def integrate(func, y0, t, config):
-        if kind == "scipy" and torch.is_grad_enabled() and _wants_gradient(func, y0):
+        _check_options(config)
+        if kind == "scipy" and _gradient_would_be_lost(func, y0, t):
             raise ValueError(f"{config.method} solves through numpy, so adjoint=None would return no gradient; "
                              "use adjoint='backsolve'")
         return _run(torchdiffeq.odeint, func, y0, t, config, kind)
 
     def backsolve(func, y0, t, config, adjoint_params):
+        _check_options(config)
         return _run(torchdiffeq.odeint_adjoint, func, y0, t, config, kind, adjoint_params=adjoint_params)
 
     # torchdiffeq's scipy wrapper goes through numpy: only its adjoint gives gradients, and a
@@ -162,6 +185,7 @@ def _make_method(name: str, solver_class) -> Method:
         adaptive=kind != "fixed",
         adjoint_modes=adjoint_modes,
         options=options,
+        time_gradient_modes=() if kind == "scipy" else (None, "backsolve"),
         description=description,
     )
     return Method(info=info, integrate=integrate, backsolve=backsolve)

@@ -16,7 +16,7 @@ import torchode
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
 from .stats import SolveStats
-from .validation import check_derivative
+from .validation import check_derivative, check_numeric_options
 
 _STEPPERS = {"dopri5": (torchode.Dopri5, 5), "tsit5": (torchode.Tsit5, 5)}
 _OPTIONS = ("max_steps", "first_step", "min_step", "max_step", "safety", "factor_min", "factor_max",
@@ -62,6 +62,9 @@ def _controller(term, config: SolveConfig):
 
 def _make_integrate(stepper_class):
     def integrate(func, y0, t, config: SolveConfig):
+        check_numeric_options(config.method, config.options,
+                              positive=("first_step", "min_step", "max_step", "safety", "factor_min", "factor_max"),
+                              non_negative=("pcoeff", "icoeff", "dcoeff"))
         batched = y0.ndim >= 2
         state_shape = tuple(y0.shape[1:]) if batched else tuple(y0.shape)
         rows = y0.shape[0] if batched else 1
@@ -72,7 +75,7 @@ def _make_integrate(stepper_class):
         problem = torchode.InitialValueProblem(y0=flat, t_eval=t.expand(rows, -1))
         dt0 = config.options.get("first_step")
         if dt0 is not None:
-            direction = 1.0 if float(t[-1]) > float(t[0]) else -1.0
+            direction = 1.0 if float(t.detach()[-1]) > float(t.detach()[0]) else -1.0
             dt0 = torch.full((rows,), direction * dt0, dtype=t.dtype, device=t.device)
         solution = solver.solve(problem, term=term, dt0=dt0)
         _raise_on_failure(solution, t, config.method)
@@ -97,8 +100,10 @@ def _raise_on_failure(solution, t: torch.Tensor, method: str) -> None:
         cause = _STATUS.get(code, f"status {code}")
         if code == int(torchode.Status.REACHED_MAX_STEPS.value):
             cause += "; raise options['max_steps']"
-        raise SolverError(method, float(t[max(reached, 0)]),
-                          f"torchode reported {cause} for batch row {row} ({len(failed)} of {len(status)} rows failed)")
+        # torchode does not report the time a failed row reached, only the outputs it filled.
+        raise SolverError(method, float(t.detach()[max(reached, 0)]),
+                          f"torchode reported {cause} for batch row {row} ({len(failed)} of {len(status)} rows failed); "
+                          f"t is the last output time that row reached")
 
 
 def methods() -> list[Method]:
@@ -106,7 +111,7 @@ def methods() -> list[Method]:
     for name, (stepper_class, order) in _STEPPERS.items():
         info = MethodInfo(
             name=f"torchode:{name}", backend="torchode", order=order, adaptive=True, per_sample=True,
-            options=_OPTIONS,
+            options=_OPTIONS, time_gradient_modes=(None,),
             description=f"torchode's {name}: each batch row with its own adaptive step size",
         )
         out.append(Method(info=info, integrate=_make_integrate(stepper_class)))

@@ -9,6 +9,7 @@ from typing import Optional
 
 import torch
 
+from .errors import SolverError
 from .registry import ADJOINT_MODES, MethodInfo
 
 
@@ -22,6 +23,16 @@ def all_finite(x: torch.Tensor) -> bool:
     if math.isfinite(abs(x.sum().item())):
         return True
     return bool(torch.isfinite(x).all())
+
+
+def check_outputs_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None:
+    """SolverError naming the first output time whose state is nan or inf (for backends that do not check)."""
+    if all_finite(ys):
+        return
+    finite = torch.isfinite(ys.reshape(len(t), -1)).all(dim=1)
+    first_bad = int((~finite).nonzero()[0])
+    reached = float(t.detach()[max(first_bad - 1, 0)])
+    raise SolverError(method, reached, f"the state became non-finite (nan or inf) by t={float(t.detach()[first_bad]):.10g}")
 
 
 def check_func(func) -> None:
@@ -126,6 +137,9 @@ def check_adjoint(info: MethodInfo, adjoint, func, adjoint_params) -> Optional[t
         raise ValueError(f"adjoint must be one of {list(ADJOINT_MODES)}, got {adjoint!r}")
     if adjoint not in info.adjoint_modes:
         raise ValueError(f"{info.name} does not support adjoint={adjoint!r}; it supports {list(info.adjoint_modes)}")
+    if isinstance(adjoint_params, torch.Tensor):
+        # tuple(W) would iterate W's rows, which func never uses: a silent zero gradient.
+        raise TypeError("adjoint_params must be a tuple or list of tensors; wrap a single tensor as (W,)")
     if adjoint_params is not None:
         adjoint_params = tuple(adjoint_params)
         if not all(isinstance(p, torch.Tensor) for p in adjoint_params):
@@ -140,6 +154,26 @@ def check_adjoint(info: MethodInfo, adjoint, func, adjoint_params) -> Optional[t
             )
         adjoint_params = tuple(func.parameters())
     return tuple(p for p in adjoint_params if p.requires_grad)
+
+
+def check_time_gradient(info: MethodInfo, adjoint, t: torch.Tensor) -> None:
+    """Refuses a ``t`` that wants a gradient where none would reach it."""
+    if t.requires_grad and torch.is_grad_enabled() and adjoint not in info.time_gradient_modes:
+        supported = [m for m in info.time_gradient_modes]
+        where = f"only with adjoint in {supported}" if supported else "in no adjoint mode"
+        raise ValueError(f"t requires grad, but {info.name} gives gradients with respect to t {where}; "
+                         "pass t.detach() or choose another method")
+
+
+def check_numeric_options(method: str, options: dict, positive=(), non_negative=()) -> None:
+    """Options that must be finite numbers, > 0 (step sizes, factors) or >= 0 (minimum steps)."""
+    for key in (*positive, *non_negative):
+        if key in options:
+            value = options[key]
+            number = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
+            if not number or not (value > 0 if key in positive else value >= 0):
+                kind = "positive" if key in positive else "non-negative"
+                raise ValueError(f"{method}: options[{key!r}] must be a {kind} finite number, got {value!r}")
 
 
 def check_derivative(dy, y: torch.Tensor, method: str) -> None:

@@ -126,3 +126,32 @@ def test_torchode_failure_is_a_solver_error():
     with pytest.raises(SolverError, match="torchode:tsit5: solve stopped at t="):
         node_rl.solve(blow_up, torch.ones(2, 1, dtype=torch.float64), torch.tensor([0.0, 2.0], dtype=torch.float64),
                       "torchode:tsit5")
+
+
+def test_checkpointing_keeps_the_step_budget():
+    with pytest.raises(SolverError, match="needs 50 steps but max_steps=20"):
+        node_rl.solve(decay, torch.ones(1, requires_grad=True), torch.linspace(0.0, 1.0, 11), "rk4",
+                      adjoint="checkpoint", options={"steps": 5, "max_steps": 20})
+
+
+@pytest.mark.parametrize("options", [{"first_step": -0.1}, {"first_step": 0.0}, {"max_step": "a"},
+                                     {"safety": float("nan")}])
+@pytest.mark.parametrize("method", ["torchode:dopri5", "dopri5"])
+def test_step_size_options_are_checked(method, options):
+    with pytest.raises(ValueError, match="must be a positive finite number"):
+        node_rl.solve(decay, torch.ones(2, 1), T, method, options=options)
+
+
+def test_scipy_failure_is_a_solver_error():
+    with pytest.raises(SolverError, match=r"torchdiffeq:scipy_solver: solve stopped at t=0.9: .*stopped early"):
+        node_rl.solve(blow_up, torch.ones(1, dtype=torch.float64), torch.tensor([0.0, 0.5, 0.9, 2.0], dtype=torch.float64),
+                      "torchdiffeq:scipy_solver", options={"solver": "RK45"})
+
+
+def test_the_user_s_own_assertions_are_not_rewritten():
+    def checked(t, y):
+        assert float(t) < 0.5, "my model invariant broke"
+        return -y
+
+    with pytest.raises(AssertionError, match="my model invariant broke"):
+        node_rl.solve(checked, torch.ones(1), T, "dopri5")

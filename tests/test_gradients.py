@@ -162,3 +162,69 @@ def test_scipy_solver_gradients_through_backsolve():
                        rtol=1e-10, atol=1e-12, adjoint="backsolve", adjoint_params=())
     (grad,) = torch.autograd.grad(ys[-1].sum(), (y0,))
     torch.testing.assert_close(grad, torch.full((2,), np.exp(-1.0), dtype=F64), rtol=1e-7, atol=0)
+
+
+def test_rollout_under_inference_mode_then_training_on_the_same_grid():
+    # The time grid is cached; a first solve under inference_mode must not poison later training.
+    weight = torch.randn(3, 3, dtype=F64, requires_grad=True)
+    field = lambda t, y: torch.tanh(y @ weight) * t
+    t = torch.tensor([0.0, 1.0], dtype=F64)
+    with torch.inference_mode():
+        node_rl.solve(field, torch.ones(2, 3, dtype=F64), t, "rk4", options={"steps": 7})
+    node_rl.solve(field, torch.ones(2, 3, dtype=F64), t, "rk4", options={"steps": 7})[-1].sum().backward()
+    assert weight.grad is not None and float(weight.grad.abs().sum()) > 0
+
+
+def test_torchode_backsolve_gives_func_the_per_sample_time_shape():
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(3, 2).double()
+    field = lambda t, y: linear(torch.cat([y, t.expand(y.shape[0], 1)], dim=-1))
+    y0 = torch.randn(4, 2, dtype=F64, requires_grad=True)
+    grads = {}
+    for mode in (None, "backsolve"):
+        ys = node_rl.solve(field, y0, torch.tensor([0.0, 1.0], dtype=F64), "torchode:tsit5", rtol=1e-10, atol=1e-12,
+                           adjoint=mode, adjoint_params=tuple(linear.parameters()))
+        grads[mode] = torch.autograd.grad(ys[-1].sum(), (y0, linear.weight))
+    for got, want in zip(grads["backsolve"], grads[None]):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9)
+
+
+def test_backsolve_of_a_field_that_ignores_the_state():
+    y0 = torch.ones(3, dtype=F64, requires_grad=True)
+    for name in ("rk4", "dopri5"):
+        ys = node_rl.solve(lambda t, y: torch.ones_like(y) * t, y0, torch.tensor([0.0, 1.0], dtype=F64), name,
+                           adjoint="backsolve", adjoint_params=())
+        (grad,) = torch.autograd.grad(ys[-1].sum(), (y0,))
+        torch.testing.assert_close(grad, torch.ones(3, dtype=F64))
+        torch.testing.assert_close(ys[-1].detach(), torch.full((3,), 1.5, dtype=F64))
+
+
+def test_a_bare_tensor_as_adjoint_params_is_refused():
+    weight = torch.eye(2, dtype=F64, requires_grad=True)
+    with pytest.raises(TypeError, match=r"wrap a single tensor as \(W,\)"):
+        node_rl.solve(lambda t, y: y @ weight, torch.ones(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "rk4",
+                      adjoint="backsolve", adjoint_params=weight)
+
+
+def test_scipy_solver_refuses_a_plain_solve_of_a_closure_that_needs_a_gradient():
+    weight = torch.eye(2, dtype=F64, requires_grad=True)
+    with pytest.raises(ValueError, match="use adjoint='backsolve'"):
+        node_rl.solve(lambda t, y: y @ weight, torch.ones(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64),
+                      "torchdiffeq:scipy_solver")
+    with torch.no_grad():
+        node_rl.solve(lambda t, y: y @ weight, torch.ones(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64),
+                      "torchdiffeq:scipy_solver")
+
+
+def test_gradients_with_respect_to_t_where_supported_and_refused_elsewhere():
+    y0 = torch.ones(2, dtype=F64)
+    t = torch.tensor([0.0, 1.0], dtype=F64, requires_grad=True)
+    ys = node_rl.solve(lambda t, y: -y, y0, t, "dopri5", rtol=1e-10, atol=1e-12)
+    (grad,) = torch.autograd.grad(ys[-1].sum(), (t,))
+    # d/dt1 of 2 exp(-(t1 - t0)) is -2 exp(-1); d/dt0 is +2 exp(-1).
+    torch.testing.assert_close(grad, torch.tensor([2.0, -2.0], dtype=F64) * np.exp(-1.0), rtol=1e-6, atol=0)
+    with pytest.raises(ValueError, match="t requires grad, but rk4 gives gradients with respect to t in no"):
+        node_rl.solve(lambda t, y: -y, y0, t, "rk4")
+    with pytest.raises(ValueError, match=r"only with adjoint in \[None, 'backsolve'\]"):
+        node_rl.solve(lambda t, y: -y, y0, t, "dopri5", adjoint="checkpoint")
+    node_rl.solve(lambda t, y: -y, y0, t.detach(), "rk4")

@@ -87,20 +87,34 @@ def test_register_a_function_and_its_adjoint_modes(user_method_name):
 def test_register_rejects_bad_requests(user_method_name):
     with pytest.raises(ValueError, match="exactly one"):
         solvers.register(user_method_name)
-    with pytest.raises(ValueError, match="already registered"):
-        solvers.register("rk4", tableau=solvers.tableaux.RK4)
+    with pytest.raises(ValueError, match="built-in node_rl method and cannot be replaced"):
+        solvers.register("rk4", tableau=solvers.tableaux.EULER, replace=True)
+    with pytest.raises(ValueError, match="apply to integrate= methods"):
+        solvers.register(user_method_name, tableau=solvers.tableaux.EULER, adjoint_modes=(None,))
     with pytest.raises(ValueError, match="sums to"):
         ButcherTableau(c=(0, 0.5), a=((), (0.4,)), b=(0, 1), order=2)
     with pytest.raises(ValueError, match="built-in"):
         solvers.unregister("rk4")
     solvers.register(user_method_name, tableau=solvers.tableaux.EULER)
-    solvers.register(user_method_name, tableau=solvers.tableaux.MIDPOINT, replace=True)
+    with pytest.raises(ValueError, match="already registered"):
+        solvers.register(user_method_name, tableau=solvers.tableaux.EULER)
+    solvers.register(user_method_name, tableau=solvers.tableaux.MIDPOINT, replace=True, options=("note",))
     assert solvers.info(user_method_name).order == 2
+    assert solvers.info(user_method_name).options == ("steps", "max_steps", "note")
 
 
 def test_user_integrate_with_the_wrong_output_shape_is_reported(user_method_name):
     solvers.register(user_method_name, lambda func, y0, t, config: y0, order=1)
     with pytest.raises(ValueError, match="must have shape"):
+        node_rl.solve(lambda t, y: y, torch.ones(2), torch.tensor([0.0, 1.0]), user_method_name)
+
+
+def test_user_integrate_returning_nan_is_a_solver_error(user_method_name):
+    def integrate(func, y0, t, config):
+        return torch.stack([y0, torch.full_like(y0, float("nan"))])
+
+    solvers.register(user_method_name, integrate, order=1)
+    with pytest.raises(solvers.SolverError, match="test_user_method: solve stopped at t=0: .*by t=1"):
         node_rl.solve(lambda t, y: y, torch.ones(2), torch.tensor([0.0, 1.0]), user_method_name)
 
 
