@@ -6,9 +6,11 @@ requested time is hit exactly (no interpolation at outputs). ``n`` comes from
 allowed); with neither, one step per interval, as torchdiffeq does.
 
 The step arithmetic is fused: each stage input and the step's result are built
-with ``torch.add(y, k, alpha=h*a)`` followed by in-place ``add_`` for further
-terms, so nothing is allocated besides the stages themselves. That is what keeps
-a solve within a few percent of the bare vector-field evaluations it needs.
+with ``y.add(k, alpha=h*a)`` followed by in-place ``add_`` for further terms, so
+each non-zero tableau coefficient costs one tensor operation and nothing is
+allocated besides the stages themselves (RK4: seven operations per step). The
+loop runs as fast as RK4 written out by hand (``python -m node_rl.solvers.bench``
+prints both).
 """
 
 from __future__ import annotations
