@@ -8,12 +8,14 @@ Nothing here imports the RL side of node_rl.
 """
 
 from . import registry as _registry
-from . import tableaux
+from . import implicit_tableaux, tableaux
 from . import torchdiffeq_backend as _torchdiffeq_backend
 from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
+from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
+from .radau import RADAU_OPTIONS, Radau5
 from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
 from .stats import SolveStats
@@ -31,8 +33,28 @@ def _register_builtin_methods() -> None:
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False,
                                  options=FIXED_GRID_OPTIONS, description=description)
         _registry.add(_registry.Method(info=info_record, integrate=stepper, split=stepper.split))
-    for method in _torchdiffeq_backend.methods() + _torchode_backend.methods():
+    for method in _torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods():
         _registry.add(method)
+
+
+def _implicit_methods() -> list:
+    fixed = {
+        "backward_euler": (implicit_tableaux.BACKWARD_EULER, "backward Euler: fixed step, first order, L-stable"),
+        "implicit_midpoint": (implicit_tableaux.IMPLICIT_MIDPOINT,
+                              "implicit midpoint: fixed step, second order, A-stable (not L-stable)"),
+    }
+    methods = []
+    for name, (tableau, description) in fixed.items():
+        integrator = FixedStepImplicit(tableau)
+        info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False, implicit=True,
+                                 options=FIXED_IMPLICIT_OPTIONS, description=description)
+        methods.append(_registry.Method(info=info_record, integrate=integrator, backsolve=integrator.backsolve))
+    radau = Radau5()
+    info_record = MethodInfo(name="radau5", backend="node_rl", order=5, adaptive=True, implicit=True,
+                             per_sample=True, options=RADAU_OPTIONS,
+                             description="Radau IIA order 5: adaptive, L-stable, each batch row with its own step")
+    methods.append(_registry.Method(info=info_record, integrate=radau, backsolve=radau.backsolve))
+    return methods
 
 
 _register_builtin_methods()

@@ -42,6 +42,18 @@ def steps_per_interval(times: list[float], config: SolveConfig) -> list[int]:
     return [max(1, math.ceil(abs(b - a) / config.step_size - 1e-9)) for a, b in zip(times, times[1:])]
 
 
+def budgeted_steps(times: list[float], config: SolveConfig) -> list[int]:
+    """``steps_per_interval``, refused with SolverError when the grid exceeds ``max_steps``."""
+    counts = steps_per_interval(times, config)
+    max_steps = config.options.get("max_steps")
+    if max_steps is not None and sum(counts) > max_steps:
+        raise SolverError(
+            config.method, times[0],
+            f"the grid needs {sum(counts)} steps but max_steps={max_steps}; raise max_steps or the step size",
+        )
+    return counts
+
+
 class FixedGridRK:
     """Integrates with a fixed-grid explicit Runge-Kutta method given by its tableau."""
 
@@ -55,7 +67,7 @@ class FixedGridRK:
 
     def __call__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
         times = t.tolist()
-        counts = self._checked_steps(times, config)
+        counts = budgeted_steps(times, config)
         ys = [y0]
         y = y0
         for i, n in enumerate(counts):
@@ -69,17 +81,6 @@ class FixedGridRK:
         stats = SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
         return torch.stack(ys), stats
 
-    @staticmethod
-    def _checked_steps(times: list[float], config: SolveConfig) -> list[int]:
-        counts = steps_per_interval(times, config)
-        max_steps = config.options.get("max_steps")
-        if max_steps is not None and sum(counts) > max_steps:
-            raise SolverError(
-                config.method, times[0],
-                f"the grid needs {sum(counts)} steps but max_steps={max_steps}; raise max_steps or the step size",
-            )
-        return counts
-
     def split(self, times: list[float], config: SolveConfig) -> list[list[tuple]]:
         """Per output interval, runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states.
 
@@ -87,7 +88,7 @@ class FixedGridRK:
         to the same grid as the whole solve; the step budget applies to the whole grid.
         """
         pieces_per_interval = []
-        for ta, tb, n in zip(times, times[1:], self._checked_steps(times, config)):
+        for ta, tb, n in zip(times, times[1:], budgeted_steps(times, config)):
             run = max(1, math.isqrt(n - 1) + 1)
             h = (tb - ta) / n
             pieces = []

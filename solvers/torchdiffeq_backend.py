@@ -20,7 +20,7 @@ from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
 from .stats import SolveStats
-from .validation import check_derivative, check_numeric_options, check_outputs_finite
+from .validation import check_derivative, check_numeric_options, check_outputs_finite, gradient_needed
 
 # Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
 _ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
@@ -142,17 +142,6 @@ def _raised_by_torchdiffeq(error: AssertionError) -> bool:
     return f"{os.sep}torchdiffeq{os.sep}" in frame.tb_frame.f_code.co_filename
 
 
-def _gradient_would_be_lost(func, y0, t) -> bool:
-    """True when the solve should carry a gradient: y0 needs one, or func's output does
-    (parameters of a module or tensors captured by a closure), probed with one evaluation."""
-    if not torch.is_grad_enabled():
-        return False
-    if y0.requires_grad:
-        return True
-    with torch.enable_grad():
-        return bool(func(t[0], y0).requires_grad)
-
-
 def _make_method(name: str, solver_class) -> Method:
     kind = _kind(solver_class)
     options = {"adaptive": _ADAPTIVE_OPTIONS, "fixed": _FIXED_OPTIONS, "scipy": _SCIPY_OPTIONS}[kind]
@@ -161,7 +150,7 @@ def _make_method(name: str, solver_class) -> Method:
 
     def integrate(func, y0, t, config):
         _check_options(config)
-        if kind == "scipy" and _gradient_would_be_lost(func, y0, t):
+        if kind == "scipy" and gradient_needed(func, t[0], y0):
             raise ValueError(f"{config.method} solves through numpy, so adjoint=None would return no gradient; "
                              "use adjoint='backsolve'")
         return _run(torchdiffeq.odeint, func, y0, t, config, kind)

@@ -16,37 +16,13 @@ import torchode
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
 from .stats import SolveStats
-from .validation import check_derivative, check_numeric_options
+from .rowwise import RowwiseField, as_rows
+from .validation import check_numeric_options
 
 _STEPPERS = {"dopri5": (torchode.Dopri5, 5), "tsit5": (torchode.Tsit5, 5)}
 _OPTIONS = ("max_steps", "first_step", "min_step", "max_step", "safety", "factor_min", "factor_max",
             "pcoeff", "icoeff", "dcoeff")
 _STATUS = {int(s.value): s.name.lower().replace("_", " ") for s in torchode.Status}
-
-
-class _RowwiseField:
-    """Presents torchode's ``(B, F)`` state and ``(B,)`` times to ``func`` in the user's shapes."""
-
-    def __init__(self, func, state_shape, batched: bool, method: str):
-        self.func = func
-        self.state_shape = state_shape
-        self.batched = batched
-        self.method = method
-        self._checked = False
-
-    def __call__(self, t, y):
-        if self.batched:
-            rows = y.shape[0]
-            y_user = y.reshape(rows, *self.state_shape)
-            t_user = t.reshape(rows, *([1] * len(self.state_shape)))
-        else:
-            y_user = y.reshape(self.state_shape)
-            t_user = t.reshape(())
-        dy = self.func(t_user, y_user)
-        if not self._checked:
-            check_derivative(dy, y_user, self.method)
-            self._checked = True
-        return dy.reshape(y.shape)
 
 
 def _controller(term, config: SolveConfig):
@@ -65,11 +41,9 @@ def _make_integrate(stepper_class):
         check_numeric_options(config.method, config.options,
                               positive=("first_step", "min_step", "max_step", "safety", "factor_min", "factor_max"),
                               non_negative=("pcoeff", "icoeff", "dcoeff"))
-        batched = y0.ndim >= 2
-        state_shape = tuple(y0.shape[1:]) if batched else tuple(y0.shape)
-        rows = y0.shape[0] if batched else 1
-        flat = y0.reshape(rows, -1)
-        term = torchode.ODETerm(_RowwiseField(func, state_shape, batched, config.method))
+        flat, state_shape, batched = as_rows(y0)
+        rows = flat.shape[0]
+        term = torchode.ODETerm(RowwiseField(func, state_shape, batched, config.method))
         solver = torchode.AutoDiffAdjoint(stepper_class(term=term), _controller(term, config),
                                           max_steps=config.options.get("max_steps"))
         problem = torchode.InitialValueProblem(y0=flat, t_eval=t.expand(rows, -1))

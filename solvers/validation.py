@@ -35,6 +35,18 @@ def check_outputs_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None
     raise SolverError(method, reached, f"the state became non-finite (nan or inf) by t={float(t.detach()[first_bad]):.10g}")
 
 
+def gradient_needed(func, t0: torch.Tensor, y0: torch.Tensor) -> bool:
+    """Whether a solve must carry a gradient: grad mode is on and ``y0`` needs one, or
+    ``func``'s output does (a module's parameters or tensors a closure captured),
+    probed with one evaluation."""
+    if not torch.is_grad_enabled():
+        return False
+    if y0.requires_grad:
+        return True
+    with torch.enable_grad():
+        return bool(func(t0, y0).requires_grad)
+
+
 def check_func(func) -> None:
     if not callable(func):
         raise TypeError(f"func must be callable as func(t, y) -> dy/dt, got {type(func).__name__}")

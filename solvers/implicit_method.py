@@ -1,0 +1,72 @@
+"""What every in-house implicit method shares: the row layout, Jacobians, and the two
+gradient paths of ``implicit_step`` around a method's graph-free forward solve."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .implicit_step import Coefficients, discrete_adjoint, replay
+from .implicit_tableaux import ImplicitTableau
+from .jacobian import JacobianSource
+from .registry import SolveConfig
+from .rowwise import RowwiseField, as_rows, from_rows
+from .validation import gradient_needed
+
+IMPLICIT_OPTIONS = ("jac", "max_steps")
+
+
+@dataclass
+class ImplicitSetup:
+    field: RowwiseField
+    jacobian: JacobianSource
+    coefficients: Coefficients
+    rows: torch.Tensor  # (B, D) initial state
+    state_shape: tuple
+    batched: bool
+
+
+class ImplicitIntegrator:
+    """Base of the in-house implicit methods; subclasses implement ``forward``.
+
+    ``forward(setup, t, config) -> (outputs (T, B, D), records, stats)`` runs without
+    a graph and records the accepted steps (see ``implicit_step``).
+    """
+
+    per_row_time = False
+
+    def __init__(self, tableau: ImplicitTableau):
+        self.tableau = tableau
+
+    def setup(self, func, y0, t, config: SolveConfig) -> ImplicitSetup:
+        rows, state_shape, batched = as_rows(y0)
+        field = RowwiseField(func, state_shape, batched, config.method, per_row_time=self.per_row_time,
+                             time_dtype=t.dtype)
+        jac = config.options.get("jac")
+        if jac is not None and not callable(jac):
+            raise TypeError(f"{config.method}: options['jac'] must be callable as jac(t, y), got {type(jac).__name__}")
+        return ImplicitSetup(field, JacobianSource(field, jac), Coefficients.of(self.tableau, rows), rows,
+                             state_shape, batched)
+
+    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+        raise NotImplementedError
+
+    def __call__(self, func, y0, t, config: SolveConfig):
+        setup = self.setup(func, y0, t, config)
+        with torch.no_grad():
+            outputs, records, stats = self.forward(setup, t, config)
+        start = torch.full((setup.rows.shape[0],), float(t[0]), dtype=torch.float64, device=y0.device)
+        if gradient_needed(setup.field, start, setup.rows):
+            outputs = replay(setup.field, setup.jacobian, setup.coefficients, setup.rows, records, len(t))
+        return from_rows(outputs, setup.state_shape, setup.batched), stats
+
+    def backsolve(self, func, y0, t, config: SolveConfig, params):
+        setup = self.setup(func, y0, t, config)
+
+        def run():
+            with torch.no_grad():
+                return self.forward(setup, t, config)
+
+        outputs, stats = discrete_adjoint(run, setup.field, setup.jacobian, setup.coefficients, setup.rows, params)
+        return from_rows(outputs, setup.state_shape, setup.batched), stats

@@ -1,0 +1,271 @@
+"""Adaptive Radau IIA of order 5 for stiff problems, every batch row with its own step.
+
+The method of Hairer & Wanner's RADAU5 (Solving ODEs II, IV.8), vectorised over a
+batch of independent rows: each row carries its own time, step size, Jacobian and
+controller state, and all rows advance together, one attempted step per
+iteration. Per attempt and row:
+
+- the stage equations are solved by simplified Newton (``newton.py``), starting
+  from the previous step's collocation polynomial extrapolated forward;
+- a Newton failure refreshes a stale Jacobian and retries, or halves the step;
+- the embedded error estimate ``(gamma I - h J)^-1 (h f + sum e_i Z_i)`` (refined
+  once after a rejection) decides acceptance;
+- the step size follows Gustafsson's predictive controller, with a safety factor
+  that shrinks with the Newton iterations and no change for factors in [1, 1.2);
+- steps are clamped so that each requested output time is hit exactly.
+
+Dense linear algebra on ``3D x 3D`` matrices per row: meant for states of up to a
+few hundred components per row.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .errors import SolverError
+from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
+from .implicit_step import StepRecord
+from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_GAMMA, RADAU_IIA_5
+from .newton import MAX_ITERATIONS, iteration_matrix, newton_tolerance, rms, solve_stages
+from .registry import SolveConfig
+from .stats import SolveStats
+from .validation import check_numeric_options
+
+RADAU_OPTIONS = IMPLICIT_OPTIONS + ("first_step", "max_step")
+_NEWTON, _NON_FINITE, _SINGULAR, _ERROR_TEST = 0, 1, 2, 3
+_FAILURES = {
+    _NEWTON: "Newton's method kept failing to converge",
+    _NON_FINITE: "the stage values kept coming out non-finite (nan or inf)",
+    _SINGULAR: "the Newton iteration matrix kept being singular",
+    _ERROR_TEST: "the error test kept failing",
+}
+DEFAULT_MAX_STEPS = 100_000
+MIN_FACTOR, MAX_FACTOR = 0.2, 10.0
+
+
+class Radau5(ImplicitIntegrator):
+    per_row_time = True
+
+    def __init__(self):
+        super().__init__(RADAU_IIA_5)
+
+    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+        check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
+        return _RadauRun(setup, t, config).solve()
+
+
+class _RadauRun:
+    """The state of one batched solve; ``solve`` loops until every row reached the last time."""
+
+    def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+        self.setup, self.config = setup, config
+        self.field = setup.field
+        coefficients = setup.coefficients
+        self.a, self.c = coefficients.a, coefficients.c
+        y = setup.rows.detach()
+        self.rows, self.dim = y.shape
+        self.dtype, self.device = y.dtype, y.device
+        self.times = t.detach().to(torch.float64)
+        self.direction = 1.0 if float(self.times[-1]) > float(self.times[0]) else -1.0
+        self.rtol, self.atol = config.rtol, config.atol
+        self.tol = newton_tolerance(config.rtol, y.dtype)
+        self.max_step = config.options.get("max_step", math.inf)
+        self.max_steps = config.options.get("max_steps", DEFAULT_MAX_STEPS)
+        self.error_weights = torch.tensor(RADAU_ERROR_WEIGHTS, dtype=self.dtype, device=self.device)
+        self.identity = torch.eye(self.dim, dtype=self.dtype, device=self.device)
+
+        rows = self.rows
+        self.t = self.times[0].expand(rows).clone()
+        self.y = y
+        self.f = self.evaluate(self.t, y)
+        self.jacobian = self.setup.jacobian(self.t, y)
+        self.nfe = torch.full((rows,), 2, dtype=torch.long, device=self.device)  # f and the Jacobian's pass
+        self.jacobian_current = torch.ones(rows, dtype=torch.bool, device=self.device)
+        self.h_abs = self.initial_step(config.options.get("first_step"))
+        self.h_abs_old = torch.full((rows,), math.nan, dtype=torch.float64, device=self.device)
+        self.error_old = torch.full_like(self.h_abs_old, math.nan)
+        self.rejected_before = torch.zeros(rows, dtype=torch.bool, device=self.device)
+        # Stage increments and step of each row's last accepted step, for extrapolation (h = 0: none yet).
+        self.previous_z = torch.zeros(rows, 3, self.dim, dtype=self.dtype, device=self.device)
+        self.previous_h = torch.zeros(rows, dtype=torch.float64, device=self.device)
+        # Why each row's last attempt failed, for the message if the step size underflows.
+        self.last_failure = torch.zeros(rows, dtype=torch.long, device=self.device)
+        self.next_output = torch.ones(rows, dtype=torch.long, device=self.device)
+        self.outputs = [y] + [torch.zeros_like(y) for _ in range(len(self.times) - 1)]
+        self.steps = torch.zeros(rows, dtype=torch.long, device=self.device)
+        self.rejected = torch.zeros_like(self.steps)
+        self.records: list[StepRecord] = []
+
+    def evaluate(self, t, y):
+        return self.field(t, y)
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def solve(self):
+        attempts = 0
+        while True:
+            running = self.next_output < len(self.times)
+            if not bool(running.any()):
+                break
+            attempts += 1
+            if attempts > self.max_steps:
+                self.fail(running, f"step budget exhausted: {self.max_steps} attempted steps; "
+                                   "raise options['max_steps']")
+            self.attempt(running)
+        stats = SolveStats(nfe=self.nfe, steps=self.steps, rejected=self.rejected)
+        if not self.setup.batched:
+            stats = SolveStats(nfe=self.nfe[0], steps=self.steps[0], rejected=self.rejected[0])
+        return torch.stack(self.outputs), self.records, stats
+
+    def attempt(self, running):
+        rows = self.rows
+        target = self.times[self.next_output.clamp(max=len(self.times) - 1)]
+        min_step = 10 * (torch.nextafter(self.t, self.t + self.direction * math.inf) - self.t).abs()
+        too_small = running & (self.h_abs < min_step)
+        if bool(too_small.any()):
+            row = int(too_small.nonzero()[0])
+            self.fail(too_small, "step size underflow: " + _FAILURES[int(self.last_failure[row])]
+                      + " down to the smallest step this time resolution allows")
+        # Limits on the step reset the controller's memory, as in RADAU5.
+        limited = self.h_abs > self.max_step
+        self.h_abs = torch.where(limited, torch.full_like(self.h_abs, self.max_step), self.h_abs)
+        self.h_abs_old = torch.where(limited, math.nan, self.h_abs_old)
+        self.error_old = torch.where(limited, math.nan, self.error_old)
+
+        t_new = self.t + self.direction * self.h_abs
+        t_new = torch.where(self.direction * (t_new - target) > 0, target, t_new)
+        h = torch.where(running, t_new - self.t, torch.zeros_like(t_new))
+        h_abs = h.abs()
+        y = self.y
+        scale = self.atol + y.abs() * self.rtol
+        lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.a, [self.jacobian] * 3, h))
+        active = running & (info == 0)
+        newton = solve_stages(self.field, self.a, self.c, self.t, y, h, self.extrapolate(h), (lu, pivots),
+                              scale, self.tol, active)
+        self.nfe += newton.iterations * 3
+        failed = running & ~newton.converged
+
+        # Newton failed: a stale Jacobian is refreshed and the same step retried; with a
+        # current one the step is halved.
+        stale = failed & ~self.jacobian_current
+        if bool(stale.any()):
+            self.jacobian = torch.where(stale[:, None, None], self.setup.jacobian(self.t, y), self.jacobian)
+            self.nfe += stale
+            self.jacobian_current |= stale
+        halve = failed & ~stale
+        self.h_abs = torch.where(halve, 0.5 * h_abs, self.h_abs)
+        self.rejected += halve
+        cause = torch.where(info != 0, _SINGULAR, torch.where(newton.finite, _NEWTON, _NON_FINITE))
+        self.last_failure = torch.where(failed, cause, self.last_failure)
+
+        converged = running & newton.converged
+        if not bool(converged.any()):
+            return
+        z = newton.z
+        y_new = y + z[:, -1]
+        error_lu = torch.linalg.lu_factor(RADAU_GAMMA * self.identity - h.to(self.dtype)[:, None, None] * self.jacobian)
+        ze = torch.einsum("i,bid->bd", self.error_weights, z)
+        hd = h.to(self.dtype)[:, None]
+        error = torch.linalg.lu_solve(*error_lu, (hd * self.f + ze)[..., None])[..., 0]
+        error_scale = self.atol + torch.maximum(y.abs(), y_new.abs()) * self.rtol
+        error_norm = rms(error / error_scale)
+        refine = converged & self.rejected_before & (error_norm > 1)
+        if bool(refine.any()):
+            # After a rejection the estimate is refined once (Hairer & Wanner's "E2").
+            f_err = self.evaluate(self.t, y + error)
+            self.nfe += refine
+            refined = torch.linalg.lu_solve(*error_lu, (hd * f_err + ze)[..., None])[..., 0]
+            error_norm = torch.where(refine, rms(refined / error_scale), error_norm)
+        error_norm = error_norm.to(torch.float64)
+        safety = 0.9 * (2 * MAX_ITERATIONS + 1) / (2 * MAX_ITERATIONS + newton.iterations.to(torch.float64))
+        factor = self.predicted_factor(h_abs, error_norm)
+
+        reject = converged & (error_norm > 1)
+        self.last_failure = torch.where(reject, _ERROR_TEST, self.last_failure)
+        self.h_abs = torch.where(reject, h_abs * torch.clamp(safety * factor, min=MIN_FACTOR), self.h_abs)
+        self.rejected_before |= reject
+        self.rejected += reject
+
+        accept = converged & (error_norm <= 1)
+        if bool(accept.any()):
+            self.accept(accept, h, h_abs, y_new, z, newton, error_norm, safety * factor, target)
+
+    def accept(self, accept, h, h_abs, y_new, z, newton, error_norm, factor, target):
+        recompute = accept & (newton.iterations > 2) & (newton.rate > 1e-3)
+        factor = torch.clamp(factor, max=MAX_FACTOR)
+        factor = torch.where(~recompute & (factor < 1.2), torch.ones_like(factor), factor)
+        t_new = self.t + h
+        reached = accept & (t_new == target)
+        self.records.append(StepRecord(t=self.t.clone(), h=torch.where(accept, h, 0.0), y=self.y,
+                                       z=torch.where(accept[:, None, None], z, 0.0),
+                                       output=torch.where(reached, self.next_output, -1)))
+        self.h_abs_old = torch.where(accept, h_abs, self.h_abs_old)
+        self.error_old = torch.where(accept, error_norm, self.error_old)
+        self.h_abs = torch.where(accept, h_abs * factor, self.h_abs)
+        self.t = torch.where(accept, t_new, self.t)
+        self.y = torch.where(accept[:, None], y_new, self.y)
+        self.f = torch.where(accept[:, None], self.evaluate(self.t, self.y), self.f)
+        self.nfe += accept
+        if bool(recompute.any()):
+            self.jacobian = torch.where(recompute[:, None, None], self.setup.jacobian(self.t, self.y), self.jacobian)
+            self.nfe += recompute
+        self.jacobian_current = torch.where(accept, recompute, self.jacobian_current)
+        self.previous_z = torch.where(accept[:, None, None], z, self.previous_z)
+        self.previous_h = torch.where(accept, h, self.previous_h)
+        self.rejected_before &= ~accept
+        self.steps += accept
+        for index in self.next_output[reached].unique().tolist():
+            self.outputs[index] = torch.where((reached & (self.next_output == index))[:, None], self.y,
+                                              self.outputs[index])
+        self.next_output += reached
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    def predicted_factor(self, h_abs, error_norm):
+        """Gustafsson's predictive controller (one-step form until there is a history)."""
+        with_history = ~torch.isnan(self.h_abs_old) & ~torch.isnan(self.error_old) & (error_norm > 0)
+        multiplier = torch.where(with_history,
+                                 h_abs / self.h_abs_old * (self.error_old / error_norm) ** 0.25,
+                                 torch.ones_like(h_abs))
+        return torch.clamp(multiplier, max=1.0) * error_norm ** -0.25
+
+    def extrapolate(self, h):
+        """Stage increments predicted by the last accepted step's collocation polynomial."""
+        # Nodes of the previous step in its own units: 0, c1, c2, 1; evaluate at 1 + c_i h / h_prev.
+        nodes = torch.cat([torch.zeros(1, dtype=torch.float64, device=self.device), self.c.to(torch.float64)])
+        ratio = torch.where(self.previous_h != 0, h / torch.where(self.previous_h != 0, self.previous_h, 1.0), 0.0)
+        x = 1 + self.c.to(torch.float64)[None, :] * ratio[:, None]  # (B, 3)
+        weights = []
+        for k in range(1, 4):
+            weight = torch.ones_like(x)
+            for m in range(4):
+                if m != k:
+                    weight = weight * (x - nodes[m]) / (nodes[k] - nodes[m])
+            weights.append(weight)
+        basis = torch.stack(weights, dim=-1).to(self.dtype)  # (B, 3 new stages, 3 old stages)
+        prediction = torch.einsum("bik,bkd->bid", basis, self.previous_z)
+        return prediction - self.previous_z[:, -1:, :]
+
+    def initial_step(self, first_step):
+        if first_step is not None:
+            return torch.full((self.rows,), float(first_step), dtype=torch.float64, device=self.device)
+        # Hairer, Norsett & Wanner's starting step (I, II.4), for an error estimator of order 3.
+        interval = float((self.times[-1] - self.times[0]).abs())
+        scale = self.atol + self.y.abs() * self.rtol
+        d0, d1 = rms(self.y / scale).double(), rms(self.f / scale).double()
+        h0 = torch.where((d0 < 1e-5) | (d1 < 1e-5), torch.full_like(d0, 1e-6), 0.01 * d0 / d1).clamp(max=interval)
+        y1 = self.y + (self.direction * h0).to(self.dtype)[:, None] * self.f
+        f1 = self.evaluate(self.t + self.direction * h0, y1)
+        self.nfe += 1
+        d2 = rms((f1 - self.f) / scale).double() / h0
+        small = (d1 <= 1e-15) & (d2 <= 1e-15)
+        h1 = torch.where(small, torch.clamp(h0 * 1e-3, min=1e-6),
+                         (0.01 / torch.maximum(d1, d2)) ** (1 / 4))
+        return torch.minimum(torch.minimum(100 * h0, h1), torch.full_like(h0, min(interval, self.max_step)))
+
+    def fail(self, rows_failed, cause):
+        row = int(rows_failed.nonzero()[0])
+        where = f" (batch row {row}, {int(rows_failed.sum())} of {self.rows} rows failed)" if self.setup.batched else ""
+        raise SolverError(self.config.method, float(self.t[row]), cause + where)

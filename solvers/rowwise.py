@@ -1,0 +1,61 @@
+"""Batches of independent problems as ``(B, D)`` rows, for the methods that need them.
+
+Per-sample and implicit methods work on a flat ``(B, D)`` state: a ``y0`` with two
+or more dimensions is a batch along dim 0 (each row flattened), and a 1-D (or 0-d)
+``y0`` is a single problem. ``RowwiseField`` calls the user's ``func`` with the
+state in its own shape; with ``per_row_time`` each row has its own time, passed
+as a ``(B, 1, ...)`` tensor that broadcasts against ``y`` (0-d when unbatched).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .validation import check_derivative
+
+
+def as_rows(y0: torch.Tensor) -> tuple[torch.Tensor, tuple, bool]:
+    """``(rows, state_shape, batched)``: ``y0`` as ``(B, D)`` and what it takes to undo that."""
+    batched = y0.ndim >= 2
+    state_shape = tuple(y0.shape[1:]) if batched else tuple(y0.shape)
+    return y0.reshape(y0.shape[0] if batched else 1, -1), state_shape, batched
+
+
+def from_rows(rows: torch.Tensor, state_shape: tuple, batched: bool) -> torch.Tensor:
+    """Inverse of ``as_rows`` for a ``(..., B, D)`` tensor."""
+    lead = rows.shape[:-2]
+    return rows.reshape(*lead, rows.shape[-2], *state_shape) if batched else rows.reshape(*lead, *state_shape)
+
+
+class RowwiseField:
+    """``func`` seen as a map of ``(B,)`` (or scalar) times and ``(B, D)`` rows to ``(B, D)`` rows."""
+
+    def __init__(self, func, state_shape, batched: bool, method: str, per_row_time: bool = True,
+                 time_dtype: torch.dtype | None = None):
+        self.func = func
+        # Solvers may keep time in float64; func sees it in the dtype of the user's t.
+        self.time_dtype = time_dtype
+        self.state_shape = state_shape
+        self.batched = batched
+        self.method = method
+        self.per_row_time = per_row_time
+        self._checked = False
+
+    def user_arguments(self, t, y):
+        """``(t, y)`` as ``func`` expects them, from ``(B,)`` (or scalar) times and ``(B, D)`` rows."""
+        if self.time_dtype is not None:
+            t = t.to(self.time_dtype)
+        if not self.batched:
+            return t.reshape(-1)[0], y.reshape(self.state_shape)
+        rows = y.shape[0]
+        # Without per-row times every row sits at the same time: func gets it 0-d.
+        t_user = t.reshape(rows, *([1] * len(self.state_shape))) if self.per_row_time else t.reshape(-1)[0]
+        return t_user, y.reshape(rows, *self.state_shape)
+
+    def __call__(self, t, y):
+        t_user, y_user = self.user_arguments(t, y)
+        dy = self.func(t_user, y_user)
+        if not self._checked:
+            check_derivative(dy, y_user, self.method)
+            self._checked = True
+        return dy.reshape(y.shape)
