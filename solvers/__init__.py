@@ -10,6 +10,7 @@ Nothing here imports the RL side of node_rl.
 from . import registry as _registry
 from . import implicit_tableaux, tableaux
 from . import torchdiffeq_backend as _torchdiffeq_backend
+from . import scipy_backend as _scipy_backend
 from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
@@ -33,7 +34,8 @@ def _register_builtin_methods() -> None:
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False,
                                  options=FIXED_GRID_OPTIONS, description=description)
         _registry.add(_registry.Method(info=info_record, integrate=stepper, split=stepper.split))
-    for method in _torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods():
+    for method in (_torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods()
+                   + _scipy_backend.methods()):
         _registry.add(method)
 
 

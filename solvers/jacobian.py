@@ -12,8 +12,13 @@ import torch
 
 
 def row_jacobians(field, t: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(J, f)`` with ``J[b, i, j] = d f_i / d y_j`` of row ``b``, both detached."""
-    with torch.enable_grad():
+    """``(J, f)`` with ``J[b, i, j] = d f_i / d y_j`` of row ``b``, both detached.
+
+    The small graph built here is private: plain saved-tensor hooks shield it from an
+    enclosing ``torch.utils.checkpoint``, whose hooks would otherwise recompute the whole
+    checkpointed solve for every Jacobian.
+    """
+    with torch.enable_grad(), torch.autograd.graph.saved_tensors_hooks(_keep, _keep):
         y = y.detach().requires_grad_(True)
         f = field(t, y)
         if not f.requires_grad:  # f does not depend on y (or on anything differentiable)
@@ -24,6 +29,10 @@ def row_jacobians(field, t: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor
             (grad,) = torch.autograd.grad(f[:, i].sum(), y, retain_graph=i < dim - 1, allow_unused=True)
             rows.append(torch.zeros_like(y) if grad is None else grad)
     return torch.stack(rows, dim=1), f.detach()
+
+
+def _keep(tensor):
+    return tensor
 
 
 class JacobianSource:

@@ -1,0 +1,183 @@
+"""scipy's stiff solvers (BDF, Radau, LSODA) behind the registry, with torch Jacobians.
+
+Forward: ``scipy.integrate.solve_ivp`` on the flattened state in float64 on the
+CPU, with ``jac`` from torch autograd (block-diagonal over the rows of a batched
+``y0``; a user ``options["jac"]`` replaces it). Results come back in ``y0``'s dtype
+and device.
+
+Gradients: only ``adjoint="backsolve"``. The adjoint ``a' = -J^T a`` runs backwards
+from each output time to the previous one with the same scipy method, using the
+forward solve's dense output for ``y(t)`` (a stiff state cannot be integrated
+backwards in time); parameter gradients ``int a^T df/dtheta dt`` are summed by
+5-point Gauss-Legendre quadrature on every step of that backward solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.integrate
+import scipy.linalg
+import scipy.sparse
+import torch
+
+from .errors import SolverError
+from .jacobian import JacobianSource
+from .registry import Method, MethodInfo, SolveConfig
+from .rowwise import RowwiseField, as_rows
+from .stats import SolveStats
+from .validation import check_numeric_options, gradient_needed
+
+_METHODS = {  # name: (order, options scipy takes, sparse Jacobians)
+    "BDF": (0, ("first_step", "max_step", "jac"), True),
+    "Radau": (5, ("first_step", "max_step", "jac"), True),
+    "LSODA": (0, ("first_step", "max_step", "min_step", "jac"), False),
+}
+_GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(5)
+
+
+class _TorchProblem:
+    """``func`` and its Jacobian as numpy functions of a flat float64 state."""
+
+    def __init__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig, sparse: bool):
+        rows, state_shape, batched = as_rows(y0)
+        self.rows_shape = rows.shape
+        self.y_shape, self.dtype, self.device = y0.shape, y0.dtype, y0.device
+        self.time_dtype = t.dtype
+        self.field = RowwiseField(func, state_shape, batched, config.method, per_row_time=False, time_dtype=t.dtype)
+        self.jacobian = JacobianSource(self.field, config.options.get("jac"))
+        self.sparse = sparse
+        self.method = config.method
+
+    def tensor(self, flat: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(flat, dtype=torch.float64).to(self.device, self.dtype).reshape(self.rows_shape)
+
+    def times(self, s: float) -> torch.Tensor:
+        return torch.full((self.rows_shape[0],), s, dtype=torch.float64, device=self.device)
+
+    def fun(self, s, flat):
+        with torch.no_grad():
+            return self.field(self.times(s), self.tensor(flat)).double().cpu().numpy().ravel()
+
+    def jac(self, s, flat):
+        blocks = self.jacobian(self.times(s), self.tensor(flat)).double().cpu().numpy()
+        if self.sparse:
+            return scipy.sparse.block_diag(list(blocks), format="csc")
+        return scipy.linalg.block_diag(*blocks)
+
+    def vjp(self, s, flat_y, flat_a, params):
+        """``(a^T df/dy, a^T df/dparams)`` at ``(s, y)``."""
+        with torch.enable_grad():
+            y = self.tensor(flat_y).requires_grad_(True)
+            f = self.field(self.times(s), y)
+            cotangent = self.tensor(flat_a)
+            grads = torch.autograd.grad(f, (y, *params), cotangent, allow_unused=True)
+        return [torch.zeros_like(x) if g is None else g for g, x in zip(grads, (y, *params))]
+
+
+def _solve(problem: _TorchProblem, fun, jac, y_start, t_span, config: SolveConfig, scipy_method: str):
+    options = {k: v for k, v in config.options.items() if k != "jac"}
+    solution = scipy.integrate.solve_ivp(fun, t_span, y_start, method=scipy_method, rtol=config.rtol,
+                                         atol=config.atol, jac=jac, dense_output=True, **options)
+    if solution.status != 0:
+        raise SolverError(problem.method, float(solution.t[-1]), f"scipy {scipy_method}: {solution.message}")
+    return solution
+
+
+def _forward(problem, t, config, scipy_method):
+    times = t.detach().double().cpu().numpy()
+    solution = _solve(problem, problem.fun, problem.jac, _flat(problem, problem.y0_rows), (times[0], times[-1]),
+                      config, scipy_method)
+    ys = solution.sol(times).T  # (T, N)
+    ys[0] = _flat(problem, problem.y0_rows)
+    stats = SolveStats(nfe=int(solution.nfev), steps=len(solution.t) - 1, rejected=None)
+    return solution, ys, stats
+
+
+def _flat(problem, rows: torch.Tensor) -> np.ndarray:
+    return rows.detach().double().cpu().numpy().ravel()
+
+
+class _ScipyAdjoint(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, problem, t, config, scipy_method, stats_out, y0_rows, *params):
+        solution, ys, stats = _forward(problem, t, config, scipy_method)
+        stats_out.append(stats)
+        ctx.problem, ctx.config, ctx.scipy_method, ctx.solution = problem, config, scipy_method, solution
+        ctx.times = t.detach().double().cpu().numpy()
+        ctx.save_for_backward(*params)
+        return torch.as_tensor(ys, dtype=torch.float64).to(y0_rows.device, y0_rows.dtype).reshape(
+            len(ctx.times), *y0_rows.shape)
+
+    @staticmethod
+    def backward(ctx, grad_ys):
+        problem, times, forward = ctx.problem, ctx.times, ctx.solution
+        params = ctx.saved_tensors
+        grads = grad_ys.detach().double().cpu().numpy().reshape(len(times), -1)
+        adjoint = grads[-1].copy()
+        param_grads = [torch.zeros_like(p) for p in params]
+
+        def adjoint_rhs(s, a):
+            return -_flat(problem, problem.vjp(s, forward.sol(s), a, ())[0])
+
+        def adjoint_jac(s, a):
+            matrix = problem.jac(s, forward.sol(s))
+            return -matrix.T.tocsc() if problem.sparse else -matrix.T
+
+        for i in range(len(times) - 1, 0, -1):
+            backward = _solve(problem, adjoint_rhs, adjoint_jac, adjoint, (times[i], times[i - 1]), ctx.config,
+                              ctx.scipy_method)
+            if params:
+                _accumulate_parameter_gradients(problem, forward, backward, params, param_grads)
+            adjoint = backward.y[:, -1] + grads[i - 1]
+        grad_y0 = torch.as_tensor(adjoint, dtype=torch.float64).to(problem.device, problem.dtype)
+        return (None, None, None, None, None, grad_y0.reshape(problem.rows_shape), *param_grads)
+
+
+def _accumulate_parameter_gradients(problem, forward, backward, params, param_grads):
+    """``+= int a^T df/dtheta dt`` over the backward solve, by Gauss-Legendre on each of its steps."""
+    for start, end in zip(backward.t[:-1], backward.t[1:]):
+        half, middle = (end - start) / 2, (end + start) / 2
+        for node, weight in zip(_GAUSS_NODES, _GAUSS_WEIGHTS):
+            s = middle + half * node
+            contributions = problem.vjp(s, forward.sol(s), backward.sol(s), params)[1:]
+            # The backward solve runs from later to earlier times, so |half| is the positive length.
+            for k, contribution in enumerate(contributions):
+                param_grads[k] += abs(half) * weight * contribution
+
+
+def _make(name: str) -> Method:
+    order, options, sparse = _METHODS[name]
+    method_name = f"scipy:{name}"
+
+    def setup(func, y0, t, config):
+        check_numeric_options(method_name, config.options, positive=("first_step", "max_step"),
+                              non_negative=("min_step",))
+        problem = _TorchProblem(func, y0, t, config, sparse)
+        problem.y0_rows = as_rows(y0)[0]
+        return problem
+
+    def integrate(func, y0, t, config):
+        problem = setup(func, y0, t, config)
+        start = torch.full((problem.rows_shape[0],), float(t[0]), dtype=torch.float64)
+        if gradient_needed(problem.field, start.to(y0.device), problem.y0_rows):
+            raise ValueError(f"{method_name} solves through numpy, so adjoint=None would return no gradient; "
+                             "use adjoint='backsolve'")
+        _, ys, stats = _forward(problem, t, config, name)
+        out = torch.as_tensor(ys, dtype=torch.float64).to(y0.device, y0.dtype).reshape(len(t), *y0.shape)
+        return out, stats
+
+    def backsolve(func, y0, t, config, params):
+        problem = setup(func, y0, t, config)
+        stats_out: list = []
+        ys = _ScipyAdjoint.apply(problem, t, config, name, stats_out, problem.y0_rows, *params)
+        return ys.reshape(len(t), *y0.shape), stats_out[0]
+
+    info = MethodInfo(name=method_name, backend="scipy", order=order, adaptive=True, implicit=True,
+                      adjoint_modes=(None, "backsolve"), options=options,
+                      description=f"scipy.integrate.solve_ivp(method='{name}') with torch Jacobians; "
+                                  "gradients with adjoint='backsolve'")
+    return Method(info=info, integrate=integrate, backsolve=backsolve)
+
+
+def methods() -> list[Method]:
+    return [_make(name) for name in _METHODS]
