@@ -15,7 +15,7 @@ from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, budgeted_steps
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
-from .newton import iteration_matrix, newton_tolerance, solve_stages
+from .newton import StageGrid, iteration_matrix, newton_tolerance, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import all_finite
@@ -24,7 +24,7 @@ FIXED_IMPLICIT_OPTIONS = FIXED_GRID_OPTIONS + tuple(o for o in IMPLICIT_OPTIONS 
 
 
 class FixedStepImplicit(ImplicitIntegrator):
-    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         field, coefficients = setup.field, setup.coefficients
         a, c, d = coefficients.a, coefficients.c, coefficients.d
         y = setup.rows.detach()
@@ -45,9 +45,9 @@ class FixedStepImplicit(ImplicitIntegrator):
                         jacobian, fresh, lu = setup.jacobian(t_step, y), True, None
                         nfe += 1
                     if lu is None or lu_h != h:
-                        lu = _factor(iteration_matrix(a, [jacobian] * len(c), h_rows), config.method, t_step[0])
+                        lu = _factor(iteration_matrix(a, jacobian, h_rows), config.method, t_step[0])
                         lu_h = h
-                    result = solve_stages(field, a, c, t_step, y, h_rows, z, lu, scale, tol,
+                    result = solve_stages(field, a, StageGrid(c, t_step, h_rows, y.dtype), y, z, lu, scale, tol,
                                           torch.ones(rows, dtype=torch.bool, device=y.device))
                     nfe += result.evaluations
                     if bool(result.converged.all()):
@@ -65,9 +65,10 @@ class FixedStepImplicit(ImplicitIntegrator):
                     jacobian = None
                 fresh = False
                 y_next = y + torch.einsum("j,bjd->bd", d, z)
-                reached = i + 1 if step == n - 1 else -1
-                records.append(StepRecord(t=t_step, h=h_rows, y=y, z=z,
-                                          output=torch.full((rows,), reached, dtype=torch.long, device=y.device)))
+                if record:
+                    reached = i + 1 if step == n - 1 else -1
+                    records.append(StepRecord(t=t_step, h=h_rows, y=y, z=z,
+                                              output=torch.full((rows,), reached, dtype=torch.long, device=y.device)))
                 y = y_next
             if not all_finite(y):
                 raise SolverError(config.method, times[i], f"the state became non-finite (nan or inf) by t={times[i + 1]:.10g}")

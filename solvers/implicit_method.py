@@ -30,8 +30,9 @@ class ImplicitSetup:
 class ImplicitIntegrator:
     """Base of the in-house implicit methods; subclasses implement ``forward``.
 
-    ``forward(setup, t, config) -> (outputs (T, B, D), records, stats)`` runs without
-    a graph and records the accepted steps (see ``implicit_step``).
+    ``forward(setup, t, config, record) -> (outputs (T, B, D), records, stats)`` runs
+    without a graph and, with ``record``, keeps the accepted steps that gradients are
+    computed from (see ``implicit_step``).
     """
 
     per_row_time = False
@@ -49,15 +50,16 @@ class ImplicitIntegrator:
         return ImplicitSetup(field, JacobianSource(field, jac), Coefficients.of(self.tableau, rows), rows,
                              state_shape, batched)
 
-    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         raise NotImplementedError
 
     def __call__(self, func, y0, t, config: SolveConfig):
         setup = self.setup(func, y0, t, config)
+        start = torch.full((setup.rows.shape[0],), float(t.detach()[0]), dtype=torch.float64, device=y0.device)
+        differentiate = gradient_needed(setup.field, start, setup.rows)
         with torch.no_grad():
-            outputs, records, stats = self.forward(setup, t, config)
-        start = torch.full((setup.rows.shape[0],), float(t[0]), dtype=torch.float64, device=y0.device)
-        if gradient_needed(setup.field, start, setup.rows):
+            outputs, records, stats = self.forward(setup, t, config, record=differentiate)
+        if differentiate:
             outputs = replay(setup.field, setup.jacobian, setup.coefficients, setup.rows, records, len(t))
         return from_rows(outputs, setup.state_shape, setup.batched), stats
 
@@ -66,7 +68,7 @@ class ImplicitIntegrator:
 
         def run():
             with torch.no_grad():
-                return self.forward(setup, t, config)
+                return self.forward(setup, t, config, record=True)
 
         outputs, stats = discrete_adjoint(run, setup.field, setup.jacobian, setup.coefficients, setup.rows, params)
         return from_rows(outputs, setup.state_shape, setup.batched), stats

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from .implicit_tableaux import ImplicitTableau
-from .newton import iteration_matrix, residual
+from .newton import StageGrid, iteration_matrix, residual
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ def differentiable_step(field, jacobian, coefficients: Coefficients, t, y, h, z_
         y_start = y.detach()
         exact = [jacobian(t + c[j] * h, y_start + z_solved[:, j]) for j in range(stages)]
         lu = torch.linalg.lu_factor(iteration_matrix(a, exact, h))
-    g = residual(field, a, c, t, y, h, z_solved)
+    g = residual(field, a, StageGrid(c, t, h, y.dtype), y, z_solved)
     z = z_solved - torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
     return y + torch.einsum("j,bjd->bd", d, z)
 

@@ -33,26 +33,33 @@ def rms(x: torch.Tensor) -> torch.Tensor:
 
 
 def iteration_matrix(a: torch.Tensor, jacobians, h: torch.Tensor) -> torch.Tensor:
-    """``I - h [a_ij J_j]``, shape ``(B, sD, sD)``; ``jacobians`` is one ``(B, D, D)`` per stage
-    (the same tensor for all stages in simplified Newton)."""
+    """``I - h [a_ij J_j]``, shape ``(B, sD, sD)``; ``jacobians`` is one ``(B, D, D)`` per stage,
+    or a single ``(B, D, D)`` shared by all stages (simplified Newton)."""
     stages = a.shape[0]
-    rows, dim, _ = jacobians[0].shape
-    blocks = torch.stack([torch.stack([a[i, j] * jacobians[j] for j in range(stages)], dim=1)
-                          for i in range(stages)], dim=1)  # (B, s, s, D, D)
-    matrix = -h.to(blocks.dtype).view(rows, 1, 1, 1, 1) * blocks
-    matrix = matrix.permute(0, 1, 3, 2, 4).reshape(rows, stages * dim, stages * dim)
+    if isinstance(jacobians, torch.Tensor):
+        rows, dim, _ = jacobians.shape
+        blocks = torch.einsum("ij,bkl->bikjl", a, jacobians)
+    else:
+        rows, dim, _ = jacobians[0].shape
+        blocks = torch.einsum("ij,jbkl->bikjl", a, torch.stack(jacobians))
+    matrix = blocks.reshape(rows, stages * dim, stages * dim) * -h.to(blocks.dtype).view(rows, 1, 1)
     return matrix + torch.eye(stages * dim, dtype=matrix.dtype, device=matrix.device)
 
 
-def stage_values(field, a, c, t, y, h, z):
-    """``F_j = f(t + c_j h, y + Z_j)`` for every stage, shape ``(B, s, D)``."""
-    return torch.stack([field(t + c[j] * h, y + z[:, j]) for j in range(a.shape[0])], dim=1)
+class StageGrid:
+    """The stage times ``t + c_j h`` and the scaled step of one attempt, made once and
+    reused by every Newton iteration (and by the gradient step)."""
+
+    def __init__(self, c: torch.Tensor, t: torch.Tensor, h: torch.Tensor, dtype: torch.dtype):
+        self.times = [t + float(cj) * h for cj in c.tolist()]
+        self.h = h.to(dtype).view(-1, 1, 1)
 
 
-def residual(field, a, c, t, y, h, z):
-    """``G(Z) = Z - h (A (x) I) F``."""
-    f = stage_values(field, a, c, t, y, h, z)
-    return z - h.to(z.dtype).view(-1, 1, 1) * torch.einsum("ij,bjd->bid", a, f)
+def residual(field, a, grid: StageGrid, y, z):
+    """``G(Z) = Z - h (A (x) I) F``, with ``F_j = f(t + c_j h, y + Z_j)``."""
+    stages = y.unsqueeze(1) + z
+    f = torch.stack([field(grid.times[j], stages[:, j]) for j in range(z.shape[1])], dim=1)
+    return z - grid.h * torch.einsum("ij,bjd->bid", a, f)
 
 
 @dataclass
@@ -65,7 +72,8 @@ class NewtonResult:
     finite: torch.Tensor  # (B,) False where f returned nan/inf
 
 
-def solve_stages(field, a, c, t, y, h, z0, lu, scale, tol, active, max_iterations=MAX_ITERATIONS) -> NewtonResult:
+def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
+                 max_iterations=MAX_ITERATIONS) -> NewtonResult:
     """Newton for the rows in ``active``; ``lu`` is ``torch.linalg.lu_factor`` of ``iteration_matrix``."""
     rows, stages, dim = z0.shape
     z = z0.clone()
@@ -79,28 +87,29 @@ def solve_stages(field, a, c, t, y, h, z0, lu, scale, tol, active, max_iteration
     for k in range(max_iterations):
         if bool(done.all()):
             break
-        g = residual(field, a, c, t, y, h, z)
+        g = residual(field, a, grid, y, z)
         evaluations += stages
-        finite = torch.isfinite(g).reshape(rows, -1).all(dim=1)
         correction = -torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
         norm = rms(correction / scale[:, None, :])
-        new_rate = norm / last_norm
-        if k == 0:
-            diverging = ~finite
-        else:
-            remaining = new_rate ** (max_iterations - k) / (1 - new_rate) * norm
-            diverging = ~finite | (new_rate >= 1) | (remaining > tol)
+        finite = torch.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
         live = ~done
         iterations += live
         finite_rows &= finite | done
-        done = done | (live & diverging)
+        if k == 0:
+            diverging = ~finite
+            settled = norm == 0
+        else:
+            new_rate = norm / last_norm
+            remaining = new_rate ** (max_iterations - k) / (1 - new_rate) * norm
+            diverging = ~finite | (new_rate >= 1) | (remaining > tol)
+            settled = (norm == 0) | (new_rate / (1 - new_rate) * norm < tol)
         update = live & ~diverging
         z = torch.where(update[:, None, None], z + correction, z)
         if k > 0:
             rate = torch.where(update, new_rate, rate)
-        settled = (norm == 0) | ((new_rate / (1 - new_rate) * norm < tol) if k > 0 else torch.zeros_like(update))
-        converged = converged | (update & settled)
-        done = done | (update & settled)
+        finished = update & settled
+        converged = converged | finished
+        done = done | (live & diverging) | finished
         last_norm = torch.where(update, norm, last_norm)
     return NewtonResult(z=z, converged=converged & active, iterations=iterations, rate=rate,
                         evaluations=evaluations, finite=finite_rows)

@@ -28,7 +28,7 @@ from .errors import SolverError
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
 from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_GAMMA, RADAU_IIA_5
-from .newton import MAX_ITERATIONS, iteration_matrix, newton_tolerance, rms, solve_stages
+from .newton import MAX_ITERATIONS, StageGrid, iteration_matrix, newton_tolerance, rms, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import check_numeric_options
@@ -45,21 +45,29 @@ DEFAULT_MAX_STEPS = 100_000
 MIN_FACTOR, MAX_FACTOR = 0.2, 10.0
 
 
+def _lagrange_coefficients(c: torch.Tensor) -> torch.Tensor:
+    """``C[p, k]``: the Lagrange basis of nodes (0, c1, c2, c3) for the nodes c1..c3, as
+    coefficients of 1, x, x^2, x^3, so that ``L_k(x) = sum_p x^p C[p, k]``."""
+    nodes = torch.cat([torch.zeros(1, dtype=torch.float64), c.detach().cpu().double()])
+    vandermonde = torch.stack([nodes ** p for p in range(4)], dim=1)  # (node, power)
+    return torch.linalg.inv(vandermonde)[:, 1:].to(c.device)
+
+
 class Radau5(ImplicitIntegrator):
     per_row_time = True
 
     def __init__(self):
         super().__init__(RADAU_IIA_5)
 
-    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
-        return _RadauRun(setup, t, config).solve()
+        return _RadauRun(setup, t, config, record).solve()
 
 
 class _RadauRun:
     """The state of one batched solve; ``solve`` loops until every row reached the last time."""
 
-    def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig):
+    def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         self.setup, self.config = setup, config
         self.field = setup.field
         coefficients = setup.coefficients
@@ -75,6 +83,7 @@ class _RadauRun:
         self.max_steps = config.options.get("max_steps", DEFAULT_MAX_STEPS)
         self.error_weights = torch.tensor(RADAU_ERROR_WEIGHTS, dtype=self.dtype, device=self.device)
         self.identity = torch.eye(self.dim, dtype=self.dtype, device=self.device)
+        self.lagrange_coefficients = _lagrange_coefficients(self.c).to(self.dtype)
 
         rows = self.rows
         self.t = self.times[0].expand(rows).clone()
@@ -96,7 +105,8 @@ class _RadauRun:
         self.outputs = [y] + [torch.zeros_like(y) for _ in range(len(self.times) - 1)]
         self.steps = torch.zeros(rows, dtype=torch.long, device=self.device)
         self.rejected = torch.zeros_like(self.steps)
-        self.records: list[StepRecord] = []
+        # Accepted steps, kept only when a gradient will be taken (see implicit_step).
+        self.records: list[StepRecord] | None = [] if record else None
 
     def evaluate(self, t, y):
         return self.field(t, y)
@@ -128,11 +138,12 @@ class _RadauRun:
             row = int(too_small.nonzero()[0])
             self.fail(too_small, "step size underflow: " + _FAILURES[int(self.last_failure[row])]
                       + " down to the smallest step this time resolution allows")
-        # Limits on the step reset the controller's memory, as in RADAU5.
-        limited = self.h_abs > self.max_step
-        self.h_abs = torch.where(limited, torch.full_like(self.h_abs, self.max_step), self.h_abs)
-        self.h_abs_old = torch.where(limited, math.nan, self.h_abs_old)
-        self.error_old = torch.where(limited, math.nan, self.error_old)
+        if self.max_step < math.inf:
+            # Limits on the step reset the controller's memory, as in RADAU5.
+            limited = self.h_abs > self.max_step
+            self.h_abs = torch.where(limited, torch.full_like(self.h_abs, self.max_step), self.h_abs)
+            self.h_abs_old = torch.where(limited, math.nan, self.h_abs_old)
+            self.error_old = torch.where(limited, math.nan, self.error_old)
 
         t_new = self.t + self.direction * self.h_abs
         t_new = torch.where(self.direction * (t_new - target) > 0, target, t_new)
@@ -140,25 +151,14 @@ class _RadauRun:
         h_abs = h.abs()
         y = self.y
         scale = self.atol + y.abs() * self.rtol
-        lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.a, [self.jacobian] * 3, h))
+        lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.a, self.jacobian, h))
         active = running & (info == 0)
-        newton = solve_stages(self.field, self.a, self.c, self.t, y, h, self.extrapolate(h), (lu, pivots),
-                              scale, self.tol, active)
+        newton = solve_stages(self.field, self.a, StageGrid(self.c, self.t, h, self.dtype), y, self.extrapolate(h),
+                              (lu, pivots), scale, self.tol, active)
         self.nfe += newton.iterations * 3
         failed = running & ~newton.converged
-
-        # Newton failed: a stale Jacobian is refreshed and the same step retried; with a
-        # current one the step is halved.
-        stale = failed & ~self.jacobian_current
-        if bool(stale.any()):
-            self.jacobian = torch.where(stale[:, None, None], self.setup.jacobian(self.t, y), self.jacobian)
-            self.nfe += stale
-            self.jacobian_current |= stale
-        halve = failed & ~stale
-        self.h_abs = torch.where(halve, 0.5 * h_abs, self.h_abs)
-        self.rejected += halve
-        cause = torch.where(info != 0, _SINGULAR, torch.where(newton.finite, _NEWTON, _NON_FINITE))
-        self.last_failure = torch.where(failed, cause, self.last_failure)
+        if bool(failed.any()):
+            self.newton_failed(failed, newton, info, h_abs)
 
         converged = running & newton.converged
         if not bool(converged.any()):
@@ -192,15 +192,29 @@ class _RadauRun:
         if bool(accept.any()):
             self.accept(accept, h, h_abs, y_new, z, newton, error_norm, safety * factor, target)
 
+    def newton_failed(self, failed, newton, info, h_abs):
+        """A stale Jacobian is refreshed and the same step retried; with a current one the step is halved."""
+        stale = failed & ~self.jacobian_current
+        if bool(stale.any()):
+            self.jacobian = torch.where(stale[:, None, None], self.setup.jacobian(self.t, self.y), self.jacobian)
+            self.nfe += stale
+            self.jacobian_current |= stale
+        halve = failed & ~stale
+        self.h_abs = torch.where(halve, 0.5 * h_abs, self.h_abs)
+        self.rejected += halve
+        cause = torch.where(info != 0, _SINGULAR, torch.where(newton.finite, _NEWTON, _NON_FINITE))
+        self.last_failure = torch.where(failed, cause, self.last_failure)
+
     def accept(self, accept, h, h_abs, y_new, z, newton, error_norm, factor, target):
         recompute = accept & (newton.iterations > 2) & (newton.rate > 1e-3)
         factor = torch.clamp(factor, max=MAX_FACTOR)
         factor = torch.where(~recompute & (factor < 1.2), torch.ones_like(factor), factor)
         t_new = self.t + h
         reached = accept & (t_new == target)
-        self.records.append(StepRecord(t=self.t.clone(), h=torch.where(accept, h, 0.0), y=self.y,
-                                       z=torch.where(accept[:, None, None], z, 0.0),
-                                       output=torch.where(reached, self.next_output, -1)))
+        if self.records is not None:
+            self.records.append(StepRecord(t=self.t.clone(), h=torch.where(accept, h, 0.0), y=self.y,
+                                           z=torch.where(accept[:, None, None], z, 0.0),
+                                           output=torch.where(reached, self.next_output, -1)))
         self.h_abs_old = torch.where(accept, h_abs, self.h_abs_old)
         self.error_old = torch.where(accept, error_norm, self.error_old)
         self.h_abs = torch.where(accept, h_abs * factor, self.h_abs)
@@ -216,10 +230,11 @@ class _RadauRun:
         self.previous_h = torch.where(accept, h, self.previous_h)
         self.rejected_before &= ~accept
         self.steps += accept
-        for index in self.next_output[reached].unique().tolist():
-            self.outputs[index] = torch.where((reached & (self.next_output == index))[:, None], self.y,
-                                              self.outputs[index])
-        self.next_output += reached
+        if bool(reached.any()):
+            for index in self.next_output[reached].unique().tolist():
+                self.outputs[index] = torch.where((reached & (self.next_output == index))[:, None], self.y,
+                                                  self.outputs[index])
+            self.next_output += reached
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -232,21 +247,17 @@ class _RadauRun:
         return torch.clamp(multiplier, max=1.0) * error_norm ** -0.25
 
     def extrapolate(self, h):
-        """Stage increments predicted by the last accepted step's collocation polynomial."""
-        # Nodes of the previous step in its own units: 0, c1, c2, 1; evaluate at 1 + c_i h / h_prev.
-        nodes = torch.cat([torch.zeros(1, dtype=torch.float64, device=self.device), self.c.to(torch.float64)])
+        """Stage increments predicted by the last accepted step's collocation polynomial.
+
+        In the previous step's units its nodes are 0, c1, c2, 1 with values 0, Z1, Z2, Z3;
+        the new stages sit at 1 + c_i h / h_prev. (A row with no accepted step yet has
+        h_prev = 0 and gets the zero guess.)
+        """
         ratio = torch.where(self.previous_h != 0, h / torch.where(self.previous_h != 0, self.previous_h, 1.0), 0.0)
-        x = 1 + self.c.to(torch.float64)[None, :] * ratio[:, None]  # (B, 3)
-        weights = []
-        for k in range(1, 4):
-            weight = torch.ones_like(x)
-            for m in range(4):
-                if m != k:
-                    weight = weight * (x - nodes[m]) / (nodes[k] - nodes[m])
-            weights.append(weight)
-        basis = torch.stack(weights, dim=-1).to(self.dtype)  # (B, 3 new stages, 3 old stages)
-        prediction = torch.einsum("bik,bkd->bid", basis, self.previous_z)
-        return prediction - self.previous_z[:, -1:, :]
+        x = (1 + self.c.to(torch.float64)[None, :] * ratio[:, None]).to(self.dtype)  # (B, 3)
+        powers = torch.stack([torch.ones_like(x), x, x * x, x * x * x], dim=-1)  # (B, 3, 4)
+        basis = powers @ self.lagrange_coefficients  # (B, 3 new stages, 3 old stages)
+        return torch.einsum("bik,bkd->bid", basis, self.previous_z) - self.previous_z[:, -1:, :]
 
     def initial_step(self, first_step):
         if first_step is not None:
