@@ -14,7 +14,7 @@ from . import scipy_backend as _scipy_backend
 from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
-from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
+from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
 from .radau import RADAU_OPTIONS, Radau5
 from .registry import MethodInfo, SolveConfig, available, info, unregister
@@ -33,7 +33,7 @@ def _register_builtin_methods() -> None:
         stepper = FixedGridRK(tableau)
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False,
                                  options=FIXED_GRID_OPTIONS, description=description)
-        _registry.add(_registry.Method(info=info_record, integrate=stepper, split=stepper.split))
+        _registry.add(_registry.Method(info=info_record, integrate=stepper, split=split_fixed_grid))
     for method in (_torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods()
                    + _scipy_backend.methods()):
         _registry.add(method)
@@ -50,7 +50,8 @@ def _implicit_methods() -> list:
         integrator = FixedStepImplicit(tableau)
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False, implicit=True,
                                  options=FIXED_IMPLICIT_OPTIONS, description=description)
-        methods.append(_registry.Method(info=info_record, integrate=integrator, backsolve=integrator.backsolve))
+        methods.append(_registry.Method(info=info_record, integrate=integrator, backsolve=integrator.backsolve,
+                                        split=split_fixed_grid))
     radau = Radau5()
     info_record = MethodInfo(name="radau5", backend="node_rl", order=5, adaptive=True, implicit=True,
                              per_sample=True, options=RADAU_OPTIONS,

@@ -7,7 +7,7 @@ from typing import Callable, Optional
 import torch
 
 from . import registry
-from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK
+from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .registry import ADJOINT_MODES, Method, MethodInfo
 from .stats import SolveStats
 from .validation import check_outputs_finite
@@ -53,7 +53,7 @@ def register(
         info = MethodInfo(name=name, backend="user", order=tableau.order, adaptive=False,
                           options=FIXED_GRID_OPTIONS + tuple(o for o in options if o not in FIXED_GRID_OPTIONS),
                           description=description or f"user explicit Runge-Kutta, {tableau.stages} stages")
-        method = Method(info=info, integrate=stepper, split=stepper.split)
+        method = Method(info=info, integrate=stepper, split=split_fixed_grid)
     else:
         if not callable(integrate):
             raise TypeError(f"integrate must be callable as integrate(func, y0, t, config), got {type(integrate).__name__}")

@@ -54,6 +54,27 @@ def budgeted_steps(times: list[float], config: SolveConfig) -> list[int]:
     return counts
 
 
+def split_fixed_grid(times: list[float], config: SolveConfig) -> list[list[tuple]]:
+    """Per output interval, runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states.
+
+    Each run is ``(ta, tb, config)`` with ``steps`` set so that the runs chain to the
+    same grid as the whole solve; the step budget applies to the whole grid.
+    """
+    pieces_per_interval = []
+    for ta, tb, n in zip(times, times[1:], budgeted_steps(times, config)):
+        run = max(1, math.isqrt(n - 1) + 1)
+        h = (tb - ta) / n
+        pieces = []
+        for first in range(0, n, run):
+            count = min(run, n - first)
+            end = tb if first + count == n else ta + (first + count) * h
+            options = {key: value for key, value in config.options.items() if key != "max_steps"}
+            options["steps"] = count
+            pieces.append((ta + first * h, end, replace(config, step_size=None, options=options)))
+        pieces_per_interval.append(pieces)
+    return pieces_per_interval
+
+
 class FixedGridRK:
     """Integrates with a fixed-grid explicit Runge-Kutta method given by its tableau."""
 
@@ -80,26 +101,6 @@ class FixedGridRK:
             ys.append(y)
         stats = SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
         return torch.stack(ys), stats
-
-    def split(self, times: list[float], config: SolveConfig) -> list[list[tuple]]:
-        """Per output interval, runs of about sqrt(n) steps, so checkpointing stores O(sqrt(n)) states.
-
-        Each run is ``(ta, tb, config)`` with ``steps`` set so that the runs chain
-        to the same grid as the whole solve; the step budget applies to the whole grid.
-        """
-        pieces_per_interval = []
-        for ta, tb, n in zip(times, times[1:], budgeted_steps(times, config)):
-            run = max(1, math.isqrt(n - 1) + 1)
-            h = (tb - ta) / n
-            pieces = []
-            for first in range(0, n, run):
-                count = min(run, n - first)
-                end = tb if first + count == n else ta + (first + count) * h
-                options = {key: value for key, value in config.options.items() if key != "max_steps"}
-                options["steps"] = count
-                pieces.append((ta + first * h, end, replace(config, step_size=None, options=options)))
-            pieces_per_interval.append(pieces)
-        return pieces_per_interval
 
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""

@@ -1,10 +1,13 @@
 """Fixed-step implicit methods (backward Euler, implicit midpoint) with simplified Newton.
 
 The grid is the explicit methods' (``steps``/``step_size``, every output hit
-exactly); all rows share it and ``func`` gets a 0-d time. The Jacobian is reused
-from step to step while Newton converges fast, refreshed when it converges
-slowly or fails; a failure with a fresh Jacobian cannot be cured at a fixed step
-and raises SolverError.
+exactly); all rows share it and ``func`` gets a 0-d time. ``rtol``/``atol`` set the
+Newton tolerance. The first step starts Newton from the explicit (tangent)
+prediction ``Z_j = c_j h f(y)``, later ones from the previous step's increments.
+The Jacobian is reused from step to step while simplified Newton converges fast,
+refreshed when it converges slowly or fails; if it still fails, full Newton (exact
+Jacobians at every iterate) takes over, and only if that fails too, which a fixed
+step cannot cure, does the solve raise SolverError.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, budgeted_steps
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
-from .newton import StageGrid, iteration_matrix, newton_tolerance, solve_stages
+from .newton import StageGrid, error_scale, full_newton, iteration_matrix, newton_tolerance, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import all_finite
@@ -31,7 +34,7 @@ class FixedStepImplicit(ImplicitIntegrator):
         rows = y.shape[0]
         times = t.tolist()
         tol = newton_tolerance(config.rtol, y.dtype)
-        z = torch.zeros(rows, self.tableau.stages, y.shape[1], dtype=y.dtype, device=y.device)
+        z = None
         jacobian, fresh, lu, lu_h = None, False, None, None
         outputs, records, nfe = [y], [], 0
         for i, n in enumerate(budgeted_steps(times, config)):
@@ -39,7 +42,11 @@ class FixedStepImplicit(ImplicitIntegrator):
             h_rows = torch.full((rows,), h, dtype=torch.float64, device=y.device)
             for step in range(n):
                 t_step = torch.full((rows,), times[i] + step * h, dtype=torch.float64, device=y.device)
-                scale = config.atol + config.rtol * y.abs()
+                scale = error_scale(config.atol, config.rtol, y.abs())
+                grid = StageGrid(c, t_step, h_rows, y.dtype)
+                if z is None:
+                    z = (h * c.to(y.dtype))[None, :, None] * field(t_step, y)[:, None, :]
+                    nfe += 1
                 while True:
                     if jacobian is None:
                         jacobian, fresh, lu = setup.jacobian(t_step, y), True, None
@@ -47,14 +54,19 @@ class FixedStepImplicit(ImplicitIntegrator):
                     if lu is None or lu_h != h:
                         lu = _factor(iteration_matrix(a, jacobian, h_rows), config.method, t_step[0])
                         lu_h = h
-                    result = solve_stages(field, a, StageGrid(c, t_step, h_rows, y.dtype), y, z, lu, scale, tol,
+                    result = solve_stages(field, a, grid, y, z, lu, scale, tol,
                                           torch.ones(rows, dtype=torch.bool, device=y.device))
                     nfe += result.evaluations
                     if bool(result.converged.all()):
                         break
                     if fresh:
+                        result = full_newton(field, setup.jacobian, a, grid, y, z, scale, tol)
+                        nfe += result.evaluations
+                        if bool(result.converged.all()):
+                            jacobian = None
+                            break
                         cause = ("the stage values became non-finite" if not bool(result.finite.all())
-                                 else "Newton's method did not converge even with a fresh Jacobian")
+                                 else "Newton's method did not converge, simplified or full")
                         raise SolverError(config.method, float(t_step[0]),
                                           f"{cause} at the fixed step h={h:.4g}; use more steps or an adaptive "
                                           "implicit method")

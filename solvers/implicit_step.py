@@ -4,13 +4,15 @@ The forward solve runs without a graph and records each accepted step: its time,
 size, start state and converged stage increments ``Z*``. Gradients then come from
 one differentiable step per record:
 
-    Z = Z* - M^-1 G(Z*),    M = dG/dZ at Z* (exact: Jacobians at every stage point)
+    Z = Z* - S(G(Z*)),    S(g) = 0 in value, with derivative M^-1,
 
-``Z*`` and ``M`` are constants, so ``dZ = -M^-1 dG``: the implicit-function-theorem
-derivative. Its backward pass is one linear solve with ``M^T`` (``lu_solve``'s
-adjoint) plus a vector-Jacobian product of ``f`` at the stage points, whatever the
-number of Newton iterations; and because ``G`` is evaluated by autograd, tensors
-captured by ``func`` get their gradients without being listed.
+where ``G`` is the stage residual evaluated with autograd and ``M = dG/dZ`` at
+``Z*`` (exact: Jacobians at every stage point). So ``Z`` has the value ``Z*`` and
+the derivative ``dZ = -M^-1 dG``: the implicit-function-theorem derivative. The
+forward pass costs one residual evaluation per step; ``M`` is built, factored and
+solved transposed only in the backward pass (``_ImplicitSolve``), whatever the
+number of Newton iterations. Because ``G`` goes through autograd, tensors captured
+by ``func`` get their gradients without being listed.
 
 ``replay`` uses this for ``adjoint=None`` (and so for ``"checkpoint"``), keeping
 one graph per step; ``backsolve`` walks the records backwards, recomputing one
@@ -55,18 +57,40 @@ class StepRecord:
     output: torch.Tensor  # (B,) index of the output time reached by this step, -1 if none
 
 
+class _StepSpec:
+    """What ``_ImplicitSolve`` needs to rebuild a step's exact Newton matrix in the backward pass."""
+
+    def __init__(self, jacobian, coefficients, t, y, h, z):
+        self.jacobian, self.coefficients = jacobian, coefficients
+        self.t, self.y, self.h, self.z = t, y, h, z
+
+
+class _ImplicitSolve(torch.autograd.Function):
+    """Zero in value; its vector-Jacobian product is ``M^-T v`` with ``M`` the exact ``dG/dZ``."""
+
+    @staticmethod
+    def forward(ctx, g, spec: _StepSpec):
+        ctx.spec = spec
+        return torch.zeros_like(g)
+
+    @staticmethod
+    def backward(ctx, grad):
+        spec = ctx.spec
+        a, c = spec.coefficients.a, spec.coefficients.c
+        rows, stages, dim = spec.z.shape
+        with torch.no_grad():
+            exact = [spec.jacobian(spec.t + float(c[j]) * spec.h, spec.y + spec.z[:, j]) for j in range(stages)]
+            lu = torch.linalg.lu_factor(iteration_matrix(a, exact, spec.h))
+            solved = torch.linalg.lu_solve(*lu, grad.reshape(rows, stages * dim, 1), adjoint=True)
+        return solved.reshape(rows, stages, dim), None
+
+
 def differentiable_step(field, jacobian, coefficients: Coefficients, t, y, h, z_solved) -> torch.Tensor:
-    """``y_next`` with the graph of the implicit-function-theorem derivative."""
-    a, c, d = coefficients.a, coefficients.c, coefficients.d
+    """``y_next`` (the value of the recorded step) with the implicit-function-theorem derivative."""
     z_solved = z_solved.detach()
-    rows, stages, dim = z_solved.shape
-    with torch.no_grad():
-        y_start = y.detach()
-        exact = [jacobian(t + c[j] * h, y_start + z_solved[:, j]) for j in range(stages)]
-        lu = torch.linalg.lu_factor(iteration_matrix(a, exact, h))
-    g = residual(field, a, StageGrid(c, t, h, y.dtype), y, z_solved)
-    z = z_solved - torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
-    return y + torch.einsum("j,bjd->bd", d, z)
+    g = residual(field, coefficients.a, StageGrid(coefficients.c, t, h, y.dtype), y, z_solved)
+    z = z_solved - _ImplicitSolve.apply(g, _StepSpec(jacobian, coefficients, t, y.detach(), h, z_solved))
+    return y + torch.einsum("j,bjd->bd", coefficients.d, z)
 
 
 def replay(field, jacobian, coefficients, y0_rows, records: list[StepRecord], n_outputs: int) -> torch.Tensor:

@@ -14,6 +14,7 @@ within ``max_iterations``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -22,9 +23,23 @@ MAX_ITERATIONS = 6
 
 
 def newton_tolerance(rtol: float, dtype: torch.dtype) -> float:
-    """How far below the error tolerance the stage equations are solved (RADAU5's choice)."""
+    """How far below the error tolerance the stage equations are solved (RADAU5's choice).
+
+    ``rtol`` is taken as at least ``100 eps`` (as scipy does), so that ``rtol=0`` does
+    not switch the tolerance off."""
     eps = torch.finfo(dtype).eps
-    return max(10 * eps / max(rtol, 1e-300), min(0.03, rtol ** 0.5))
+    rtol = max(rtol, 100 * eps)
+    return max(10 * eps / rtol, min(0.03, rtol ** 0.5))
+
+
+# A correction this far below the tolerance is at the rounding floor: accepted whatever
+# its ratio to the previous one (which is noise there), also on the first iteration.
+NOISE_FLOOR = 1e-2
+
+
+def error_scale(atol, rtol, magnitude: torch.Tensor) -> torch.Tensor:
+    """``atol + rtol |y|``, kept positive so that a zero component with ``atol=0`` divides as 0."""
+    return (atol + rtol * magnitude).clamp_min(torch.finfo(magnitude.dtype).tiny)
 
 
 def rms(x: torch.Tensor) -> torch.Tensor:
@@ -95,14 +110,15 @@ def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
         live = ~done
         iterations += live
         finite_rows &= finite | done
+        negligible = norm <= NOISE_FLOOR * tol
         if k == 0:
             diverging = ~finite
-            settled = norm == 0
+            settled = negligible
         else:
             new_rate = norm / last_norm
             remaining = new_rate ** (max_iterations - k) / (1 - new_rate) * norm
-            diverging = ~finite | (new_rate >= 1) | (remaining > tol)
-            settled = (norm == 0) | (new_rate / (1 - new_rate) * norm < tol)
+            diverging = ~finite | (~negligible & ((new_rate >= 1) | (remaining > tol)))
+            settled = negligible | (new_rate / (1 - new_rate) * norm < tol)
         update = live & ~diverging
         z = torch.where(update[:, None, None], z + correction, z)
         if k > 0:
@@ -113,3 +129,38 @@ def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
         last_norm = torch.where(update, norm, last_norm)
     return NewtonResult(z=z, converged=converged & active, iterations=iterations, rate=rate,
                         evaluations=evaluations, finite=finite_rows)
+
+
+FULL_NEWTON_ITERATIONS = 25
+
+
+def full_newton(field, jacobian, a, grid: StageGrid, y, z0, scale, tol, max_iterations=FULL_NEWTON_ITERATIONS):
+    """Newton with the exact matrix (Jacobians at the current stage values) at every iteration.
+
+    The fallback of the fixed-step methods when simplified Newton fails even with a
+    fresh Jacobian: dearer per iteration, but it converges wherever the stage
+    equations are locally well posed. Converged when a correction is below ``tol``.
+    """
+    rows, stages, dim = z0.shape
+    z = z0.clone()
+    evaluations = 0
+    for k in range(max_iterations):
+        stage_states = y.unsqueeze(1) + z
+        exact = [jacobian(grid.times[j], stage_states[:, j]) for j in range(stages)]
+        lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(a, exact, grid.h.view(-1)))
+        g = residual(field, a, grid, y, z)
+        evaluations += 2 * stages
+        if bool((info != 0).any()) or not bool(torch.isfinite(g).all()):
+            break
+        correction = -torch.linalg.lu_solve(lu, pivots, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
+        z = z + correction
+        norm = rms(correction / scale[:, None, :])
+        if bool((norm <= tol).all()):
+            ones = torch.ones(rows, dtype=torch.bool, device=z.device)
+            return NewtonResult(z=z, converged=ones, iterations=torch.full_like(norm, k + 1, dtype=torch.long),
+                                rate=torch.full_like(norm, math.nan), evaluations=evaluations, finite=ones)
+    finite = torch.isfinite(z).reshape(rows, -1).all(dim=1)
+    return NewtonResult(z=z, converged=torch.zeros(rows, dtype=torch.bool, device=z.device),
+                        iterations=torch.full((rows,), max_iterations, dtype=torch.long, device=z.device),
+                        rate=torch.full((rows,), math.nan, dtype=scale.dtype, device=z.device),
+                        evaluations=evaluations, finite=finite)

@@ -11,7 +11,8 @@ iteration. Per attempt and row:
 - the embedded error estimate ``(gamma I - h J)^-1 (h f + sum e_i Z_i)`` (refined
   once after a rejection) decides acceptance;
 - the step size follows Gustafsson's predictive controller, with a safety factor
-  that shrinks with the Newton iterations and no change for factors in [1, 1.2);
+  that shrinks with the Newton iterations, and stays as it is (keeping the
+  factored Newton matrix) for factors below 1.2 unless the Jacobian is refreshed;
 - steps are clamped so that each requested output time is hit exactly.
 
 Dense linear algebra on ``3D x 3D`` matrices per row: meant for states of up to a
@@ -28,7 +29,7 @@ from .errors import SolverError
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
 from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_GAMMA, RADAU_IIA_5
-from .newton import MAX_ITERATIONS, StageGrid, iteration_matrix, newton_tolerance, rms, solve_stages
+from .newton import MAX_ITERATIONS, StageGrid, error_scale, iteration_matrix, newton_tolerance, rms, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import check_numeric_options
@@ -89,6 +90,8 @@ class _RadauRun:
         self.t = self.times[0].expand(rows).clone()
         self.y = y
         self.f = self.evaluate(self.t, y)
+        if not bool(torch.isfinite(self.f).all()):
+            raise SolverError(config.method, float(self.times[0]), "func returned nan or inf at the initial state")
         self.jacobian = self.setup.jacobian(self.t, y)
         self.nfe = torch.full((rows,), 2, dtype=torch.long, device=self.device)  # f and the Jacobian's pass
         self.jacobian_current = torch.ones(rows, dtype=torch.bool, device=self.device)
@@ -133,9 +136,11 @@ class _RadauRun:
         rows = self.rows
         target = self.times[self.next_output.clamp(max=len(self.times) - 1)]
         min_step = 10 * (torch.nextafter(self.t, self.t + self.direction * math.inf) - self.t).abs()
-        too_small = running & (self.h_abs < min_step)
+        too_small = running & ~(self.h_abs >= min_step)  # a nan step size counts as too small
         if bool(too_small.any()):
             row = int(too_small.nonzero()[0])
+            if bool(torch.isnan(self.h_abs[row])):
+                self.fail(too_small, "the step size became nan: func returned non-finite values near this time")
             self.fail(too_small, "step size underflow: " + _FAILURES[int(self.last_failure[row])]
                       + " down to the smallest step this time resolution allows")
         if self.max_step < math.inf:
@@ -145,12 +150,15 @@ class _RadauRun:
             self.h_abs_old = torch.where(limited, math.nan, self.h_abs_old)
             self.error_old = torch.where(limited, math.nan, self.error_old)
 
-        t_new = self.t + self.direction * self.h_abs
-        t_new = torch.where(self.direction * (t_new - target) > 0, target, t_new)
+        # A step that would end within 1e-4 of itself short of the next output time (or
+        # beyond it) is stretched or cut to end exactly there, as RADAU5 does at the end of
+        # the interval: a sliver step of a few ulps would follow otherwise.
+        lands = self.direction * (self.t + 1.0001 * self.direction * self.h_abs - target) >= 0
+        t_new = torch.where(lands, target, self.t + self.direction * self.h_abs)
         h = torch.where(running, t_new - self.t, torch.zeros_like(t_new))
         h_abs = h.abs()
         y = self.y
-        scale = self.atol + y.abs() * self.rtol
+        scale = error_scale(self.atol, self.rtol, y.abs())
         lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.a, self.jacobian, h))
         active = running & (info == 0)
         newton = solve_stages(self.field, self.a, StageGrid(self.c, self.t, h, self.dtype), y, self.extrapolate(h),
@@ -169,15 +177,15 @@ class _RadauRun:
         ze = torch.einsum("i,bid->bd", self.error_weights, z)
         hd = h.to(self.dtype)[:, None]
         error = torch.linalg.lu_solve(*error_lu, (hd * self.f + ze)[..., None])[..., 0]
-        error_scale = self.atol + torch.maximum(y.abs(), y_new.abs()) * self.rtol
-        error_norm = rms(error / error_scale)
+        scale_new = error_scale(self.atol, self.rtol, torch.maximum(y.abs(), y_new.abs()))
+        error_norm = rms(error / scale_new)
         refine = converged & self.rejected_before & (error_norm > 1)
         if bool(refine.any()):
             # After a rejection the estimate is refined once (Hairer & Wanner's "E2").
             f_err = self.evaluate(self.t, y + error)
             self.nfe += refine
             refined = torch.linalg.lu_solve(*error_lu, (hd * f_err + ze)[..., None])[..., 0]
-            error_norm = torch.where(refine, rms(refined / error_scale), error_norm)
+            error_norm = torch.where(refine, rms(refined / scale_new), error_norm)
         error_norm = error_norm.to(torch.float64)
         safety = 0.9 * (2 * MAX_ITERATIONS + 1) / (2 * MAX_ITERATIONS + newton.iterations.to(torch.float64))
         factor = self.predicted_factor(h_abs, error_norm)
@@ -190,7 +198,7 @@ class _RadauRun:
 
         accept = converged & (error_norm <= 1)
         if bool(accept.any()):
-            self.accept(accept, h, h_abs, y_new, z, newton, error_norm, safety * factor, target)
+            self.accept(accept, h, h_abs, y_new, z, newton, error_norm, safety * factor, lands)
 
     def newton_failed(self, failed, newton, info, h_abs):
         """A stale Jacobian is refreshed and the same step retried; with a current one the step is halved."""
@@ -205,19 +213,24 @@ class _RadauRun:
         cause = torch.where(info != 0, _SINGULAR, torch.where(newton.finite, _NEWTON, _NON_FINITE))
         self.last_failure = torch.where(failed, cause, self.last_failure)
 
-    def accept(self, accept, h, h_abs, y_new, z, newton, error_norm, factor, target):
+    def accept(self, accept, h, h_abs, y_new, z, newton, error_norm, factor, lands):
         recompute = accept & (newton.iterations > 2) & (newton.rate > 1e-3)
         factor = torch.clamp(factor, max=MAX_FACTOR)
         factor = torch.where(~recompute & (factor < 1.2), torch.ones_like(factor), factor)
         t_new = self.t + h
-        reached = accept & (t_new == target)
+        reached = accept & lands
+        t_new = torch.where(reached, self.times[self.next_output.clamp(max=len(self.times) - 1)], t_new)
         if self.records is not None:
             self.records.append(StepRecord(t=self.t.clone(), h=torch.where(accept, h, 0.0), y=self.y,
                                            z=torch.where(accept[:, None, None], z, 0.0),
                                            output=torch.where(reached, self.next_output, -1)))
         self.h_abs_old = torch.where(accept, h_abs, self.h_abs_old)
         self.error_old = torch.where(accept, error_norm, self.error_old)
-        self.h_abs = torch.where(accept, h_abs * factor, self.h_abs)
+        # A step cut short to land on an output says little about the step size the
+        # solution allows: the next step starts from the uncut proposal if that is larger.
+        next_h = h_abs * factor
+        next_h = torch.where(reached & (h_abs < self.h_abs), torch.maximum(next_h, self.h_abs), next_h)
+        self.h_abs = torch.where(accept, next_h, self.h_abs)
         self.t = torch.where(accept, t_new, self.t)
         self.y = torch.where(accept[:, None], y_new, self.y)
         self.f = torch.where(accept[:, None], self.evaluate(self.t, self.y), self.f)
@@ -264,7 +277,7 @@ class _RadauRun:
             return torch.full((self.rows,), float(first_step), dtype=torch.float64, device=self.device)
         # Hairer, Norsett & Wanner's starting step (I, II.4), for an error estimator of order 3.
         interval = float((self.times[-1] - self.times[0]).abs())
-        scale = self.atol + self.y.abs() * self.rtol
+        scale = error_scale(self.atol, self.rtol, self.y.abs())
         d0, d1 = rms(self.y / scale).double(), rms(self.f / scale).double()
         h0 = torch.where((d0 < 1e-5) | (d1 < 1e-5), torch.full_like(d0, 1e-6), 0.01 * d0 / d1).clamp(max=interval)
         y1 = self.y + (self.direction * h0).to(self.dtype)[:, None] * self.f

@@ -2,8 +2,10 @@
 
 Forward: ``scipy.integrate.solve_ivp`` on the flattened state in float64 on the
 CPU, with ``jac`` from torch autograd (block-diagonal over the rows of a batched
-``y0``; a user ``options["jac"]`` replaces it). Results come back in ``y0``'s dtype
-and device.
+``y0``; a user ``options["jac"]`` replaces it). ``func`` and the Jacobian are
+evaluated in ``y0``'s dtype and device (float64 for scipy-level accuracy), and
+results come back in them. ``options["max_nfe"]`` bounds the evaluations of ``func``
+(solve_ivp has no step budget of its own).
 
 Gradients: only ``adjoint="backsolve"``. The adjoint ``a' = -J^T a`` runs backwards
 from each output time to the previous one with the same scipy method, using the
@@ -25,13 +27,19 @@ from .jacobian import JacobianSource
 from .registry import Method, MethodInfo, SolveConfig
 from .rowwise import RowwiseField, as_rows
 from .stats import SolveStats
-from .validation import check_numeric_options, gradient_needed
+from .validation import check_numeric_options, check_outputs_finite, gradient_needed
 
 _METHODS = {  # name: (order, options scipy takes, sparse Jacobians)
-    "BDF": (0, ("first_step", "max_step", "jac"), True),
-    "Radau": (5, ("first_step", "max_step", "jac"), True),
-    "LSODA": (0, ("first_step", "max_step", "min_step", "jac"), False),
+    "BDF": (0, ("first_step", "max_step", "jac", "max_nfe"), True),
+    "Radau": (5, ("first_step", "max_step", "jac", "max_nfe"), True),
+    "LSODA": (0, ("first_step", "max_step", "min_step", "jac", "max_nfe"), False),
 }
+# solve_ivp has no step budget; this bound on evaluations of func stands in for one.
+DEFAULT_MAX_NFE = 200_000
+
+
+class _BudgetExhausted(Exception):
+    pass
 _GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(5)
 
 
@@ -47,6 +55,9 @@ class _TorchProblem:
         self.jacobian = JacobianSource(self.field, config.options.get("jac"))
         self.sparse = sparse
         self.method = config.method
+        self.max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE)
+        self.evaluations = 0
+        self.last_time = float(t.detach()[0])
 
     def tensor(self, flat: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(flat, dtype=torch.float64).to(self.device, self.dtype).reshape(self.rows_shape)
@@ -55,6 +66,10 @@ class _TorchProblem:
         return torch.full((self.rows_shape[0],), s, dtype=torch.float64, device=self.device)
 
     def fun(self, s, flat):
+        self.evaluations += 1
+        self.last_time = float(s)
+        if self.evaluations > self.max_nfe:
+            raise _BudgetExhausted()
         with torch.no_grad():
             return self.field(self.times(s), self.tensor(flat)).double().cpu().numpy().ravel()
 
@@ -74,10 +89,21 @@ class _TorchProblem:
         return [torch.zeros_like(x) if g is None else g for g, x in zip(grads, (y, *params))]
 
 
-def _solve(problem: _TorchProblem, fun, jac, y_start, t_span, config: SolveConfig, scipy_method: str):
-    options = {k: v for k, v in config.options.items() if k != "jac"}
-    solution = scipy.integrate.solve_ivp(fun, t_span, y_start, method=scipy_method, rtol=config.rtol,
-                                         atol=config.atol, jac=jac, dense_output=True, **options)
+def _solve(problem: _TorchProblem, fun, jac, y_start, t_span, config: SolveConfig, scipy_method: str,
+           adjoint: bool = False):
+    # The backward solves run over single output intervals: a first step chosen for the
+    # whole forward interval may not fit in them.
+    skip = ("jac", "max_nfe", "first_step") if adjoint else ("jac", "max_nfe")
+    options = {k: v for k, v in config.options.items() if k not in skip}
+    try:
+        solution = scipy.integrate.solve_ivp(fun, t_span, y_start, method=scipy_method, rtol=config.rtol,
+                                             atol=config.atol, jac=jac, dense_output=True, **options)
+    except _BudgetExhausted:
+        raise SolverError(problem.method, problem.last_time,
+                          f"evaluation budget exhausted ({problem.max_nfe} evaluations of func); "
+                          "raise options['max_nfe']") from None
+    except (RuntimeError, np.linalg.LinAlgError) as error:
+        raise SolverError(problem.method, problem.last_time, f"scipy {scipy_method} failed: {error}") from error
     if solution.status != 0:
         raise SolverError(problem.method, float(solution.t[-1]), f"scipy {scipy_method}: {solution.message}")
     return solution
@@ -89,6 +115,7 @@ def _forward(problem, t, config, scipy_method):
                       config, scipy_method)
     ys = solution.sol(times).T  # (T, N)
     ys[0] = _flat(problem, problem.y0_rows)
+    check_outputs_finite(torch.from_numpy(ys), t.detach().cpu(), problem.method)
     stats = SolveStats(nfe=int(solution.nfev), steps=len(solution.t) - 1, rejected=None)
     return solution, ys, stats
 
@@ -125,7 +152,7 @@ class _ScipyAdjoint(torch.autograd.Function):
 
         for i in range(len(times) - 1, 0, -1):
             backward = _solve(problem, adjoint_rhs, adjoint_jac, adjoint, (times[i], times[i - 1]), ctx.config,
-                              ctx.scipy_method)
+                              ctx.scipy_method, adjoint=True)
             if params:
                 _accumulate_parameter_gradients(problem, forward, backward, params, param_grads)
             adjoint = backward.y[:, -1] + grads[i - 1]
@@ -140,9 +167,10 @@ def _accumulate_parameter_gradients(problem, forward, backward, params, param_gr
         for node, weight in zip(_GAUSS_NODES, _GAUSS_WEIGHTS):
             s = middle + half * node
             contributions = problem.vjp(s, forward.sol(s), backward.sol(s), params)[1:]
-            # The backward solve runs from later to earlier times, so |half| is the positive length.
+            # The gradient is the integral in the forward direction, and the backward solve
+            # runs against it: hence the minus sign (whichever way t runs).
             for k, contribution in enumerate(contributions):
-                param_grads[k] += abs(half) * weight * contribution
+                param_grads[k] -= half * weight * contribution
 
 
 def _make(name: str) -> Method:
@@ -150,7 +178,7 @@ def _make(name: str) -> Method:
     method_name = f"scipy:{name}"
 
     def setup(func, y0, t, config):
-        check_numeric_options(method_name, config.options, positive=("first_step", "max_step"),
+        check_numeric_options(method_name, config.options, positive=("first_step", "max_step", "max_nfe"),
                               non_negative=("min_step",))
         problem = _TorchProblem(func, y0, t, config, sparse)
         problem.y0_rows = as_rows(y0)[0]

@@ -36,7 +36,8 @@ def solve(
         t: 1-D tensor (or list) of strictly increasing or strictly decreasing times,
             same dtype and device as ``y0``.
         method: a name from ``node_rl.solvers.available()``.
-        rtol, atol: error tolerances of adaptive methods.
+        rtol, atol: error tolerances of adaptive methods (and the Newton tolerance of
+            the fixed-step implicit ones).
         step_size: largest step of a fixed-step method (each output interval is cut
             into equal steps no longer than this).
         adjoint: ``None`` backpropagates through the solver; ``"backsolve"`` solves the

@@ -264,3 +264,103 @@ def test_radau5_step_budget():
 def test_scipy_failure_is_a_solver_error():
     with pytest.raises(SolverError, match="scipy:BDF: solve stopped at t="):
         node_rl.solve(lambda t, y: y * y, torch.ones(1, dtype=F64), torch.tensor([0.0, 2.0], dtype=F64), "scipy:BDF")
+
+
+# -- regressions found in review -------------------------------------------------------------
+
+def test_radau5_on_a_dense_linspace_output_grid():
+    # Steps that would end a few ulps short of an output are stretched onto it.
+    t = torch.linspace(0.0, 1e5, 100, dtype=F64)
+    ys = node_rl.solve(robertson, torch.tensor(ROBERTSON_Y0, dtype=F64), t, "radau5", rtol=1e-6, atol=1e-10)
+    reference = scipy.integrate.solve_ivp(robertson_numpy, (0.0, 1e5), ROBERTSON_Y0, method="Radau", rtol=1e-10,
+                                          atol=1e-14, t_eval=t.numpy()).y.T
+    assert np.max(np.abs(ys.numpy() - reference) / (np.abs(reference) + 1e-10)) < 1e-3
+
+
+@pytest.mark.parametrize("method", ["scipy:Radau", "scipy:BDF", "radau5", "backward_euler"])
+def test_parameter_gradient_with_decreasing_time(method):
+    # y' = theta y from t=1 back to t=0: y(0) = y(1) exp(-theta), d/dtheta = -y(1) exp(-theta).
+    theta = torch.tensor(0.7, dtype=F64, requires_grad=True)
+    controls = dict(options={"steps": 2000}) if method == "backward_euler" else dict(rtol=1e-10, atol=1e-12)
+    ys = node_rl.solve(lambda t, y: theta * y, torch.ones(1, dtype=F64), torch.tensor([1.0, 0.0], dtype=F64),
+                       method, adjoint="backsolve", adjoint_params=(theta,), **controls)
+    (grad,) = torch.autograd.grad(ys[-1].sum(), (theta,))
+    assert float(grad) == pytest.approx(-math.exp(-0.7), rel=1e-3 if method == "backward_euler" else 1e-7)
+
+
+def test_float32_fixed_step_newton_accepts_corrections_at_the_rounding_floor():
+    field = van_der_pol(20.0)
+    ys = node_rl.solve(field, torch.tensor([2.0, -0.3]), torch.tensor([0.0, 1.0]), "backward_euler",
+                       rtol=1e-3, atol=1e-6, options={"steps": 400})
+    reference = node_rl.solve(field, torch.tensor([2.0, -0.3], dtype=F64), torch.tensor([0.0, 1.0], dtype=F64),
+                              "backward_euler", options={"steps": 400})
+    torch.testing.assert_close(ys[-1].double(), reference[-1], rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["backward_euler", "implicit_midpoint"])
+def test_fixed_step_falls_back_to_full_newton(method):
+    # y' = -k sin(y) with h k = 2: simplified Newton from the tangent guess fails here.
+    ys = node_rl.solve(lambda t, y: -20.0 * torch.sin(y), torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64),
+                       method, options={"steps": 10})
+    assert torch.isfinite(ys).all() and abs(float(ys[-1])) < 1e-2
+
+
+def test_radau5_refuses_a_field_that_is_not_finite_at_the_start():
+    with pytest.raises(SolverError, match="nan or inf at the initial state"):
+        node_rl.solve(lambda t, y: -y / t, torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "radau5")
+
+
+def test_radau5_with_atol_zero_and_a_zero_component():
+    ys = node_rl.solve(lambda t, y: -y, torch.tensor([1.0, 0.0], dtype=F64), torch.tensor([0.0, 1.0], dtype=F64),
+                       "radau5", rtol=1e-8, atol=0.0)
+    torch.testing.assert_close(ys[-1], torch.tensor([math.exp(-1.0), 0.0], dtype=F64), rtol=1e-6, atol=0)
+
+
+def test_radau5_rtol_zero_keeps_a_newton_tolerance():
+    field = van_der_pol(10.0)
+    t = torch.tensor([0.0, 5.0], dtype=F64)
+    reference = node_rl.solve(field, torch.tensor(VAN_DER_POL_Y0, dtype=F64), t, "radau5", rtol=1e-12, atol=1e-14)
+    ys = node_rl.solve(field, torch.tensor(VAN_DER_POL_Y0, dtype=F64), t, "radau5", rtol=0.0, atol=1e-8)
+    assert float((ys[-1] - reference[-1]).abs().max()) < 1e-6
+
+
+def test_scipy_failures_and_budget_are_solver_errors():
+    nan_late = lambda t, y: torch.where(t > 0.3, torch.full_like(y, float("nan")), -y)
+    with pytest.raises(SolverError, match="scipy:LSODA"):
+        node_rl.solve(nan_late, torch.ones(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "scipy:LSODA")
+    with pytest.raises(SolverError, match=r"evaluation budget exhausted \(50 evaluations"):
+        node_rl.solve(robertson, torch.tensor(ROBERTSON_Y0, dtype=F64), torch.tensor([0.0, 1e5], dtype=F64),
+                      "scipy:LSODA", options={"max_nfe": 50})
+    with pytest.raises(SolverError, match="scipy Radau failed: .*singular"):
+        node_rl.solve(lambda t, y: torch.sqrt(y), torch.tensor([0.0, 1.0], dtype=F64),
+                      torch.tensor([0.0, 1.0], dtype=F64), "scipy:Radau")
+
+
+def test_scipy_backsolve_with_a_first_step_longer_than_an_output_interval():
+    theta = torch.tensor(0.7, dtype=F64, requires_grad=True)
+    ys = node_rl.solve(lambda t, y: -theta * y, torch.ones(2, dtype=F64), torch.tensor([0.0, 0.1, 1.0], dtype=F64),
+                       "scipy:Radau", adjoint="backsolve", adjoint_params=(theta,), options={"first_step": 0.5})
+    (grad,) = torch.autograd.grad(ys[-1].sum(), (theta,))
+    assert float(grad) == pytest.approx(-2 * math.exp(-0.7), rel=1e-5)
+
+
+def test_implicit_checkpointing_keeps_the_step_budget():
+    with pytest.raises(SolverError, match="needs 20 steps but max_steps=15"):
+        node_rl.solve(lambda t, y: -y, torch.ones(1, dtype=F64, requires_grad=True), torch.tensor([0.0, 1.0], dtype=F64),
+                      "backward_euler", adjoint="checkpoint", options={"steps": 20, "max_steps": 15})
+
+
+def test_radau5_graph_keeps_no_newton_matrices():
+    # Per step the graph holds the residual's activations, not the (B, 3D, 3D) factorisation.
+    saved = []
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.Tanh(), torch.nn.Linear(16, 8)).double()
+    field = lambda t, y: net(y) - 50.0 * y
+    y0 = torch.randn(4, 8, dtype=F64, requires_grad=True)
+    with torch.autograd.graph.saved_tensors_hooks(lambda x: saved.append(x.numel()) or x, lambda x: x):
+        ys, stats = node_rl.solve(field, y0, torch.tensor([0.0, 1.0], dtype=F64), "radau5", rtol=1e-5, atol=1e-7,
+                                  return_stats=True)
+    newton_matrix = 4 * (3 * 8) ** 2
+    assert sum(saved) / int(stats.steps.max()) < newton_matrix
+    ys[-1].sum().backward()
+    assert y0.grad is not None and all(p.grad is not None for p in net.parameters())
