@@ -144,13 +144,15 @@ def full_newton(field, jacobian, a, grid: StageGrid, y, z0, scale, tol, max_iter
     rows, stages, dim = z0.shape
     z = z0.clone()
     evaluations = 0
+    finite = torch.ones(rows, dtype=torch.bool, device=z.device)
     for k in range(max_iterations):
         stage_states = y.unsqueeze(1) + z
         exact = [jacobian(grid.times[j], stage_states[:, j]) for j in range(stages)]
         lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(a, exact, grid.h.view(-1)))
         g = residual(field, a, grid, y, z)
         evaluations += 2 * stages
-        if bool((info != 0).any()) or not bool(torch.isfinite(g).all()):
+        finite = torch.isfinite(g).reshape(rows, -1).all(dim=1)
+        if bool((info != 0).any()) or not bool(finite.all()):
             break
         correction = -torch.linalg.lu_solve(lu, pivots, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
         z = z + correction
@@ -159,7 +161,6 @@ def full_newton(field, jacobian, a, grid: StageGrid, y, z0, scale, tol, max_iter
             ones = torch.ones(rows, dtype=torch.bool, device=z.device)
             return NewtonResult(z=z, converged=ones, iterations=torch.full_like(norm, k + 1, dtype=torch.long),
                                 rate=torch.full_like(norm, math.nan), evaluations=evaluations, finite=ones)
-    finite = torch.isfinite(z).reshape(rows, -1).all(dim=1)
     return NewtonResult(z=z, converged=torch.zeros(rows, dtype=torch.bool, device=z.device),
                         iterations=torch.full((rows,), max_iterations, dtype=torch.long, device=z.device),
                         rate=torch.full((rows,), math.nan, dtype=scale.dtype, device=z.device),
