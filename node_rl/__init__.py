@@ -1,11 +1,13 @@
 """node-rl: neural ODEs with pluggable solvers, and PPO with neural-ODE policies.
 
 ``node_rl.solve`` is the one-call ODE solver (``node_rl.solvers`` holds the
-registry); the RL side builds on it.
+registry); ``node_rl.LatentODEBlock`` is the encoder -> neural ODE -> decoder
+layer the RL side (``node_rl.adapters``) builds its policies from.
 """
 
+from .latent_ode import LatentODEBlock
 from .solvers import SolverError, solve
 
 __version__ = "0.1.0"
 
-__all__ = ["SolverError", "solve", "__version__"]
+__all__ = ["LatentODEBlock", "SolverError", "solve", "__version__"]

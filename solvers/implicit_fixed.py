@@ -18,7 +18,7 @@ from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, budgeted_steps
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
-from .newton import StageGrid, error_scale, full_newton, iteration_matrix, newton_tolerance, solve_stages
+from .newton import StageGrid, effective_rtol, error_scale, full_newton, iteration_matrix, newton_tolerance, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import all_finite
@@ -34,6 +34,7 @@ class FixedStepImplicit(ImplicitIntegrator):
         rows = y.shape[0]
         times = t.tolist()
         tol = newton_tolerance(config.rtol, y.dtype)
+        rtol = effective_rtol(config.rtol, y.dtype)
         z = None
         jacobian, fresh, lu, lu_h = None, False, None, None
         outputs, records, nfe = [y], [], 0
@@ -42,7 +43,7 @@ class FixedStepImplicit(ImplicitIntegrator):
             h_rows = torch.full((rows,), h, dtype=torch.float64, device=y.device)
             for step in range(n):
                 t_step = torch.full((rows,), times[i] + step * h, dtype=torch.float64, device=y.device)
-                scale = error_scale(config.atol, config.rtol, y.abs())
+                scale = error_scale(config.atol, rtol, y.abs())
                 grid = StageGrid(c, t_step, h_rows, y.dtype)
                 if z is None:
                     z = (h * c.to(y.dtype))[None, :, None] * field(t_step, y)[:, None, :]

@@ -22,13 +22,16 @@ import torch
 MAX_ITERATIONS = 6
 
 
-def newton_tolerance(rtol: float, dtype: torch.dtype) -> float:
-    """How far below the error tolerance the stage equations are solved (RADAU5's choice).
+def effective_rtol(rtol: float, dtype: torch.dtype) -> float:
+    """``rtol``, but at least ``100 eps`` of the dtype (as scipy does): below that, the
+    error and Newton tests would ask for more than the arithmetic can give."""
+    return max(rtol, 100 * torch.finfo(dtype).eps)
 
-    ``rtol`` is taken as at least ``100 eps`` (as scipy does), so that ``rtol=0`` does
-    not switch the tolerance off."""
+
+def newton_tolerance(rtol: float, dtype: torch.dtype) -> float:
+    """How far below the error tolerance the stage equations are solved (RADAU5's choice)."""
     eps = torch.finfo(dtype).eps
-    rtol = max(rtol, 100 * eps)
+    rtol = effective_rtol(rtol, dtype)
     return max(10 * eps / rtol, min(0.03, rtol ** 0.5))
 
 

@@ -29,7 +29,7 @@ from .errors import SolverError
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
 from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_GAMMA, RADAU_IIA_5
-from .newton import MAX_ITERATIONS, StageGrid, error_scale, iteration_matrix, newton_tolerance, rms, solve_stages
+from .newton import MAX_ITERATIONS, StageGrid, effective_rtol, error_scale, iteration_matrix, newton_tolerance, rms, solve_stages
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import check_numeric_options
@@ -78,7 +78,7 @@ class _RadauRun:
         self.dtype, self.device = y.dtype, y.device
         self.times = t.detach().to(torch.float64)
         self.direction = 1.0 if float(self.times[-1]) > float(self.times[0]) else -1.0
-        self.rtol, self.atol = config.rtol, config.atol
+        self.rtol, self.atol = effective_rtol(config.rtol, y.dtype), config.atol
         self.tol = newton_tolerance(config.rtol, y.dtype)
         self.max_step = config.options.get("max_step", math.inf)
         self.max_steps = config.options.get("max_steps", DEFAULT_MAX_STEPS)

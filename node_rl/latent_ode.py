@@ -1,0 +1,123 @@
+"""``LatentODEBlock``: encoder -> neural ODE in a latent space -> decoder (the paper's Fig. 3).
+
+    x --encoder--> h(0) --dh/dt = f_theta(h, t) from 0 to t1--> h(t1) --decoder--> y
+
+The integration goes through ``node_rl.solve``, so any registered method works
+with its own controls: ``steps`` for fixed-step methods, ``rtol``/``atol`` for
+adaptive ones, and an ``adjoint`` mode for the gradients. The statistics of the
+last forward pass are kept (``last_stats``, ``nfe``) for logging.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import nn
+
+from . import solvers
+from .solvers import SolveStats
+
+
+class TimeDependentField(nn.Module):
+    """``f_theta(h, t) = W2 tanh(W1 h + t w + b1) + b2`` (the paper's eq. 10).
+
+    Time enters the hidden layer through its own weight vector ``w``: the same as
+    feeding ``t`` as an extra input column, without building ``[h, t]`` on every
+    evaluation. ``t`` may be 0-d or one time per row (``(B, 1)``, per-sample methods).
+    """
+
+    def __init__(self, latent_dim: int, hidden: int):
+        super().__init__()
+        self.input = nn.Linear(latent_dim, hidden)
+        self.time = nn.Parameter(torch.empty(hidden).uniform_(-1 / math.sqrt(latent_dim), 1 / math.sqrt(latent_dim)))
+        self.output = nn.Linear(hidden, latent_dim)
+
+    def forward(self, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return self.output(torch.tanh(torch.addcmul(self.input(h), t, self.time)))
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+class LatentODEBlock(nn.Module):
+    """Maps ``(B, in_features)`` to ``(B, out_features)`` through a neural ODE in a latent space.
+
+    Args:
+        in_features, out_features: sizes of the input and output rows.
+        latent_dim: size of the latent state ``h`` the ODE evolves.
+        hidden: width of the vector field's hidden layer.
+        method: any name from ``node_rl.solvers.available()``.
+        t1: integration time (from 0).
+        steps: steps of a fixed-step method over ``[0, t1]`` (default 4); not used by
+            adaptive methods, which take ``rtol``/``atol``.
+        adjoint: ``None``, ``"backsolve"`` or ``"checkpoint"`` (see ``node_rl.solve``).
+        options: further method options, passed to ``node_rl.solve``.
+        reconstruction: add a head mapping ``h(t1)`` back to the input, for an
+            autoencoder loss (``reconstruction_loss``).
+    """
+
+    def __init__(self, in_features: int, out_features: int, *, latent_dim: int, hidden: int, method: str = "rk4",
+                 t1: float = 1.0, steps: Optional[int] = None, adjoint: Optional[str] = None, rtol: float = 1e-3,
+                 atol: float = 1e-4, options: Optional[dict] = None, reconstruction: bool = False):
+        super().__init__()
+        for name, value in (("in_features", in_features), ("out_features", out_features), ("latent_dim", latent_dim),
+                            ("hidden", hidden)):
+            _positive_int(name, value)
+        info = solvers.info(method)  # ValueError listing the methods for an unknown name
+        if not (isinstance(t1, (int, float)) and math.isfinite(t1) and t1 > 0):
+            raise ValueError(f"t1 must be a positive finite number, got {t1!r}")
+        if info.adaptive and steps is not None:
+            raise ValueError(f"steps applies to fixed-step methods; {method} is adaptive: use rtol/atol")
+        options = dict(options or {})
+        if not info.adaptive:
+            options.setdefault("steps", _positive_int("steps", 4 if steps is None else steps))
+        self.method, self.t1, self.adjoint = method, float(t1), adjoint
+        self.solve_kwargs = dict(rtol=rtol, atol=atol, options=options) if info.adaptive else dict(options=options)
+        self.encoder = nn.Sequential(nn.Linear(in_features, latent_dim), nn.Tanh())
+        self.field = TimeDependentField(latent_dim, hidden)
+        self.decoder = nn.Sequential(nn.Linear(latent_dim, out_features), nn.Tanh())
+        self.reconstruction = nn.Linear(latent_dim, in_features) if reconstruction else None
+        self.register_buffer("times", torch.tensor([0.0, self.t1]), persistent=False)
+        self.last_stats: Optional[SolveStats] = None
+        self._last = (None, None)  # (input, h(t1)) of the last forward pass
+
+    def integrate(self, h0: torch.Tensor) -> torch.Tensor:
+        """``h(t1)`` from ``h(0)``."""
+        times = self.times if self.times.dtype == h0.dtype else self.times.to(h0.dtype)
+        ys, self.last_stats = solvers.solve(self.field, h0, times, self.method, adjoint=self.adjoint,
+                                            return_stats=True, **self.solve_kwargs)
+        return ys[-1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2:
+            raise ValueError(f"LatentODEBlock takes (batch, in_features) inputs, got shape {tuple(x.shape)}")
+        latent = self.integrate(self.encoder(x))
+        self._last = (x, latent)
+        return self.decoder(latent)
+
+    def reconstruction_loss(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the input rebuilt from ``h(t1)``; reuses the last forward pass on ``x``."""
+        if self.reconstruction is None:
+            raise ValueError("this block has no reconstruction head; build it with reconstruction=True")
+        last_input, latent = self._last
+        if last_input is not x:
+            latent = self.integrate(self.encoder(x))
+        return torch.mean((self.reconstruction(latent) - x) ** 2)
+
+    @property
+    def nfe(self) -> float:
+        """Vector-field evaluations of the last forward pass (mean over rows for per-sample methods)."""
+        if self.last_stats is None or self.last_stats.nfe is None:
+            return float("nan")
+        nfe = self.last_stats.nfe
+        return float(nfe.float().mean()) if isinstance(nfe, torch.Tensor) else float(nfe)
+
+    def extra_repr(self) -> str:
+        controls = ", ".join(f"{k}={v}" for k, v in self.solve_kwargs.items() if k != "options")
+        return f"method={self.method!r}, t1={self.t1}, options={self.solve_kwargs['options']}" + (
+            f", {controls}" if controls else "") + (f", adjoint={self.adjoint!r}" if self.adjoint else "")
