@@ -1,0 +1,138 @@
+"""``ActorCritic``: PPO's policy and value networks for any supported Gymnasium spaces.
+
+Two torsos:
+
+- ``"mlp"``, the PPO baseline as in CleanRL: separate actor and critic networks,
+  each two tanh layers of ``hidden`` units, orthogonal initialisation (gain sqrt(2),
+  0.01 for the actor's output, 1 for the critic's);
+- ``"node"``, the paper's Continuum architecture (its Fig. 3): one
+  ``LatentODEBlock`` (encoder -> neural ODE -> decoder to ``hidden`` features)
+  shared by a linear actor head and a linear critic head; ``shared=False`` gives
+  the actor and the critic a block each.
+
+Inputs are flattened observation rows (``adapters.spaces``); the action
+distribution comes from the action space (``adapters.distributions``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+from ..latent_ode import LatentODEBlock
+from .distributions import ActionHead, action_head
+from .spaces import observation_size
+
+TORSOS = ("mlp", "node")
+
+
+def layer_init(layer: nn.Linear, gain: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+def mlp(in_features: int, hidden: int, out_features: int, out_gain: float) -> nn.Sequential:
+    return nn.Sequential(layer_init(nn.Linear(in_features, hidden)), nn.Tanh(),
+                         layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+                         layer_init(nn.Linear(hidden, out_features), gain=out_gain))
+
+
+class ActorCritic(nn.Module):
+    """Actor and critic over flattened observations.
+
+    Use ``ActorCritic.from_spaces``; the constructor takes the parts.
+    """
+
+    def __init__(self, head: ActionHead, actor: nn.Module, critic: nn.Module,
+                 shared_torso: Optional[nn.Module] = None):
+        super().__init__()
+        self.head = head
+        self.actor = actor  # features (or observations) -> distribution parameters
+        self.critic = critic  # features (or observations) -> value
+        self.shared_torso = shared_torso  # run once for both when set
+
+    @classmethod
+    def from_spaces(cls, observation_space: spaces.Space, action_space: spaces.Space, torso: str = "mlp", *,
+                    hidden: int = 64, latent_dim: int = 16, ode_hidden: int = 64, method: str = "rk4",
+                    steps: Optional[int] = None, t1: float = 1.0, adjoint: Optional[str] = None, rtol: float = 1e-3,
+                    atol: float = 1e-4, shared: bool = True, reconstruction: bool = False) -> "ActorCritic":
+        """Builds the networks for these spaces.
+
+        Args:
+            torso: ``"mlp"`` (PPO baseline) or ``"node"`` (LatentODEBlock torso).
+            hidden: width of the MLP layers, and the number of features the ODE block decodes to.
+            latent_dim, ode_hidden, method, steps, t1, adjoint, rtol, atol: the ``LatentODEBlock``'s
+                settings (``node`` torso only).
+            shared: one block for actor and critic (the paper's Fig. 3) or one each.
+            reconstruction: give the block(s) a reconstruction head for an autoencoder loss.
+        """
+        if torso not in TORSOS:
+            raise ValueError(f"torso must be one of {list(TORSOS)}, got {torso!r}")
+        obs_size = observation_size(observation_space)  # ValueError for unsupported spaces
+        head = action_head(action_space)
+        if torso == "mlp":
+            return cls(head, mlp(obs_size, hidden, head.param_size, 0.01), mlp(obs_size, hidden, 1, 1.0))
+
+        def block():
+            made = LatentODEBlock(obs_size, hidden, latent_dim=latent_dim, hidden=ode_hidden, method=method,
+                                  steps=steps, t1=t1, adjoint=adjoint, rtol=rtol, atol=atol,
+                                  reconstruction=reconstruction)
+            for layer in (made.encoder[0], made.decoder[0]):
+                layer_init(layer)
+            return made
+
+        actor_head = layer_init(nn.Linear(hidden, head.param_size), gain=0.01)
+        critic_head = layer_init(nn.Linear(hidden, 1), gain=1.0)
+        if shared:
+            return cls(head, actor_head, critic_head, shared_torso=block())
+        return cls(head, nn.Sequential(block(), actor_head), nn.Sequential(block(), critic_head))
+
+    # -- the two heads ---------------------------------------------------------------------
+
+    def _inputs(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs if self.shared_torso is None else self.shared_torso(obs)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        """State values, shape ``(B,)``."""
+        return self.critic(self._inputs(obs)).squeeze(-1)
+
+    def get_action_and_value(self, obs: torch.Tensor, action: Optional[torch.Tensor] = None):
+        """``(action, log_prob, entropy, value)``; samples an action unless one is given (for the PPO loss)."""
+        inputs = self._inputs(obs)
+        params = self.actor(inputs)
+        if action is None:
+            action = self.head.sample(params)
+        return action, self.head.log_prob(params, action), self.head.entropy(params), self.critic(inputs).squeeze(-1)
+
+    def act_deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The most likely action (for evaluation)."""
+        return self.head.mode(self.actor(self._inputs(obs)))
+
+    def to_env(self, action: torch.Tensor) -> np.ndarray:
+        """A batch of actions as the vectorized environment takes them (Box actions clipped to the bounds)."""
+        return self.head.to_env(action)
+
+    # -- neural-ODE bookkeeping ------------------------------------------------------------
+
+    @property
+    def ode_blocks(self) -> list[LatentODEBlock]:
+        return [m for m in self.modules() if isinstance(m, LatentODEBlock)]
+
+    @property
+    def ode_nfe(self) -> float:
+        """Vector-field evaluations of the last forward pass, summed over the blocks (nan for an MLP torso)."""
+        blocks = self.ode_blocks
+        return sum(b.nfe for b in blocks) if blocks else float("nan")
+
+    def reconstruction_loss(self, obs: torch.Tensor) -> torch.Tensor:
+        """The blocks' autoencoder loss on ``obs`` (built with ``reconstruction=True``)."""
+        blocks = self.ode_blocks
+        if not blocks:
+            raise ValueError("the MLP torso has no reconstruction loss; use torso='node' with reconstruction=True")
+        return sum(b.reconstruction_loss(obs) for b in blocks) / len(blocks)
