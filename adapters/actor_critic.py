@@ -107,7 +107,8 @@ class ActorCritic(nn.Module):
         inputs = self._inputs(obs)
         params = self.actor(inputs)
         if action is None:
-            action = self.head.sample(params)
+            # An action is data, not a function of the parameters (its log-probability is).
+            action = self.head.sample(params.detach())
         return action, self.head.log_prob(params, action), self.head.entropy(params), self.critic(inputs).squeeze(-1)
 
     def act_deterministic(self, obs: torch.Tensor) -> torch.Tensor:

@@ -90,7 +90,7 @@ class CategoricalHead(ActionHead):
         return params.argmax(-1)
 
     def to_env(self, action):
-        return action.cpu().numpy().astype(np.int64) + self.start
+        return action.detach().cpu().numpy().astype(np.int64) + self.start
 
 
 class DiagGaussianHead(ActionHead):
@@ -105,7 +105,7 @@ class DiagGaussianHead(ActionHead):
         self.low, self.high, self.dtype = low, high, space.dtype
 
     def sample(self, params):
-        return params + torch.randn_like(params) * self.log_std.exp()
+        return params + torch.randn_like(params) * self.log_std.detach().exp()
 
     def log_prob(self, params, action):
         z = (action - params) * torch.exp(-self.log_std)
@@ -147,7 +147,7 @@ class MultiCategoricalHead(ActionHead):
         return torch.stack([logits.argmax(-1) for logits in self._split(params)], dim=-1)
 
     def to_env(self, action):
-        values = action.cpu().numpy().astype(np.int64) + self.start
+        values = action.detach().cpu().numpy().astype(np.int64) + self.start
         return values.reshape(action.shape[0], *self.shape)
 
 
@@ -172,7 +172,7 @@ class BernoulliHead(ActionHead):
         return (params > 0).to(params.dtype)
 
     def to_env(self, action):
-        return action.cpu().numpy().astype(np.int8).reshape(action.shape[0], *self.shape)
+        return action.detach().cpu().numpy().astype(np.int8).reshape(action.shape[0], *self.shape)
 
 
 def action_head(space: spaces.Space) -> ActionHead:

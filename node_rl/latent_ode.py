@@ -17,7 +17,9 @@ import torch
 from torch import nn
 
 from . import solvers
-from .solvers import SolveStats
+from .solvers import SolveConfig, SolveStats, registry
+from .solvers.solve import run_final
+from .solvers.validation import check_adjoint, check_options, check_step_controls, check_tolerances
 
 
 class TimeDependentField(nn.Module):
@@ -42,6 +44,18 @@ def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}")
     return value
+
+
+class _LastPass:
+    """What the last forward pass leaves behind: its stats, input and ``h(t1)``.
+
+    A plain object, so that recording them costs an attribute store rather than an
+    ``nn.Module.__setattr__``."""
+
+    def __init__(self):
+        self.stats: Optional[SolveStats] = None
+        self.input = None
+        self.latent = None
 
 
 class LatentODEBlock(nn.Module):
@@ -77,37 +91,49 @@ class LatentODEBlock(nn.Module):
         if not info.adaptive:
             options.setdefault("steps", _positive_int("steps", 4 if steps is None else steps))
         self.method, self.t1, self.adjoint = method, float(t1), adjoint
-        self.solve_kwargs = dict(rtol=rtol, atol=atol, options=options) if info.adaptive else dict(options=options)
+        # The request is checked here once, like node_rl.solve would on every call;
+        # forward passes then go straight to the integrator.
+        options = check_options(info, options)
+        check_tolerances(info, rtol, atol)
+        check_step_controls(info, None, options)
+        check_adjoint(info, adjoint, nn.Module(), None)
+        self._method = registry.get(method)
+        self._config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=None, options=options)
         self.encoder = nn.Sequential(nn.Linear(in_features, latent_dim), nn.Tanh())
         self.field = TimeDependentField(latent_dim, hidden)
         self.decoder = nn.Sequential(nn.Linear(latent_dim, out_features), nn.Tanh())
         self.reconstruction = nn.Linear(latent_dim, in_features) if reconstruction else None
         self.register_buffer("times", torch.tensor([0.0, self.t1]), persistent=False)
-        self.last_stats: Optional[SolveStats] = None
-        self._last = (None, None)  # (input, h(t1)) of the last forward pass
+        self._last_pass = _LastPass()
 
     def integrate(self, h0: torch.Tensor) -> torch.Tensor:
         """``h(t1)`` from ``h(0)``."""
         times = self.times if self.times.dtype == h0.dtype else self.times.to(h0.dtype)
-        ys, self.last_stats = solvers.solve(self.field, h0, times, self.method, adjoint=self.adjoint,
-                                            return_stats=True, **self.solve_kwargs)
-        return ys[-1]
+        params = tuple(p for p in self.field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
+        latent, self._last_pass.stats = run_final(self._method, self.field, h0, times, self._config, self.adjoint,
+                                                  params)
+        return latent
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2:
             raise ValueError(f"LatentODEBlock takes (batch, in_features) inputs, got shape {tuple(x.shape)}")
         latent = self.integrate(self.encoder(x))
-        self._last = (x, latent)
+        self._last_pass.input, self._last_pass.latent = x, latent
         return self.decoder(latent)
 
     def reconstruction_loss(self, x: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the input rebuilt from ``h(t1)``; reuses the last forward pass on ``x``."""
         if self.reconstruction is None:
             raise ValueError("this block has no reconstruction head; build it with reconstruction=True")
-        last_input, latent = self._last
-        if last_input is not x:
+        latent = self._last_pass.latent
+        if self._last_pass.input is not x:
             latent = self.integrate(self.encoder(x))
         return torch.mean((self.reconstruction(latent) - x) ** 2)
+
+    @property
+    def last_stats(self) -> Optional[SolveStats]:
+        """``SolveStats`` of the last forward pass (None before the first)."""
+        return self._last_pass.stats
 
     @property
     def nfe(self) -> float:
@@ -118,6 +144,7 @@ class LatentODEBlock(nn.Module):
         return float(nfe.float().mean()) if isinstance(nfe, torch.Tensor) else float(nfe)
 
     def extra_repr(self) -> str:
-        controls = ", ".join(f"{k}={v}" for k, v in self.solve_kwargs.items() if k != "options")
-        return f"method={self.method!r}, t1={self.t1}, options={self.solve_kwargs['options']}" + (
-            f", {controls}" if controls else "") + (f", adjoint={self.adjoint!r}" if self.adjoint else "")
+        config = self._config
+        controls = f", rtol={config.rtol}, atol={config.atol}" if self._method.info.adaptive else ""
+        return (f"method={self.method!r}, t1={self.t1}, options={config.options}{controls}"
+                + (f", adjoint={self.adjoint!r}" if self.adjoint else ""))

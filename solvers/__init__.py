@@ -33,7 +33,8 @@ def _register_builtin_methods() -> None:
         stepper = FixedGridRK(tableau)
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False,
                                  options=FIXED_GRID_OPTIONS, description=description)
-        _registry.add(_registry.Method(info=info_record, integrate=stepper, split=split_fixed_grid))
+        _registry.add(_registry.Method(info=info_record, integrate=stepper, split=split_fixed_grid,
+                                       final=stepper.final))
     for method in (_torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods()
                    + _scipy_backend.methods()):
         _registry.add(method)

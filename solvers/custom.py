@@ -53,7 +53,8 @@ def register(
         info = MethodInfo(name=name, backend="user", order=tableau.order, adaptive=False,
                           options=FIXED_GRID_OPTIONS + tuple(o for o in options if o not in FIXED_GRID_OPTIONS),
                           description=description or f"user explicit Runge-Kutta, {tableau.stages} stages")
-        method = Method(info=info, integrate=stepper, split=split_fixed_grid)
+        method = Method(info=info, integrate=stepper, split=split_fixed_grid,
+                                       final=stepper.final)
     else:
         if not callable(integrate):
             raise TypeError(f"integrate must be callable as integrate(func, y0, t, config), got {type(integrate).__name__}")

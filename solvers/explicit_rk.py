@@ -85,11 +85,22 @@ class FixedGridRK:
         self._stage_terms = [[(j, float(a)) for j, a in enumerate(row) if a != 0] for row in tableau.a]
         self._weight_terms = [(j, float(b)) for j, b in enumerate(tableau.b) if b != 0]
         self._nodes = tuple(float(c) for c in tableau.c)
+        self._grids: dict = {}
+        self._plans: dict = {}
 
     def __call__(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
+        outputs, stats = self._run(func, y0, t, config, keep_outputs=True)
+        return torch.stack(outputs), stats
+
+    def final(self, func, y0: torch.Tensor, t: torch.Tensor, config: SolveConfig):
+        """The state at ``t[-1]`` only: no output stack (``Method.final``)."""
+        outputs, stats = self._run(func, y0, t, config, keep_outputs=False)
+        return outputs[-1], stats
+
+    def _run(self, func, y0, t, config, keep_outputs):
         times = t.tolist()
-        counts = budgeted_steps(times, config)
-        ys = [y0]
+        counts, stats = self._plan_and_stats(times, config)
+        outputs = [y0]
         y = y0
         for i, n in enumerate(counts):
             y_start = y
@@ -98,17 +109,28 @@ class FixedGridRK:
             # the failing step is located only when something went wrong.
             if not all_finite(y):
                 self._raise_non_finite(func, y_start, times[i], times[i + 1], n, t, config.method)
-            ys.append(y)
-        stats = SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
-        return torch.stack(ys), stats
+            if keep_outputs:
+                outputs.append(y)
+        if not keep_outputs:
+            outputs = [y]
+        return outputs, stats
+
+    def _plan_and_stats(self, times, config):
+        """Steps per interval and the (known in advance) statistics, kept per request."""
+        key = (tuple(times), config.step_size, config.options.get("steps"), config.options.get("max_steps"))
+        plan = self._plans.get(key)
+        if plan is None:
+            counts = budgeted_steps(times, config)
+            plan = counts, SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
+            if len(self._plans) >= 64:
+                self._plans.clear()
+            self._plans[key] = plan
+        return plan
 
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
-        h = (tb - ta) / n
-        # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
-        later_stages = [_plan(terms, h) for terms in self._stage_terms[1:]]
-        weights = _plan(self._weight_terms, h)
-        times = iter(_stage_times(ta, tb, n, self._nodes, like.dtype, like.device))
+        stage_times, later_stages, weights = self._grid(ta, tb, n, like.dtype, like.device)
+        times = iter(stage_times)
         for step in range(n):
             k = [func(next(times), y)]
             if check_first and step == 0:
@@ -117,6 +139,21 @@ class FixedGridRK:
                 k.append(func(next(times), _combine(y, k, plan)))
             y = _combine(y, k, weights)
         return y
+
+    def _grid(self, ta, tb, n, dtype, device):
+        """Stage times and step-scaled coefficients of one interval, kept for the next solve
+        of the same grid (a neural ODE solves the same one on every forward pass)."""
+        key = (ta, tb, n, dtype, device)
+        grid = self._grids.get(key)
+        if grid is None:
+            h = (tb - ta) / n
+            # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
+            grid = (_stage_times(ta, tb, n, self._nodes, dtype, device),
+                    [_plan(terms, h) for terms in self._stage_terms[1:]], _plan(self._weight_terms, h))
+            if len(self._grids) >= 64:
+                self._grids.clear()
+            self._grids[key] = grid
+        return grid
 
     def _raise_non_finite(self, func, y, ta, tb, n, like, method):
         h = (tb - ta) / n

@@ -77,6 +77,9 @@ class Method:
     # (ta, tb, config) pieces whose solves chain to the solve of that interval
     # (fixed grids split between steps). Without it, each interval is one piece.
     split: Optional[Callable] = None
+    # final(func, y0, t, config) -> (y at t[-1], stats): the last state only, for callers
+    # that need nothing else (LatentODEBlock); None means integrate(...)[0][-1].
+    final: Optional[Callable] = None
 
 
 _METHODS: dict[str, Method] = {}

@@ -8,7 +8,7 @@ import torch
 
 from . import registry
 from .adjoint import backsolve, checkpointed
-from .registry import SolveConfig
+from .registry import Method, SolveConfig
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
 
@@ -67,11 +67,25 @@ def solve(
     params = check_adjoint(info, adjoint, func, adjoint_params)
     check_time_gradient(info, adjoint, t)
     config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
-
-    if adjoint == "backsolve":
-        ys, stats = backsolve(chosen, func, y0, t, config, params)
-    elif adjoint == "checkpoint":
-        ys, stats = checkpointed(chosen, func, y0, t, config)
-    else:
-        ys, stats = chosen.integrate(func, y0, t, config)
+    ys, stats = run_checked(chosen, func, y0, t, config, adjoint, params)
     return (ys, stats) if return_stats else ys
+
+
+def run_final(method: Method, func, y0, t, config: SolveConfig, adjoint, params):
+    """Like ``run_checked``, but only the state at ``t[-1]``: ``(y, stats)``."""
+    if adjoint is None and method.final is not None:
+        return method.final(func, y0, t, config)
+    ys, stats = run_checked(method, func, y0, t, config, adjoint, params)
+    return ys[-1], stats
+
+
+def run_checked(method: Method, func, y0, t, config: SolveConfig, adjoint, params):
+    """The solve itself, for a request already checked; ``(ys, stats)``.
+
+    Callers that check once and solve many times (``LatentODEBlock``) come in here.
+    """
+    if adjoint == "backsolve":
+        return backsolve(method, func, y0, t, config, params)
+    if adjoint == "checkpoint":
+        return checkpointed(method, func, y0, t, config)
+    return method.integrate(func, y0, t, config)

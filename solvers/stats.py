@@ -10,7 +10,7 @@ import torch
 Count = Union[int, torch.Tensor, None]
 
 
-@dataclass
+@dataclass(frozen=True)
 class SolveStats:
     """How much work a solve did.
 

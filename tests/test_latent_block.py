@@ -1,0 +1,79 @@
+import pytest
+import torch
+
+import node_rl
+from node_rl import LatentODEBlock
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4", "dopri5", "torchode:tsit5", "radau5", "backward_euler"])
+@pytest.mark.parametrize("adjoint", [None, "backsolve", "checkpoint"])
+def test_block_runs_forward_and_backward_with_any_kind_of_method(method, adjoint):
+    torch.manual_seed(0)
+    block = LatentODEBlock(10, 32, latent_dim=8, hidden=16, method=method, adjoint=adjoint)
+    x = torch.randn(6, 10)
+    y = block(x)
+    assert y.shape == (6, 32) and torch.isfinite(y).all()
+    y.pow(2).mean().backward()
+    for name, parameter in block.named_parameters():
+        assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
+    assert block.nfe >= 1
+
+
+def test_block_output_is_the_solution_of_its_latent_ode():
+    torch.manual_seed(0)
+    block = LatentODEBlock(4, 3, latent_dim=5, hidden=7, method="rk4", steps=8, t1=0.5)
+    x = torch.randn(2, 4, dtype=torch.float64)
+    block = block.double()
+    h0 = block.encoder(x)
+    reference = node_rl.solve(block.field, h0, torch.tensor([0.0, 0.5], dtype=torch.float64), "dopri5",
+                              rtol=1e-10, atol=1e-12)[-1]
+    torch.testing.assert_close(block(x), block.decoder(reference), rtol=1e-6, atol=1e-7)
+    assert block.last_stats.steps == 8 and block.nfe == 32
+
+
+def test_field_depends_on_time():
+    torch.manual_seed(0)
+    block = LatentODEBlock(3, 3, latent_dim=4, hidden=8)
+    h = torch.randn(2, 4)
+    assert not torch.allclose(block.field(torch.tensor(0.0), h), block.field(torch.tensor(1.0), h))
+    # One time per row (per-sample methods) broadcasts the same way.
+    per_row = block.field(torch.tensor([[0.0], [1.0]]), h)
+    torch.testing.assert_close(per_row[1], block.field(torch.tensor(1.0), h)[1])
+
+
+def test_reconstruction_loss_trains_the_encoder():
+    torch.manual_seed(0)
+    block = LatentODEBlock(6, 4, latent_dim=3, hidden=8, reconstruction=True)
+    x = torch.randn(5, 6)
+    block(x)
+    loss = block.reconstruction_loss(x)
+    loss.backward()
+    assert loss.item() > 0 and block.encoder[0].weight.grad is not None
+    assert block.reconstruction.weight.grad is not None
+    with pytest.raises(ValueError, match="reconstruction=True"):
+        LatentODEBlock(6, 4, latent_dim=3, hidden=8).reconstruction_loss(x)
+
+
+def test_per_sample_methods_report_the_mean_nfe():
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="torchode:dopri5")
+    block(torch.randn(7, 3))
+    assert block.last_stats.nfe.shape == (7,)
+    assert block.nfe == pytest.approx(float(block.last_stats.nfe.float().mean()))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(method="rk5"), "unknown method 'rk5'"),
+    (dict(method="dopri5", steps=4), "steps applies to fixed-step methods"),
+    (dict(steps=0), "steps must be a positive int"),
+    (dict(latent_dim=0), "latent_dim must be a positive int"),
+    (dict(t1=-1.0), "t1 must be a positive finite number"),
+])
+def test_bad_block_arguments(kwargs, message):
+    arguments = dict(latent_dim=4, hidden=8) | kwargs
+    with pytest.raises(ValueError, match=message):
+        LatentODEBlock(3, 2, **arguments)
+
+
+def test_block_refuses_inputs_that_are_not_rows():
+    with pytest.raises(ValueError, match=r"\(batch, in_features\)"):
+        LatentODEBlock(3, 2, latent_dim=4, hidden=8)(torch.randn(3))
