@@ -127,7 +127,10 @@ class ActorCritic(nn.Module):
 
     @property
     def ode_nfe(self) -> float:
-        """Vector-field evaluations of the last forward pass, summed over the blocks (nan for an MLP torso)."""
+        """Vector-field evaluations of each block's last forward pass, summed (nan for an MLP torso).
+
+        With separate actor and critic blocks the two counts may come from different
+        calls (``get_value`` runs only the critic's); ``get_action_and_value`` runs both."""
         blocks = self.ode_blocks
         return sum(b.nfe for b in blocks) if blocks else float("nan")
 

@@ -68,20 +68,21 @@ def _categorical_entropy(logits):
 
 
 def _categorical_sample(logits):
-    return torch.multinomial(F.softmax(logits, dim=-1), 1).squeeze(-1)
+    probabilities = F.softmax(logits.detach(), dim=-1)
+    return torch.multinomial(probabilities.reshape(-1, logits.shape[-1]), 1).reshape(logits.shape[:-1])
 
 
 class CategoricalHead(ActionHead):
     def __init__(self, space: spaces.Discrete):
         super().__init__()
-        self.n, self.start = int(space.n), int(space.start)
+        self.n, self.start, self.dtype = int(space.n), int(space.start), space.dtype
         self.param_size, self.action_shape = self.n, ()
 
     def sample(self, params):
         return _categorical_sample(params)
 
     def log_prob(self, params, action):
-        return _categorical_log_prob(params, action.long())
+        return _categorical_log_prob(params, action.reshape(params.shape[:-1]).long())
 
     def entropy(self, params):
         return _categorical_entropy(params)
@@ -90,7 +91,7 @@ class CategoricalHead(ActionHead):
         return params.argmax(-1)
 
     def to_env(self, action):
-        return action.detach().cpu().numpy().astype(np.int64) + self.start
+        return (action.detach().cpu().numpy().astype(np.int64) + self.start).astype(self.dtype)
 
 
 class DiagGaussianHead(ActionHead):
@@ -105,21 +106,26 @@ class DiagGaussianHead(ActionHead):
         self.low, self.high, self.dtype = low, high, space.dtype
 
     def sample(self, params):
+        params = params.detach()
         return params + torch.randn_like(params) * self.log_std.detach().exp()
 
     def log_prob(self, params, action):
-        z = (action - params) * torch.exp(-self.log_std)
+        # Actions may come back in the space's own shape (a rollout buffer's); score them flat.
+        z = (action.reshape(params.shape) - params) * torch.exp(-self.log_std)
         return (-0.5 * z * z - self.log_std - _HALF_LOG_TWO_PI).sum(-1)
 
     def entropy(self, params):
         per_dim = 0.5 + _HALF_LOG_TWO_PI + self.log_std
-        return per_dim.sum().expand(params.shape[0])
+        return per_dim.sum().expand(params.shape[:-1])
 
     def mode(self, params):
         return params
 
     def to_env(self, action):
-        values = np.clip(action.detach().cpu().numpy().astype(np.float64), self.low, self.high)
+        values = np.clip(action.detach().cpu().numpy().reshape(action.shape[0], -1).astype(np.float64),
+                         self.low, self.high)
+        if np.issubdtype(self.dtype, np.integer):
+            values = np.rint(values)
         return values.reshape(action.shape[0], *self.shape).astype(self.dtype)
 
 
@@ -129,15 +135,17 @@ class MultiCategoricalHead(ActionHead):
         self.shape = tuple(space.nvec.shape)
         self.nvec = [int(n) for n in space.nvec.reshape(-1)]
         self.start = np.asarray(space.start).reshape(-1).astype(np.int64)
+        self.dtype = space.dtype
         self.param_size, self.action_shape = sum(self.nvec), (len(self.nvec),)
 
     def _split(self, params):
         return torch.split(params, self.nvec, dim=-1)
 
     def sample(self, params):
-        return torch.stack([_categorical_sample(logits) for logits in self._split(params)], dim=-1)
+        return torch.stack([_categorical_sample(logits) for logits in self._split(params.detach())], dim=-1)
 
     def log_prob(self, params, action):
+        action = action.reshape(*params.shape[:-1], len(self.nvec))
         return sum(_categorical_log_prob(logits, action[..., i].long()) for i, logits in enumerate(self._split(params)))
 
     def entropy(self, params):
@@ -147,22 +155,24 @@ class MultiCategoricalHead(ActionHead):
         return torch.stack([logits.argmax(-1) for logits in self._split(params)], dim=-1)
 
     def to_env(self, action):
-        values = action.detach().cpu().numpy().astype(np.int64) + self.start
-        return values.reshape(action.shape[0], *self.shape)
+        values = action.detach().cpu().numpy().reshape(action.shape[0], -1).astype(np.int64) + self.start
+        return values.reshape(action.shape[0], *self.shape).astype(self.dtype)
 
 
 class BernoulliHead(ActionHead):
     def __init__(self, space: spaces.MultiBinary):
         super().__init__()
         self.shape = tuple(np.atleast_1d(space.n)) if not isinstance(space.n, int) else (space.n,)
+        self.dtype = space.dtype
         size = int(np.prod(self.shape))
         self.param_size, self.action_shape = size, (size,)
 
     def sample(self, params):
-        return torch.bernoulli(torch.sigmoid(params))
+        return torch.bernoulli(torch.sigmoid(params.detach()))
 
     def log_prob(self, params, action):
-        return -F.binary_cross_entropy_with_logits(params, action.to(params.dtype), reduction="none").sum(-1)
+        action = action.reshape(params.shape).to(params.dtype)
+        return -F.binary_cross_entropy_with_logits(params, action, reduction="none").sum(-1)
 
     def entropy(self, params):
         p = torch.sigmoid(params)
@@ -172,7 +182,7 @@ class BernoulliHead(ActionHead):
         return (params > 0).to(params.dtype)
 
     def to_env(self, action):
-        return action.detach().cpu().numpy().astype(np.int8).reshape(action.shape[0], *self.shape)
+        return action.detach().cpu().numpy().astype(self.dtype).reshape(action.shape[0], *self.shape)
 
 
 def action_head(space: spaces.Space) -> ActionHead:

@@ -52,7 +52,8 @@ def main(argv=None) -> int:
     print(f"machine: {platform.machine()} {platform.system()}, python {platform.python_version()}, torch "
           f"{torch.__version__}, threads {torch.get_num_threads()}")
     print(f"LatentODEBlock({IN} -> {OUT}, latent {LATENT}, hidden {HIDDEN}, rk4 x {STEPS} steps), batch {BATCH}")
-    print(f"median ms per call (no grad): bare parts {min(seconds['bare']) * 1e3:.3f}, block {min(seconds['block']) * 1e3:.3f}")
+    print(f"fastest ms per call (no grad): bare parts {min(seconds['bare']) * 1e3:.3f}, "
+          f"block {min(seconds['block']) * 1e3:.3f}")
     met = forward <= 1.25
     print(f"{'measure':52s} {'ratio':>7s}  {'target':>7s}  met")
     print(f"{'block forward / encoder + 16 f-evals + decoder':52s} {forward:7.3f}  {'<= 1.25':>7s}  {'yes' if met else 'NO'}")

@@ -47,15 +47,31 @@ def _positive_int(name: str, value) -> int:
 
 
 class _LastPass:
-    """What the last forward pass leaves behind: its stats, input and ``h(t1)``.
+    """What the last forward pass leaves behind: its stats and, for the reconstruction
+    loss, its input and ``h(t1)`` with what they depended on.
 
-    A plain object, so that recording them costs an attribute store rather than an
-    ``nn.Module.__setattr__``."""
+    A plain object, so that recording costs attribute stores rather than
+    ``nn.Module.__setattr__`` calls."""
 
     def __init__(self):
         self.stats: Optional[SolveStats] = None
-        self.input = None
         self.latent = None
+        self._key = None
+
+    @staticmethod
+    def _key_of(x, block):
+        return id(x), x._version, tuple(p._version for p in block.parameters()), torch.is_grad_enabled()
+
+    def remember(self, x, latent, block):
+        self.latent, self._key = latent, self._key_of(x, block)
+
+    def latent_for(self, x, block):
+        """The remembered latent if it was computed from this ``x`` as it is now, else None."""
+        if self.latent is None or self._key != self._key_of(x, block):
+            return None
+        if self.latent.is_inference() or (torch.is_grad_enabled() and not self.latent.requires_grad):
+            return None
+        return self.latent
 
 
 class LatentODEBlock(nn.Module):
@@ -88,45 +104,81 @@ class LatentODEBlock(nn.Module):
         if info.adaptive and steps is not None:
             raise ValueError(f"steps applies to fixed-step methods; {method} is adaptive: use rtol/atol")
         options = dict(options or {})
+        step_size = None
         if not info.adaptive:
-            options.setdefault("steps", _positive_int("steps", 4 if steps is None else steps))
+            steps = _positive_int("steps", 4 if steps is None else steps)
+            if "steps" in info.options:
+                options.setdefault("steps", steps)
+            else:  # torchdiffeq's fixed-grid methods take a step size instead
+                step_size = float(t1) / steps
+        if adjoint is None and "checkpoint" not in info.adjoint_modes:
+            raise ValueError(f"{method} solves through numpy and gives gradients only with adjoint='backsolve'; "
+                             "build the block with adjoint='backsolve'")
         self.method, self.t1, self.adjoint = method, float(t1), adjoint
         # The request is checked here once, like node_rl.solve would on every call;
         # forward passes then go straight to the integrator.
         options = check_options(info, options)
         check_tolerances(info, rtol, atol)
-        check_step_controls(info, None, options)
+        check_step_controls(info, step_size, options)
         check_adjoint(info, adjoint, nn.Module(), None)
-        self._method = registry.get(method)
-        self._config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=None, options=options)
+        self._config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
         self.encoder = nn.Sequential(nn.Linear(in_features, latent_dim), nn.Tanh())
         self.field = TimeDependentField(latent_dim, hidden)
         self.decoder = nn.Sequential(nn.Linear(latent_dim, out_features), nn.Tanh())
         self.reconstruction = nn.Linear(latent_dim, in_features) if reconstruction else None
-        self.register_buffer("times", torch.tensor([0.0, self.t1]), persistent=False)
+        self._restore_runtime_state()
+
+    # The registry method (closures of the backends) and the last pass (tensors with a graph)
+    # are rebuilt rather than copied or pickled: copy.deepcopy and torch.save(model) work.
+    def _restore_runtime_state(self):
+        self._method = registry.get(self.method)
         self._last_pass = _LastPass()
+        self._times: dict = {}
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        for key in ("_method", "_last_pass", "_times"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        self._restore_runtime_state()
+
+    def _time_span(self, like: torch.Tensor) -> torch.Tensor:
+        """``[0, t1]`` in ``like``'s dtype and device, made once per kind (from the float, not a rounded copy)."""
+        key = (like.dtype, like.device)
+        span = self._times.get(key)
+        if span is None:
+            span = self._times[key] = torch.tensor([0.0, self.t1], dtype=like.dtype, device=like.device)
+        return span
 
     def integrate(self, h0: torch.Tensor) -> torch.Tensor:
         """``h(t1)`` from ``h(0)``."""
-        times = self.times if self.times.dtype == h0.dtype else self.times.to(h0.dtype)
         params = tuple(p for p in self.field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
-        latent, self._last_pass.stats = run_final(self._method, self.field, h0, times, self._config, self.adjoint,
-                                                  params)
+        latent, self._last_pass.stats = run_final(self._method, self.field, h0, self._time_span(h0), self._config,
+                                                  self.adjoint, params)
         return latent
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2:
             raise ValueError(f"LatentODEBlock takes (batch, in_features) inputs, got shape {tuple(x.shape)}")
         latent = self.integrate(self.encoder(x))
-        self._last_pass.input, self._last_pass.latent = x, latent
+        if self.reconstruction is not None:
+            self._last_pass.remember(x, latent, self)
         return self.decoder(latent)
 
     def reconstruction_loss(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean squared error of the input rebuilt from ``h(t1)``; reuses the last forward pass on ``x``."""
+        """Mean squared error of the input rebuilt from ``h(t1)``.
+
+        Reuses the latent of the last forward pass when that pass was on this very ``x``
+        (unchanged since), with the same parameters and with a graph if one is needed now;
+        otherwise runs the encoder and the ODE again.
+        """
         if self.reconstruction is None:
             raise ValueError("this block has no reconstruction head; build it with reconstruction=True")
-        latent = self._last_pass.latent
-        if self._last_pass.input is not x:
+        latent = self._last_pass.latent_for(x, self)
+        if latent is None:
             latent = self.integrate(self.encoder(x))
         return torch.mean((self.reconstruction(latent) - x) ** 2)
 

@@ -172,3 +172,33 @@ def test_reconstruction_loss_through_the_actor_critic():
     net.get_action_and_value(obs)
     net.reconstruction_loss(obs).backward()
     assert net.shared_torso.encoder[0].weight.grad is not None
+
+
+def test_actions_in_the_space_s_own_shape_score_the_same():
+    # A rollout buffer shaped by the action space hands actions back in that shape.
+    for space in (spaces.Box(-2, 2, ()), spaces.Box(-1, 1, (2, 3))):
+        head = DiagGaussianHead(space)
+        params = torch.randn(4, head.param_size)
+        action = head.sample(params)
+        reshaped = action.reshape(4, *space.shape)
+        torch.testing.assert_close(head.log_prob(params, reshaped), head.log_prob(params, action))
+    head = MultiCategoricalHead(spaces.MultiDiscrete([[2, 3], [4, 2]]))
+    params = torch.randn(3, head.param_size)
+    action = head.sample(params)
+    torch.testing.assert_close(head.log_prob(params, action.reshape(3, 2, 2)), head.log_prob(params, action))
+
+
+def test_env_actions_have_the_space_s_dtype():
+    for space in (spaces.MultiDiscrete([3, 4], dtype=np.int32), spaces.Discrete(3, dtype=np.int32),
+                  spaces.MultiBinary(3), spaces.Box(-1, 1, (2,), dtype=np.float64)):
+        head = action_head(space)
+        env_actions = head.to_env(head.sample(torch.zeros(5, head.param_size)))
+        assert env_actions.dtype == space.dtype
+        assert all(space.contains(a) for a in env_actions), space
+
+
+def test_sampling_never_carries_a_gradient():
+    params = torch.randn(3, 2, requires_grad=True)
+    for head in (DiagGaussianHead(spaces.Box(-1, 1, (2,))), CategoricalHead(spaces.Discrete(2)),
+                 BernoulliHead(spaces.MultiBinary(2))):
+        assert not head.sample(params).requires_grad

@@ -77,3 +77,54 @@ def test_bad_block_arguments(kwargs, message):
 def test_block_refuses_inputs_that_are_not_rows():
     with pytest.raises(ValueError, match=r"\(batch, in_features\)"):
         LatentODEBlock(3, 2, latent_dim=4, hidden=8)(torch.randn(3))
+
+
+def test_block_copies_and_pickles_after_a_pass_with_a_graph():
+    import copy
+    import io
+    import pickle
+
+    for method in ("rk4", "dopri5", "torchode:tsit5"):
+        block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method=method, reconstruction=True)
+        x = torch.randn(5, 3)
+        block(x).sum().backward()
+        twin = copy.deepcopy(block)
+        restored = pickle.loads(pickle.dumps(block))
+        buffer = io.BytesIO()
+        torch.save(block, buffer)
+        for other in (twin, restored):
+            torch.testing.assert_close(other(x), block(x))
+
+
+def test_torchdiffeq_fixed_grid_methods_get_a_step_size():
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="torchdiffeq:rk4", steps=5)
+    block(torch.randn(4, 3))
+    assert block.last_stats.steps == 5 and block.nfe == 20
+
+
+def test_numpy_backed_methods_need_backsolve_at_construction():
+    with pytest.raises(ValueError, match="adjoint='backsolve'"):
+        LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="scipy:BDF")
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="scipy:BDF", adjoint="backsolve")
+    block(torch.randn(2, 3)).sum().backward()
+    assert block.field.output.weight.grad is not None
+
+
+def test_reconstruction_loss_recomputes_when_the_cached_pass_is_stale():
+    torch.manual_seed(0)
+    block = LatentODEBlock(4, 2, latent_dim=3, hidden=8, reconstruction=True)
+    x = torch.randn(6, 4)
+    with torch.no_grad():
+        block(x)
+    block.reconstruction_loss(x).backward()  # the no-grad pass cannot give gradients: recomputed
+    assert block.encoder[0].weight.grad is not None
+    block(x)
+    x.mul_(10)
+    fresh = LatentODEBlock.reconstruction_loss(block, x.clone())
+    torch.testing.assert_close(block.reconstruction_loss(x), fresh)
+
+
+def test_t1_keeps_its_precision_in_float64():
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, t1=0.1).double()
+    block(torch.randn(2, 3, dtype=torch.float64))
+    assert block._time_span(torch.zeros(1, dtype=torch.float64))[1].item() == 0.1
