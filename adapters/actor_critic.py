@@ -111,6 +111,13 @@ class ActorCritic(nn.Module):
             action = self.head.sample(params.detach())
         return action, self.head.log_prob(params, action), self.head.entropy(params), self.critic(inputs).squeeze(-1)
 
+    def act(self, obs: torch.Tensor):
+        """``(action, log_prob, value)`` for collecting a rollout: a sampled action, without the entropy."""
+        inputs = self._inputs(obs)
+        params = self.actor(inputs)
+        action = self.head.sample(params)
+        return action, self.head.log_prob(params, action), self.critic(inputs).squeeze(-1)
+
     def act_deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The most likely action (for evaluation)."""
         return self.head.mode(self.actor(self._inputs(obs)))

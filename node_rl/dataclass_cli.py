@@ -1,0 +1,96 @@
+"""A command line generated from a dataclass whose fields carry docstrings (CleanRL's style).
+
+Each field ``some_name: T = default`` followed by a string literal becomes the flag
+``--some-name`` with that string as its help. ``bool`` fields get ``--flag`` and
+``--no-flag``; ``Optional[...]`` fields also accept ``none``. Parsing returns only
+the flags that were given, so a caller can tell "left at the default" from "set".
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import sys
+import textwrap
+import typing
+from typing import Any, Callable, Optional
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Bad flags exit with status 2 and one line naming the problem (not the whole usage)."""
+
+    def error(self, message: str):
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(2)
+
+
+def field_docstrings(cls: type) -> dict[str, str]:
+    """``{field: docstring}`` from the string literals that follow the fields in ``cls``'s source."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, following in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
+                and isinstance(following.value.value, str)):
+            docs[node.target.id] = " ".join(following.value.value.split())
+    return docs
+
+
+def _base_type(annotation) -> tuple[type, bool]:
+    """``(T, optional)`` for ``T`` or ``Optional[T]``."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) is typing.Union and len(args) == 1:
+        return args[0], True
+    return annotation, False
+
+
+def _parser_of(kind: type, optional: bool) -> Callable[[str], Any]:
+    def parse(text: str):
+        if optional and text.lower() == "none":
+            return None
+        if kind is bool:
+            lowered = text.lower()
+            if lowered in ("true", "1", "yes"):
+                return True
+            if lowered in ("false", "0", "no"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}{' or none' if optional else ''}, "
+                                             f"got {text!r}") from None
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+def build_parser(cls: type, prog: str, description: str, defaults_note: Optional[dict[str, str]] = None):
+    """An ``argparse`` parser with one flag per field of dataclass ``cls``."""
+    docs = field_docstrings(cls)
+    hints = typing.get_type_hints(cls)
+    # Defaults are suppressed so that parsing returns only what was given; the help text states them.
+    parser = OneLineErrorParser(prog=prog, description=description, argument_default=argparse.SUPPRESS)
+    for field in dataclasses.fields(cls):
+        if field.name not in docs:
+            raise TypeError(f"{cls.__name__}.{field.name} has no docstring; every flag needs its help")
+        kind, optional = _base_type(hints[field.name])
+        flag = "--" + field.name.replace("_", "-")
+        help_text = docs[field.name]
+        if defaults_note and field.name in defaults_note:
+            help_text += f" [{defaults_note[field.name]}]"
+        elif field.default is not None:
+            help_text += f" [default: {field.default}]"
+        if kind is bool:  # --flag / --no-flag (an Optional bool left out keeps its None default)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text, dest=field.name)
+        else:
+            parser.add_argument(flag, type=_parser_of(kind, optional), help=help_text, dest=field.name,
+                                metavar=kind.__name__.upper())
+    return parser
+
+
+def parse_given(parser: argparse.ArgumentParser, argv=None) -> dict[str, Any]:
+    """Only the flags present on the command line, as ``{field: value}``."""
+    return vars(parser.parse_args(argv))

@@ -1,0 +1,134 @@
+"""``python -m node_rl.evaluate RUN_DIR``: runs a trained policy for some episodes and reports the returns.
+
+The policy sees observations normalized with the statistics saved in the run's
+checkpoint (frozen, as at the end of training), not with fresh ones. ``--video``
+records the first episode (needs ``pip install moviepy``; MuJoCo renders headless
+with ``MUJOCO_GL=egl`` or ``MUJOCO_GL=osmesa``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .dataclass_cli import OneLineErrorParser
+from .ppo.checkpoint import load_checkpoint
+from .ppo.checks import build_agent
+from .ppo.config import PPOConfig
+from .ppo.envs import make_env, spaces_of
+from .ppo.normalization import ObservationNormalizer
+from .ppo.run_folder import RunFolder
+
+PROG = "python -m node_rl.evaluate"
+EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes start from seeds training never used
+
+
+class RenderingUnavailable(RuntimeError):
+    pass
+
+
+def load_policy(run_dir: str, device: str = "cpu"):
+    """``(config, agent, observation normalizer)`` from the run's config.json and last checkpoint."""
+    folder = RunFolder(run_dir)
+    saved = folder.saved_config()
+    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    config = PPOConfig(**{k: v for k, v in saved.items() if k in known})
+    state = load_checkpoint(folder.checkpoint)
+    agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
+    agent.load_state_dict(state["model"])
+    agent.to(device).eval()
+    normalizer = ObservationNormalizer(int(state["obs"].shape[-1]), config.normalize_observation,
+                                       config.observation_clip)
+    normalizer.load_state_dict(state["obs_normalizer"])
+    return config, agent, normalizer
+
+
+def _render_check(env) -> np.ndarray:
+    try:
+        env.reset(seed=0)
+        frame = env.render()
+    except Exception as error:  # GL back ends fail in many ways (AttributeError, FatalError, ImportError...)
+        gl = os.environ.get("MUJOCO_GL", "unset")
+        raise RenderingUnavailable(
+            f"rendering is unavailable here ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}; "
+            f"MUJOCO_GL={gl}). Headless MuJoCo renders with MUJOCO_GL=egl or MUJOCO_GL=osmesa, e.g. "
+            f"MUJOCO_GL=egl {PROG} ...") from None
+    if frame is None:
+        raise RenderingUnavailable("the environment returned no frame for render_mode='rgb_array'")
+    return frame
+
+
+def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, video: Optional[str] = None,
+             seed: Optional[int] = None, device: str = "cpu") -> dict:
+    """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be a positive integer; got {episodes}")
+    config, agent, normalizer = load_policy(run_dir, device)
+    if video is not None:
+        try:
+            from moviepy import ImageSequenceClip  # moviepy >= 2
+        except ImportError:
+            try:
+                from moviepy.editor import ImageSequenceClip  # moviepy 1.x
+            except ImportError:
+                raise ValueError("--video needs moviepy: pip install moviepy") from None
+    env = make_env(config.env_id, config.max_episode_steps, render_mode="rgb_array" if video else None)
+    frames = []
+    if video is not None:
+        _render_check(env)
+    seed = config.seed + EVALUATION_SEED_OFFSET if seed is None else seed
+    returns, lengths = [], []
+    try:
+        for episode in range(episodes):
+            raw_obs, _ = env.reset(seed=seed + episode)
+            done, total, length = False, 0.0, 0
+            while not done:
+                if video is not None and episode == 0:
+                    frames.append(env.render())
+                obs = torch.from_numpy(normalizer(raw_obs[None], update=False)).to(device)
+                with torch.no_grad():
+                    action = agent.act_deterministic(obs) if deterministic else agent.act(obs)[0]
+                raw_obs, reward, terminated, truncated, _ = env.step(agent.to_env(action)[0])
+                total, length, done = total + float(reward), length + 1, terminated or truncated
+            returns.append(total)
+            lengths.append(length)
+    finally:
+        env.close()
+    if video is not None:
+        fps = env.metadata.get("render_fps", 30)
+        ImageSequenceClip(frames, fps=fps).write_videofile(video, logger=None)
+    return {"env_id": config.env_id, "episodes": episodes, "deterministic": deterministic, "returns": returns,
+            "lengths": lengths, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+            "mean_length": float(np.mean(lengths)), "video": video}
+
+
+def main(argv=None) -> int:
+    parser = OneLineErrorParser(prog=PROG, description="Evaluate a trained run with its saved normalization.")
+    parser.add_argument("run_dir", help="a run folder written by python -m node_rl.ppo")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run [default: 10]")
+    parser.add_argument("--deterministic", action="store_true", help="take the most likely action, not a sample")
+    parser.add_argument("--video", default=None, help="write the first episode to this .mp4 file")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the first episode [default: run seed + 10000]")
+    parser.add_argument("--device", default="cpu", help="torch device [default: cpu]")
+    args = parser.parse_args(argv)
+    try:
+        result = evaluate(args.run_dir, args.episodes, args.deterministic, args.video, args.seed, args.device)
+    except (ValueError, RenderingUnavailable) as error:
+        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        return 2
+    print(f"{result['env_id']}: mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} over "
+          f"{args.episodes} episodes (mean length {result['mean_length']:.1f})")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,105 @@
+"""Everything about a run's request that can be checked before training starts.
+
+Each problem is a ValueError whose message says what was wrong and what is
+allowed; the command line prints it as one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ..adapters import ActorCritic
+from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
+from .envs import check_env_id, default_preset, spaces_of
+from .run_folder import RunFolder
+
+# What may differ from the saved config when a run is resumed: how it runs, and how long.
+RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads")
+
+POSITIVE_INTS = ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
+                 "latent_dim", "ode_hidden", "checkpoint_every", "torch_threads")
+POSITIVE_FLOATS = ("learning_rate", "clip_coef", "max_grad_norm", "observation_clip", "reward_clip", "ode_t1",
+                   "rtol", "atol")
+NON_NEGATIVE_FLOATS = ("ent_coef", "vf_coef")
+
+
+def _choice(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {value!r}")
+
+
+def _check_numbers(config: PPOConfig) -> None:
+    optional_ints = tuple(name for name in ("ode_steps", "max_episode_steps") if getattr(config, name) is not None)
+    for name in POSITIVE_INTS + optional_ints:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
+    for name in POSITIVE_FLOATS + NON_NEGATIVE_FLOATS + (("target_kl",) if config.target_kl is not None else ()):
+        value = getattr(config, name)
+        lower_ok = (value >= 0) if name in NON_NEGATIVE_FLOATS else (value > 0)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and lower_ok):
+            bound = "non-negative" if name in NON_NEGATIVE_FLOATS else "positive"
+            raise ValueError(f"--{name.replace('_', '-')} must be a {bound} finite number; got {value!r}")
+    for name in ("gamma", "gae_lambda"):
+        value = getattr(config, name)
+        if not 0 <= value <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1]; got {value!r}")
+
+
+def _check_batch(config: PPOConfig) -> None:
+    if config.batch_size % config.num_minibatches:
+        raise ValueError(f"--num-minibatches {config.num_minibatches} does not divide the batch of "
+                         f"{config.batch_size} (num_envs {config.num_envs} x num_steps {config.num_steps})")
+    if config.total_timesteps < config.batch_size:
+        raise ValueError(f"--total-timesteps {config.total_timesteps} is less than one batch "
+                         f"({config.batch_size} = num_envs x num_steps)")
+
+
+def resolve_device(name: str) -> torch.device:
+    _choice("device", name, DEVICES)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto")
+    return torch.device(name)
+
+
+def build_agent(config: PPOConfig, observation_space, action_space) -> ActorCritic:
+    return ActorCritic.from_spaces(
+        observation_space, action_space, torso=config.policy, hidden=config.hidden, latent_dim=config.latent_dim,
+        ode_hidden=config.ode_hidden, method=config.solver, steps=config.ode_steps, t1=config.ode_t1,
+        adjoint=config.adjoint, rtol=config.rtol, atol=config.atol, shared=not config.separate_torsos)
+
+
+def checked(config: PPOConfig):
+    """``(resolved config, observation space, action space)``, or ValueError for the first problem found."""
+    check_env_id(config.env_id)
+    _choice("policy", config.policy, POLICIES)
+    _choice("vector", config.vector, VECTOR_MODES)
+    config = config.resolve(config.preset or default_preset(config.env_id))
+    _check_numbers(config)
+    _check_batch(config)
+    resolve_device(config.device)
+    observation_space, action_space = spaces_of(config.env_id, config.max_episode_steps)
+    build_agent(config, observation_space, action_space)  # unsupported spaces, unknown solver, bad ODE controls
+    return config, observation_space, action_space
+
+
+def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
+    """The saved config of the run in ``run_dir``, with the few settings that may change on resuming."""
+    folder = RunFolder(run_dir)
+    saved = folder.saved_config()
+    if not folder.checkpoint.is_file():
+        raise ValueError(f"{run_dir} has no checkpoint to resume from")
+    for name, value in overrides.items():
+        if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
+            raise ValueError(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
+                             f"{name}={saved.get(name)!r}); only {', '.join(RESUMABLE_OVERRIDES)} can")
+    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    values = {k: v for k, v in saved.items() if k in known}
+    values.update({k: v for k, v in overrides.items() if k in RESUMABLE_OVERRIDES})
+    values.update(resume=str(run_dir), run_dir=str(run_dir))
+    return PPOConfig(**values)

@@ -1,0 +1,64 @@
+"""Collecting one rollout: act, step the environments, record, bootstrap truncations.
+
+The collector owns what runs on between rollouts: the current observation (raw,
+and normalized as the networks see it) and the normalization and episode statistics.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from .episodes import EpisodeTracker
+from .normalization import ObservationNormalizer, RewardScaler
+from .rollout import RolloutBuffer
+
+
+class RolloutCollector:
+    def __init__(self, envs, agent, normalize_obs: ObservationNormalizer, scale_reward: RewardScaler,
+                 episodes: EpisodeTracker, gamma: float, device: torch.device,
+                 on_episode: Optional[Callable[[float, int, int], None]] = None):
+        self.envs, self.agent, self.gamma, self.device = envs, agent, gamma, device
+        self.normalize_obs, self.scale_reward, self.episodes = normalize_obs, scale_reward, episodes
+        self.on_episode = on_episode  # (return, length, global_step) of each finished episode
+        self._ode_blocks = agent.ode_blocks  # looked up once: walking the modules every step costs
+        self.raw_obs: Optional[np.ndarray] = None
+        self.obs: Optional[torch.Tensor] = None
+
+    def observe(self, raw_obs: np.ndarray, update: bool = True) -> torch.Tensor:
+        return torch.from_numpy(self.normalize_obs(raw_obs, update)).to(self.device)
+
+    def start(self, raw_obs: np.ndarray, obs: Optional[torch.Tensor] = None) -> None:
+        """Begins from these observations (``obs``: their normalized form, when restored from a checkpoint)."""
+        self.raw_obs = raw_obs
+        self.obs = self.observe(raw_obs) if obs is None else obs.to(self.device)
+
+    @torch.no_grad()
+    def collect(self, buffer: RolloutBuffer, global_step: int) -> tuple[int, float]:
+        """Fills ``buffer``; returns the new global step and the mean ODE evaluations per forward pass
+        (nan for an MLP torso)."""
+        agent, envs, num_envs = self.agent, self.envs, buffer.num_envs
+        nfe_total = 0.0
+        for step in range(buffer.num_steps):
+            global_step += num_envs
+            action, log_prob, value = agent.act(self.obs)
+            nfe_total += sum(block.nfe for block in self._ode_blocks)
+            buffer.store(step, self.obs, action, log_prob, value)
+            raw_obs, reward, terminated, truncated, info = envs.step(agent.to_env(action))
+            episode_end = terminated | truncated
+            for episode_return, length in self.episodes.step(reward, episode_end):
+                if self.on_episode is not None:
+                    self.on_episode(episode_return, length, global_step)
+            reward = self.scale_reward(reward, episode_end)
+            # A time limit cut the episode, not the task: bootstrap from the value of the true last observation
+            # (with SAME_STEP autoreset, raw_obs already holds the next episode's first one).
+            cut = np.flatnonzero(truncated & ~terminated)
+            if cut.size:
+                final_obs = self.observe(np.stack(info["final_obs"][cut]), update=False)
+                reward[cut] += self.gamma * agent.get_value(final_obs).cpu().numpy()
+            buffer.rewards[step] = reward
+            buffer.episode_ends[step] = episode_end
+            self.raw_obs, self.obs = raw_obs, self.observe(raw_obs)
+        return global_step, (nfe_total / buffer.num_steps) if self._ode_blocks else float("nan")

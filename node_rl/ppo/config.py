@@ -1,0 +1,160 @@
+"""``PPOConfig``: every setting of a training run, one field each with its docstring.
+
+The command line (``python -m node_rl.ppo --help``) is generated from this class,
+so a field's docstring is its flag's help. Fields left at ``None`` are filled in
+by ``resolve`` from the environment's hyperparameter preset (``PRESETS``) and,
+for the budget, from the paper's per-environment step counts (``PAPER_BUDGETS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Optional
+
+POLICIES = ("mlp", "node")
+VECTOR_MODES = ("sync", "async")
+DEVICES = ("cpu", "cuda", "auto")
+
+# Steps each paper run reached (Table 1). Every one is a whole number of 2048-step batches.
+PAPER_BUDGETS = {
+    "Acrobot-v1": 100_352,
+    "LunarLander-v3": 1_001_472,
+    "HalfCheetah-v5": 15_007_744,
+    "Ant-v5": 30_015_488,
+    "Humanoid-v5": 15_001_600,
+    "HumanoidStandup-v5": 15_007_744,
+}
+
+# "classic" is for classic-control and Box2D tasks: 8 envs x 256 steps (the paper's 2048-step
+# batches), 4 epochs of 64-sample minibatches, observation normalization and reward scaling
+# (which a torso shared by actor and critic needs: unscaled value losses swamp the policy). "mujoco" is
+# CleanRL's ppo_continuous_action.py: 1 env x 2048 steps, 10 epochs of 32 minibatches,
+# observation normalization and reward scaling.
+PRESETS = {
+    "classic": dict(num_envs=8, num_steps=256, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
+                    num_minibatches=32, update_epochs=4, ent_coef=0.01, normalize_observation=True,
+                    normalize_reward=True, total_timesteps=500_000),
+    "mujoco": dict(num_envs=1, num_steps=2048, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
+                   num_minibatches=32, update_epochs=10, ent_coef=0.0, normalize_observation=True,
+                   normalize_reward=True, total_timesteps=1_000_000),
+}
+
+
+@dataclass
+class PPOConfig:
+    # -- what to train ---------------------------------------------------------------------
+    env_id: str = "Acrobot-v1"
+    """Gymnasium environment id (any registered id; its spaces pick the networks' shapes)"""
+    policy: str = "node"
+    """actor-critic torso: 'mlp' (PPO baseline) or 'node' (encoder -> neural ODE -> decoder, NODE-PPO)"""
+    solver: str = "rk4"
+    """integration method of the 'node' torso: any name from node_rl.solvers.available()"""
+    total_timesteps: Optional[int] = None
+    """environment steps to train for (default: the paper's budget for its six environments, else the preset's)"""
+    seed: int = 1
+    """seed of the environments (env i gets seed + i) and of torch"""
+    max_episode_steps: Optional[int] = None
+    """cut episodes after this many steps, as a time-limit truncation (default: the environment's own limit)"""
+    preset: Optional[str] = None
+    """hyperparameter preset, 'classic' or 'mujoco' (default: 'mujoco' for MuJoCo environments, else 'classic')"""
+
+    # -- networks --------------------------------------------------------------------------
+    hidden: int = 64
+    """width of the MLP layers, and of the features the ODE block decodes to"""
+    latent_dim: int = 16
+    """size of the neural ODE's latent state ('node' only)"""
+    ode_hidden: int = 64
+    """width of the neural ODE vector field's hidden layer ('node' only)"""
+    ode_steps: Optional[int] = None
+    """steps of a fixed-step solver over [0, t1] (default 4; adaptive solvers take --rtol/--atol instead)"""
+    ode_t1: float = 1.0
+    """integration time of the neural ODE ('node' only)"""
+    rtol: float = 1e-3
+    """relative tolerance of an adaptive solver ('node' only)"""
+    atol: float = 1e-4
+    """absolute tolerance of an adaptive solver ('node' only)"""
+    adjoint: Optional[str] = None
+    """how gradients pass the ODE: none (backpropagate through the solver), 'backsolve' or 'checkpoint'"""
+    separate_torsos: bool = False
+    """give the actor and the critic an ODE block each instead of sharing one (the paper shares)"""
+
+    # -- rollouts --------------------------------------------------------------------------
+    num_envs: Optional[int] = None
+    """parallel environments (default: preset)"""
+    num_steps: Optional[int] = None
+    """steps per environment in each rollout; the batch is num_envs * num_steps (default: preset)"""
+    vector: str = "sync"
+    """'sync' steps the environments in this process, 'async' in one subprocess each"""
+    normalize_observation: Optional[bool] = None
+    """normalize observations by their running mean and std (default: preset)"""
+    normalize_reward: Optional[bool] = None
+    """scale rewards by the running std of the discounted return (default: preset)"""
+    observation_clip: float = 10.0
+    """clip normalized observations to [-c, c]"""
+    reward_clip: float = 10.0
+    """clip scaled rewards to [-c, c]"""
+
+    # -- the PPO update --------------------------------------------------------------------
+    learning_rate: Optional[float] = None
+    """Adam learning rate (default: preset)"""
+    anneal_lr: bool = True
+    """decay the learning rate linearly to zero over the run"""
+    gamma: Optional[float] = None
+    """discount factor (default: preset)"""
+    gae_lambda: Optional[float] = None
+    """lambda of generalized advantage estimation (default: preset)"""
+    num_minibatches: Optional[int] = None
+    """minibatches per epoch; must divide the batch (default: preset)"""
+    update_epochs: Optional[int] = None
+    """passes over the batch per update (default: preset)"""
+    norm_adv: bool = True
+    """normalize advantages within each minibatch"""
+    clip_coef: float = 0.2
+    """PPO's surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """clip the value loss around the rollout's values, as in the PPO paper's code"""
+    ent_coef: Optional[float] = None
+    """entropy bonus coefficient (default: preset)"""
+    vf_coef: float = 0.5
+    """value loss coefficient"""
+    max_grad_norm: float = 0.5
+    """clip the global gradient norm to this"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this (default: never)"""
+
+    # -- running ---------------------------------------------------------------------------
+    device: str = "cpu"
+    """'cpu', 'cuda' or 'auto' (cuda when available); small networks usually run fastest on cpu"""
+    torch_threads: int = 1
+    """CPU threads for torch (one is fastest for networks this small, and leaves cores to the envs)"""
+    run_dir: Optional[str] = None
+    """folder for this run's logs, checkpoints and summary (default: runs/<env>__<policy>__<seed>__<time>)"""
+    resume: Optional[str] = None
+    """continue the run in this folder from its last checkpoint (its config is reused)"""
+    checkpoint_every: int = 10
+    """write a checkpoint every this many updates (and always at the end)"""
+    progress: bool = True
+    """show a progress bar (steps, recent return, SPS, ETA)"""
+
+    def resolve(self, preset_name: str) -> "PPOConfig":
+        """A copy with the preset's values wherever this config has None, and the paper's budget."""
+        if preset_name not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset_name!r}")
+        values = {"preset": preset_name}
+        for name, value in PRESETS[preset_name].items():
+            if getattr(self, name) is None:
+                values[name] = PAPER_BUDGETS.get(self.env_id, value) if name == "total_timesteps" else value
+        return dataclasses.replace(self, **values)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return self.total_timesteps // self.batch_size

@@ -1,0 +1,109 @@
+"""The vectorized environments a run trains on, and how their state survives a restart.
+
+Environments autoreset in the same step (``AutoresetMode.SAME_STEP``): when an
+episode ends, ``step`` returns the next episode's first observation and puts the
+true last one in ``info["final_obs"]``, which is what a time-limit truncation
+must bootstrap from.
+
+A simulator's state cannot be saved generically (Box2D worlds do not pickle), so
+each environment keeps what rebuilds it: the RNG state its current episode was
+reset from and the actions taken since (``EpisodeReplay``). Gymnasium environments
+are deterministic given both, so replaying them restores the state exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+MUJOCO_ENTRY_POINT = "gymnasium.envs.mujoco"
+
+
+def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The registered spec, or ValueError suggesting the closest registered ids."""
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error:
+        close = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
+        raise ValueError(f"unknown environment id {env_id!r}{hint}") from None
+
+
+def default_preset(env_id: str) -> str:
+    entry_point = check_env_id(env_id).entry_point
+    return "mujoco" if isinstance(entry_point, str) and entry_point.startswith(MUJOCO_ENTRY_POINT) else "classic"
+
+
+class EpisodeReplay(gym.Wrapper):
+    """Remembers how the current episode began and the actions since, so it can be replayed."""
+
+    def __init__(self, env: gym.Env, index: int):
+        super().__init__(env)
+        self.index = index  # this env's place in the vector (restore_replay gets all of them)
+        self._start: Optional[dict] = None
+        self._actions: list = []
+
+    def reset(self, *, seed=None, options=None):
+        rng_state = None if seed is not None else copy.deepcopy(self.env.unwrapped.np_random.bit_generator.state)
+        self._start = {"seed": seed, "options": copy.deepcopy(options), "rng_state": rng_state}
+        self._actions = []
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        self._actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def replay_state(self) -> dict:
+        return {"start": copy.deepcopy(self._start), "actions": list(self._actions)}
+
+    def restore_replay(self, states: list) -> np.ndarray:
+        """Rebuilds the state recorded in ``states[self.index]``; returns the observation it ends on."""
+        state = states[self.index]
+        start = state["start"]
+        if start["rng_state"] is not None:
+            self.env.unwrapped.np_random.bit_generator.state = copy.deepcopy(start["rng_state"])
+        obs, _ = self.reset(seed=start["seed"], options=start["options"])  # records the same start again
+        for action in state["actions"]:
+            obs, *_ = self.step(action)
+        return obs
+
+
+def _flat_observations(env: gym.Env) -> gym.Env:
+    space = env.observation_space
+    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+        return env
+    return gym.wrappers.FlattenObservation(env)  # the layout adapters.spaces describes
+
+
+def make_env(env_id: str, max_episode_steps: Optional[int] = None, render_mode: Optional[str] = None) -> gym.Env:
+    """One environment with flat observations (``max_episode_steps`` None keeps the registered limit)."""
+    return _flat_observations(gym.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode))
+
+
+def _maker(env_id: str, index: int, max_episode_steps: Optional[int]):
+    def make():
+        return EpisodeReplay(make_env(env_id, max_episode_steps), index)
+    return make
+
+
+def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
+                    max_episode_steps: Optional[int] = None) -> gym.vector.VectorEnv:
+    makers = [_maker(env_id, i, max_episode_steps) for i in range(num_envs)]
+    if mode == "async":
+        return AsyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
+    return SyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def spaces_of(env_id: str, max_episode_steps: Optional[int] = None) -> tuple[spaces.Space, spaces.Space]:
+    """The raw observation and action spaces of one instance (made and closed)."""
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()

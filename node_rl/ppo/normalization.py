@@ -1,0 +1,88 @@
+"""Observation normalization and reward scaling, with state that goes into the checkpoint.
+
+These are the two wrappers CleanRL's MuJoCo PPO takes from gymnasium
+(``NormalizeObservation``, ``NormalizeReward``), kept on the trainer's side
+instead: the statistics must be saved, restored and reused by evaluation, and the
+true final observation of a truncated episode (``info["final_obs"]``, which
+wrappers do not touch) must be normalized the same way as every other one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RunningMeanStd:
+    """Mean and variance of everything seen so far, merged batch by batch (Chan et al.'s parallel update)."""
+
+    def __init__(self, shape=(), epsilon: float = 1e-4):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        self.count = epsilon  # a tiny prior count keeps the first update well defined
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = np.asarray(batch, np.float64)
+        batch_mean, batch_var, batch_count = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        self.var = (self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total) / total
+        self.count = total
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var, self.count = np.array(state["mean"]), np.array(state["var"]), float(state["count"])
+
+
+class ObservationNormalizer:
+    """``clip((obs - mean) / sqrt(var + eps), -c, c)`` as float32; the identity (cast) when disabled."""
+
+    def __init__(self, size: int, enabled: bool, clip: float, epsilon: float = 1e-8):
+        self.enabled, self.clip, self.epsilon = enabled, clip, epsilon
+        self.stats = RunningMeanStd((size,))
+
+    def __call__(self, obs: np.ndarray, update: bool = True) -> np.ndarray:
+        obs = np.asarray(obs, np.float64)
+        if not self.enabled:
+            return obs.astype(np.float32)
+        if update:
+            self.stats.update(obs)
+        normalized = (obs - self.stats.mean) / np.sqrt(self.stats.var + self.epsilon)
+        return np.clip(normalized, -self.clip, self.clip).astype(np.float32)
+
+    def state_dict(self) -> dict:
+        return self.stats.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stats.load_state_dict(state)
+
+
+class RewardScaler:
+    """Divides rewards by the running std of each env's discounted return, then clips.
+
+    The return restarts when an episode ends (terminated or truncated): the next
+    reward belongs to a new episode."""
+
+    def __init__(self, num_envs: int, gamma: float, enabled: bool, clip: float, epsilon: float = 1e-8):
+        self.enabled, self.gamma, self.clip, self.epsilon = enabled, gamma, clip, epsilon
+        self.stats = RunningMeanStd(())
+        self.discounted_return = np.zeros(num_envs, np.float64)
+
+    def __call__(self, reward: np.ndarray, episode_end: np.ndarray) -> np.ndarray:
+        reward = np.asarray(reward, np.float64)
+        if not self.enabled:
+            return reward.astype(np.float32)
+        self.discounted_return = self.discounted_return * self.gamma + reward
+        self.stats.update(self.discounted_return)
+        self.discounted_return[episode_end] = 0.0
+        scaled = reward / np.sqrt(self.stats.var + self.epsilon)
+        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
+
+    def state_dict(self) -> dict:
+        return {"stats": self.stats.state_dict(), "discounted_return": self.discounted_return.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stats.load_state_dict(state["stats"])
+        self.discounted_return = np.array(state["discounted_return"])

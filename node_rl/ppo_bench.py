@@ -1,0 +1,95 @@
+"""``python -m node_rl.ppo_bench``: training speed of our PPO against Stable-Baselines3, and NODE-PPO's overhead.
+
+On HalfCheetah-v5 with CleanRL's MuJoCo hyperparameters (1 env, 2048 steps per
+update, 10 epochs of 32 minibatches, observation normalization and reward
+scaling), one CPU thread each, it trains in turn, for the same number of steps:
+
+- our PPO with the MLP policy,
+- Stable-Baselines3's PPO with the same settings and network (VecNormalize for the
+  normalization; needs ``pip install 'node-rl[sb3]'``),
+- our NODE-PPO (rk4, the default block).
+
+The runs are interleaved over ``--rounds`` rounds and each ratio is the median of
+the per-round ratios, so a slow spell on a shared machine hits all three. It prints
+
+    SPS ours / SPS SB3            target >= 1.5
+    delta_time NODE vs MLP        (T_node - T_mlp) / T_mlp, target <= 0.3
+
+and exits 1 when a target is missed. Setup (building envs and networks) is not timed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from .ppo import PPOConfig, train
+
+ENV_ID = "HalfCheetah-v5"
+SPS_TARGET = 1.5
+DELTA_TIME_TARGET = 0.3
+
+
+def ours(policy: str, steps: int, folder: Path) -> float:
+    """Seconds our PPO took to train ``steps`` steps (its own elapsed time, setup excluded)."""
+    summary = train(PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", total_timesteps=steps, preset="mujoco",
+                              progress=False, run_dir=str(folder / f"{policy}-{time.monotonic_ns()}"),
+                              checkpoint_every=10_000))
+    return summary["elapsed_s"]
+
+
+def stable_baselines(steps: int) -> float:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    env = VecNormalize(DummyVecEnv([lambda: gym.make(ENV_ID)]), gamma=0.99)
+    model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=2048, batch_size=64, n_epochs=10, gamma=0.99,
+                gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, device="cpu",
+                policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh), seed=1)
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    seconds = time.perf_counter() - start
+    env.close()
+    return seconds
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m node_rl.ppo_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--updates", type=int, default=3, help="PPO updates (of 2048 steps) per run [default: 3]")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds [default: 3]")
+    args = parser.parse_args(argv)
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        sys.stderr.write("this benchmark compares with Stable-Baselines3: pip install 'node-rl[sb3]'\n")
+        return 2
+    torch.set_num_threads(1)
+    steps = 2048 * args.updates
+    sps_ratios, delta_times = [], []
+    with tempfile.TemporaryDirectory() as scratch:
+        for round_ in range(1, args.rounds + 1):
+            mlp_s = ours("mlp", steps, Path(scratch))
+            torch.set_num_threads(1)
+            sb3_s = stable_baselines(steps)
+            node_s = ours("node", steps, Path(scratch))
+            sps_ratios.append(sb3_s / mlp_s)
+            delta_times.append((node_s - mlp_s) / mlp_s)
+            print(f"round {round_}: {steps} steps each; ours mlp {steps / mlp_s:,.0f} SPS, SB3 {steps / sb3_s:,.0f} SPS, "
+                  f"ours node-rk4 {steps / node_s:,.0f} SPS", flush=True)
+    sps_ratio, delta_time = statistics.median(sps_ratios), statistics.median(delta_times)
+    sps_ok, time_ok = sps_ratio >= SPS_TARGET, delta_time <= DELTA_TIME_TARGET
+    print(f"SPS ours / SPS SB3 (mlp):      {sps_ratio:.3f}   target >= {SPS_TARGET}: {'met' if sps_ok else 'NOT MET'}")
+    print(f"delta_time NODE-rk4 vs mlp:    {delta_time:.3f}   target <= {DELTA_TIME_TARGET}: "
+          f"{'met' if time_ok else 'NOT MET'}")
+    return 0 if sps_ok and time_ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
