@@ -114,9 +114,8 @@ class ActorCritic(nn.Module):
     def act(self, obs: torch.Tensor):
         """``(action, log_prob, value)`` for collecting a rollout: a sampled action, without the entropy."""
         inputs = self._inputs(obs)
-        params = self.actor(inputs)
-        action = self.head.sample(params)
-        return action, self.head.log_prob(params, action), self.critic(inputs).squeeze(-1)
+        action, log_prob = self.head.sample_with_log_prob(self.actor(inputs))
+        return action, log_prob, self.critic(inputs).squeeze(-1)
 
     def act_deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The most likely action (for evaluation)."""

@@ -46,6 +46,11 @@ class ActionHead(nn.Module):
     def log_prob(self, params: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
+    def sample_with_log_prob(self, params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A sample and its log-probability (a head may get the second cheaper than ``log_prob`` would)."""
+        action = self.sample(params)
+        return action, self.log_prob(params, action)
+
     def entropy(self, params: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
@@ -104,10 +109,20 @@ class DiagGaussianHead(ActionHead):
         self.log_std = nn.Parameter(torch.zeros(size))
         low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
         self.low, self.high, self.dtype = low, high, space.dtype
+        self.integer_actions = bool(np.issubdtype(self.dtype, np.integer))
 
     def sample(self, params):
         params = params.detach()
         return params + torch.randn_like(params) * self.log_std.detach().exp()
+
+    def sample_with_log_prob(self, params):
+        # The standardized deviation of a fresh sample is the noise itself: no need to recover it from the action.
+        params = params.detach()
+        log_std = self.log_std.detach()
+        noise = torch.randn_like(params)
+        action = torch.addcmul(params, noise, log_std.exp())
+        log_prob = (noise * noise).sum(-1).mul_(-0.5).sub_(log_std.sum() + _HALF_LOG_TWO_PI * self.param_size)
+        return action, log_prob
 
     def log_prob(self, params, action):
         # Actions may come back in the space's own shape (a rollout buffer's); score them flat.
@@ -124,7 +139,7 @@ class DiagGaussianHead(ActionHead):
     def to_env(self, action):
         values = np.clip(action.detach().cpu().numpy().reshape(action.shape[0], -1).astype(np.float64),
                          self.low, self.high)
-        if np.issubdtype(self.dtype, np.integer):
+        if self.integer_actions:
             values = np.rint(values)
         return values.reshape(action.shape[0], *self.shape).astype(self.dtype)
 

@@ -15,6 +15,7 @@ from typing import Optional
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from . import solvers
 from .solvers import SolveConfig, SolveStats, registry
@@ -37,7 +38,21 @@ class TimeDependentField(nn.Module):
         self.output = nn.Linear(hidden, latent_dim)
 
     def forward(self, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        return self.output(torch.tanh(torch.addcmul(self.input(h), t, self.time)))
+        # The solver calls this once per stage, and at small batches Python costs as much as the arithmetic:
+        # the layers' tensors are read straight from their dicts (nn.Module.__getattr__ costs about 1 us a
+        # lookup, as much as a small matmul) and passed to F.linear instead of calling the layers.
+        inner, outer = self._modules["input"]._parameters, self._modules["output"]._parameters
+        hidden = torch.addcmul(F.linear(h, inner["weight"], inner["bias"]), t, self._parameters["time"])
+        return F.linear(torch.tanh(hidden), outer["weight"], outer["bias"])
+
+
+def _has_hooks(module: nn.Module) -> bool:
+    """Whether calling ``module`` would run hooks (its own or global ones), as ``Module.__call__`` checks."""
+    from torch.nn.modules import module as module_impl
+    return bool(module._forward_hooks or module._forward_pre_hooks or module._backward_hooks
+                or module._backward_pre_hooks or module_impl._global_forward_hooks
+                or module_impl._global_forward_pre_hooks or module_impl._global_backward_hooks
+                or module_impl._global_backward_pre_hooks)
 
 
 def _positive_int(name: str, value) -> int:
@@ -155,8 +170,11 @@ class LatentODEBlock(nn.Module):
 
     def integrate(self, h0: torch.Tensor) -> torch.Tensor:
         """``h(t1)`` from ``h(0)``."""
-        params = tuple(p for p in self.field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
-        latent, self._last_pass.stats = run_final(self._method, self.field, h0, self._time_span(h0), self._config,
+        field = self._modules["field"]
+        params = tuple(p for p in field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
+        # Module.__call__ costs about 5 us, once per stage: call forward itself unless a hook needs the call.
+        func = field if self.adjoint is not None or _has_hooks(field) else field.forward
+        latent, self._last_pass.stats = run_final(self._method, func, h0, self._time_span(h0), self._config,
                                                   self.adjoint, params)
         return latent
 

@@ -36,11 +36,11 @@ SPS_TARGET = 1.5
 DELTA_TIME_TARGET = 0.3
 
 
-def ours(policy: str, steps: int, folder: Path) -> float:
+def ours(policy: str, steps: int, folder: Path, ode_steps=None) -> float:
     """Seconds our PPO took to train ``steps`` steps (its own elapsed time, setup excluded)."""
-    summary = train(PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", total_timesteps=steps, preset="mujoco",
-                              progress=False, run_dir=str(folder / f"{policy}-{time.monotonic_ns()}"),
-                              checkpoint_every=10_000))
+    summary = train(PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, total_timesteps=steps,
+                              preset="mujoco", progress=False, checkpoint_every=10_000,
+                              run_dir=str(folder / f"{policy}-{time.monotonic_ns()}")))
     return summary["elapsed_s"]
 
 
@@ -64,6 +64,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m node_rl.ppo_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=3, help="PPO updates (of 2048 steps) per run [default: 3]")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds [default: 3]")
+    parser.add_argument("--ode-steps", type=int, default=None,
+                        help="rk4 steps of the NODE policy's block [default: the PPO default]")
     args = parser.parse_args(argv)
     try:
         import stable_baselines3  # noqa: F401
@@ -78,7 +80,7 @@ def main(argv=None) -> int:
             mlp_s = ours("mlp", steps, Path(scratch))
             torch.set_num_threads(1)
             sb3_s = stable_baselines(steps)
-            node_s = ours("node", steps, Path(scratch))
+            node_s = ours("node", steps, Path(scratch), args.ode_steps)
             sps_ratios.append(sb3_s / mlp_s)
             delta_times.append((node_s - mlp_s) / mlp_s)
             print(f"round {round_}: {steps} steps each; ours mlp {steps / mlp_s:,.0f} SPS, SB3 {steps / sb3_s:,.0f} SPS, "

@@ -26,6 +26,14 @@ POSITIVE_FLOATS = ("learning_rate", "clip_coef", "max_grad_norm", "observation_c
 NON_NEGATIVE_FLOATS = ("ent_coef", "vf_coef")
 
 
+DEFAULT_ODE_STEPS = 1
+
+
+def _solver_info(name: str):
+    from .. import solvers
+    return solvers.info(name)  # ValueError listing every method for an unknown name
+
+
 def _choice(name: str, value, allowed) -> None:
     if value not in allowed:
         raise ValueError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {value!r}")
@@ -80,6 +88,10 @@ def checked(config: PPOConfig):
     _choice("policy", config.policy, POLICIES)
     _choice("vector", config.vector, VECTOR_MODES)
     config = config.resolve(config.preset or default_preset(config.env_id))
+    if config.policy == "node" and config.ode_steps is None and not _solver_info(config.solver).adaptive:
+        # One step over [0, t1] keeps NODE-PPO's cost near plain PPO's; each further rk4 step adds four
+        # field evaluations to every forward pass (see node_rl.ppo_bench).
+        config = dataclasses.replace(config, ode_steps=DEFAULT_ODE_STEPS)
     _check_numbers(config)
     _check_batch(config)
     resolve_device(config.device)

@@ -35,7 +35,7 @@ class RolloutCollector:
         self.raw_obs = raw_obs
         self.obs = self.observe(raw_obs) if obs is None else obs.to(self.device)
 
-    @torch.no_grad()
+    @torch.inference_mode()  # cheaper per op than no_grad; the buffer copies the values into normal tensors
     def collect(self, buffer: RolloutBuffer, global_step: int) -> tuple[int, float]:
         """Fills ``buffer``; returns the new global step and the mean ODE evaluations per forward pass
         (nan for an MLP torso)."""

@@ -67,7 +67,8 @@ class PPOConfig:
     ode_hidden: int = 64
     """width of the neural ODE vector field's hidden layer ('node' only)"""
     ode_steps: Optional[int] = None
-    """steps of a fixed-step solver over [0, t1] (default 4; adaptive solvers take --rtol/--atol instead)"""
+    """steps of a fixed-step solver over [0, t1] (default 1: for rk4, 4 field evaluations per forward pass);
+    adaptive solvers take --rtol/--atol instead"""
     ode_t1: float = 1.0
     """integration time of the neural ODE ('node' only)"""
     rtol: float = 1e-3

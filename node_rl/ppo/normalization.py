@@ -22,7 +22,11 @@ class RunningMeanStd:
 
     def update(self, batch: np.ndarray) -> None:
         batch = np.asarray(batch, np.float64)
-        batch_mean, batch_var, batch_count = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+        batch_count = batch.shape[0]
+        # What batch.mean(0) and batch.var(0) compute, without their wrappers' overhead (this runs every step).
+        batch_mean = batch.sum(axis=0) / batch_count
+        deviation = batch - batch_mean
+        batch_var = (deviation * deviation).sum(axis=0) / batch_count
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total

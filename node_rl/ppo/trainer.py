@@ -62,6 +62,15 @@ class _InterruptFlag:
         return False
 
 
+def make_optimizer(agent: torch.nn.Module, learning_rate: float) -> torch.optim.Optimizer:
+    """Adam with eps 1e-5 (as in the PPO paper's code). The fused kernel updates every parameter in one
+    call: on CPU a step costs about a quarter of the per-parameter loop's, a large share of a minibatch."""
+    try:
+        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5, fused=True)
+    except (RuntimeError, TypeError):  # a device or dtype without the fused kernel
+        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5)
+
+
 def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> dict:
     """Trains as ``config`` says and returns the summary (also written to ``summary.json``).
 
@@ -82,7 +91,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
     torch.manual_seed(config.seed)
     envs = make_vector_env(config.env_id, config.num_envs, config.vector, config.max_episode_steps)
     agent = build_agent(config, observation_space, action_space).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config.learning_rate, eps=1e-5)
+    optimizer = make_optimizer(agent, config.learning_rate)
     obs_size = envs.single_observation_space.shape[0]
     normalize_obs = ObservationNormalizer(obs_size, config.normalize_observation, config.observation_clip)
     scale_reward = RewardScaler(config.num_envs, config.gamma, config.normalize_reward, config.reward_clip)
