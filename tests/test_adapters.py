@@ -202,3 +202,27 @@ def test_sampling_never_carries_a_gradient():
     for head in (DiagGaussianHead(spaces.Box(-1, 1, (2,))), CategoricalHead(spaces.Discrete(2)),
                  BernoulliHead(spaces.MultiBinary(2))):
         assert not head.sample(params).requires_grad
+
+
+@pytest.mark.parametrize("space", [spaces.Discrete(4), spaces.Box(-1, 1, (3,)), spaces.MultiDiscrete([2, 3]),
+                                   spaces.MultiBinary(3)])
+def test_sample_with_log_prob_scores_the_sample_as_log_prob_does(space):
+    head = action_head(space)
+    if isinstance(head, DiagGaussianHead):
+        with torch.no_grad():
+            head.log_std.copy_(torch.tensor([-0.5, 0.0, 0.7]))
+    params = torch.randn(256, head.param_size)
+    action, log_prob = head.sample_with_log_prob(params)
+    torch.testing.assert_close(log_prob, head.log_prob(params, action), rtol=1e-5, atol=1e-5)
+
+
+def test_actor_critic_act_matches_get_action_and_value_on_its_action():
+    env_space, act_space = spaces.Box(-1, 1, (5,)), spaces.Box(-2, 2, (2,))
+    for torso in ("mlp", "node"):
+        net = ActorCritic.from_spaces(env_space, act_space, torso=torso)
+        obs = torch.randn(8, 5)
+        with torch.no_grad():
+            action, log_prob, value = net.act(obs)
+            _, expected_log_prob, _, expected_value = net.get_action_and_value(obs, action)
+        torch.testing.assert_close(log_prob, expected_log_prob, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(value, expected_value)

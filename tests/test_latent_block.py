@@ -128,3 +128,15 @@ def test_t1_keeps_its_precision_in_float64():
     block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, t1=0.1).double()
     block(torch.randn(2, 3, dtype=torch.float64))
     assert block._time_span(torch.zeros(1, dtype=torch.float64))[1].item() == 0.1
+
+
+def test_hooks_on_the_field_still_run_and_give_the_same_output():
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="rk4", steps=2)
+    x = torch.randn(5, 3)
+    plain = block(x)
+    calls = []
+    handle = block.field.register_forward_hook(lambda module, args, output: calls.append(output.shape))
+    hooked = block(x)
+    handle.remove()
+    assert len(calls) == 8  # 2 rk4 steps x 4 stages, each through Module.__call__
+    torch.testing.assert_close(hooked, plain)
