@@ -34,8 +34,10 @@ class RunFolder:
         return self.path / "summary.json"
 
     def create(self, config: PPOConfig) -> None:
-        """Makes the folder for a new run; refuses one that already holds a run (nothing gets overwritten)."""
-        if self.checkpoint.exists() or self.config_file.exists():
+        """Makes the folder for a new run; refuses one that holds a run's checkpoint (nothing gets overwritten).
+
+        A folder whose run failed before its first checkpoint can be reused."""
+        if self.checkpoint.exists():
             raise ValueError(f"{self.path} already holds a run; continue it with --resume {self.path} "
                              "or choose another --run-dir")
         self.path.mkdir(parents=True, exist_ok=True)

@@ -131,7 +131,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
     session_start, session_start_step = time.perf_counter(), global_step
     iteration = completed = first_iteration - 1
     ode_nfe = float("nan")
-    status = "finished"
+    status = "running"
 
     def elapsed() -> float:
         return elapsed_before + time.perf_counter() - session_start
@@ -198,6 +198,8 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
                 if stopping and not last:
                     status = "interrupted"
                     break
+            else:
+                status = "finished"
     except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
         status = "interrupted"
         raise
@@ -205,6 +207,9 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
         status = "diverged"
         raise TrainingStopped(f"training stopped at update {iteration} (step {global_step:,}): {error}. "
                               f"The last good checkpoint is {folder.checkpoint}") from error
+    except BaseException:
+        status = "failed"
+        raise
     finally:
         folder.write_summary(summary())
         writer.close()
