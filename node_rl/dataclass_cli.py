@@ -72,7 +72,9 @@ def build_parser(cls: type, prog: str, description: str, defaults_note: Optional
     docs = field_docstrings(cls)
     hints = typing.get_type_hints(cls)
     # Defaults are suppressed so that parsing returns only what was given; the help text states them.
-    parser = OneLineErrorParser(prog=prog, description=description, argument_default=argparse.SUPPRESS)
+    # allow_abbrev=False: a mistyped --learning-rat must fail, not quietly set --learning-rate.
+    parser = OneLineErrorParser(prog=prog, description=description, argument_default=argparse.SUPPRESS,
+                                allow_abbrev=False)
     for field in dataclasses.fields(cls):
         if field.name not in docs:
             raise TypeError(f"{cls.__name__}.{field.name} has no docstring; every flag needs its help")

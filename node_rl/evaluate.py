@@ -21,7 +21,7 @@ import torch
 
 from .dataclass_cli import OneLineErrorParser
 from .ppo.checkpoint import load_checkpoint
-from .ppo.checks import build_agent
+from .ppo.checks import build_agent, resolve_device
 from .ppo.config import PPOConfig
 from .ppo.envs import make_env, spaces_of
 from .ppo.normalization import ObservationNormalizer
@@ -41,6 +41,8 @@ def load_policy(run_dir: str, device: str = "cpu"):
     saved = folder.saved_config()
     known = {f.name for f in dataclasses.fields(PPOConfig)}
     config = PPOConfig(**{k: v for k, v in saved.items() if k in known})
+    if isinstance(device, str):
+        device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
     state = load_checkpoint(folder.checkpoint)
     agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
     agent.load_state_dict(state["model"])
@@ -71,6 +73,7 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``."""
     if episodes < 1:
         raise ValueError(f"--episodes must be a positive integer; got {episodes}")
+    device = resolve_device(device)
     config, agent, normalizer = load_policy(run_dir, device)
     if video is not None:
         try:
@@ -111,13 +114,14 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
 
 
 def main(argv=None) -> int:
-    parser = OneLineErrorParser(prog=PROG, description="Evaluate a trained run with its saved normalization.")
+    parser = OneLineErrorParser(prog=PROG, description="Evaluate a trained run with its saved normalization.",
+                                allow_abbrev=False)
     parser.add_argument("run_dir", help="a run folder written by python -m node_rl.ppo")
     parser.add_argument("--episodes", type=int, default=10, help="episodes to run [default: 10]")
     parser.add_argument("--deterministic", action="store_true", help="take the most likely action, not a sample")
     parser.add_argument("--video", default=None, help="write the first episode to this .mp4 file")
     parser.add_argument("--seed", type=int, default=None, help="seed of the first episode [default: run seed + 10000]")
-    parser.add_argument("--device", default="cpu", help="torch device [default: cpu]")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto [default: cpu]")
     args = parser.parse_args(argv)
     try:
         result = evaluate(args.run_dir, args.episodes, args.deterministic, args.video, args.seed, args.device)

@@ -45,6 +45,8 @@ def _check_numbers(config: PPOConfig) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
+    if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer; got {config.seed!r}")
     for name in POSITIVE_FLOATS + NON_NEGATIVE_FLOATS + (("target_kl",) if config.target_kl is not None else ()):
         value = getattr(config, name)
         lower_ok = (value >= 0) if name in NON_NEGATIVE_FLOATS else (value > 0)

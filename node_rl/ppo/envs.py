@@ -101,8 +101,12 @@ def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
 
 
 def spaces_of(env_id: str, max_episode_steps: Optional[int] = None) -> tuple[spaces.Space, spaces.Space]:
-    """The raw observation and action spaces of one instance (made and closed)."""
-    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    """The raw observation and action spaces of one instance (made and closed); ValueError when the
+    environment is registered but cannot be made here (a missing dependency, say)."""
+    try:
+        env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    except Exception as error:  # gymnasium.error.DependencyNotInstalled, ImportError, the env's own errors
+        raise ValueError(f"cannot make environment {env_id!r}: {type(error).__name__}: {error}") from None
     try:
         return env.observation_space, env.action_space
     finally:

@@ -14,6 +14,7 @@ import math
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -79,6 +80,9 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
     interruption would (the run can be resumed to its full budget).
     Raises ValueError for a bad request and ``TrainingStopped`` when training diverges.
     """
+    if config.resume and (config.run_dir is None or Path(config.run_dir) != Path(config.resume)):
+        raise ValueError("a resumed run continues its own config and folder: build the config with "
+                         "node_rl.ppo.resumed_config(run_dir, overrides)")
     config, observation_space, action_space = checked(config)
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
@@ -126,7 +130,8 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
         first_iteration, global_step = resume["iteration"] + 1, resume["global_step"]
         elapsed_before = resume["elapsed_s"]
 
-    writer = folder.writer(purge_step=global_step if resume else None)
+    # Purge what a previous session logged after its checkpoint's step (the checkpoint's own update stays).
+    writer = folder.writer(purge_step=global_step + 1 if resume else None)
     progress = Progress(config.num_iterations * config.batch_size, config.progress)
     session_start, session_start_step = time.perf_counter(), global_step
     iteration = completed = first_iteration - 1

@@ -1,0 +1,43 @@
+"""Shared helpers of the PPO tests: tiny budgets, calling the CLI in-process, reading a run folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from node_rl.ppo.__main__ import main
+
+PAPER_ENVS = ["Acrobot-v1", "LunarLander-v3", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5", "HumanoidStandup-v5"]
+
+# Two updates of a 32-step batch: every run stays well under a second.
+TINY = ["--num-envs", "2", "--num-steps", "16", "--num-minibatches", "2", "--update-epochs", "1",
+        "--no-progress"]
+TINY_CONFIG = dict(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, progress=False)
+
+
+def run_cli(argv) -> int:
+    """``main(argv)``'s exit status, whether it returns it or raises SystemExit."""
+    try:
+        return main([str(a) for a in argv])
+    except SystemExit as stop:
+        return stop.code
+
+
+def stderr_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def read_summary(run_dir) -> dict:
+    return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+def event_files(run_dir) -> list[Path]:
+    return sorted(Path(run_dir).glob("events.out.tfevents.*"))
+
+
+def read_scalars(run_dir) -> dict[str, list]:
+    """``{tag: [ScalarEvent, ...]}`` of every event file in the run folder."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {tag: accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]}

@@ -1,0 +1,137 @@
+"""node_rl.evaluate: runs a trained policy with the run's saved (frozen) normalization statistics."""
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import node_rl.evaluate as evaluation
+from node_rl.evaluate import evaluate, load_policy, main
+from node_rl.ppo.checkpoint import load_checkpoint
+
+from ppo_helpers import TINY, run_cli, stderr_lines
+
+LIMIT = 50
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("evaluate") / "run"
+    # CartPole: reward 1 per step, so a return is its episode's length; classic preset normalizes observations.
+    assert run_cli(["--env-id", "CartPole-v1", "--policy", "node", *TINY, "--total-timesteps", 64,
+                    "--max-episode-steps", LIMIT, "--run-dir", run_dir]) == 0
+    return run_dir
+
+
+def test_evaluate_returns_the_episodes(run_dir):
+    result = evaluate(str(run_dir), episodes=3)
+    assert result["env_id"] == "CartPole-v1" and result["episodes"] == 3
+    assert len(result["returns"]) == len(result["lengths"]) == 3
+    assert all(isinstance(n, int) and 1 <= n <= LIMIT for n in result["lengths"])
+    assert result["returns"] == [float(n) for n in result["lengths"]]
+    assert result["mean_return"] == pytest.approx(np.mean(result["returns"]))
+    assert result["std_return"] == pytest.approx(np.std(result["returns"]))
+    assert result["mean_length"] == pytest.approx(np.mean(result["lengths"]))
+
+
+def test_load_policy_uses_the_saved_normalizer_and_weights(run_dir):
+    config, agent, normalizer = load_policy(str(run_dir))
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert config.normalize_observation is True and normalizer.enabled
+    saved = checkpoint["obs_normalizer"]
+    assert saved["count"] > 1  # real statistics, not the fresh prior
+    np.testing.assert_array_equal(normalizer.stats.mean, saved["mean"])
+    np.testing.assert_array_equal(normalizer.stats.var, saved["var"])
+    assert normalizer.stats.count == saved["count"]
+    for name, tensor in agent.state_dict().items():
+        assert torch.equal(tensor, checkpoint["model"][name]), name
+    assert not agent.training
+
+
+def test_evaluation_keeps_the_statistics_frozen(run_dir, monkeypatch):
+    seen = {}
+
+    def spying_load_policy(*args, **kwargs):
+        config, agent, normalizer = load_policy(*args, **kwargs)
+        original = normalizer.__class__.__call__
+        updates = seen.setdefault("updates", [])
+
+        class Spy(normalizer.__class__):
+            def __call__(self, obs, update=True):
+                updates.append(update)
+                return original(self, obs, update)
+        normalizer.__class__ = Spy
+        seen["normalizer"] = normalizer
+        seen["mean"], seen["count"] = normalizer.stats.mean.copy(), normalizer.stats.count
+        return config, agent, normalizer
+
+    monkeypatch.setattr(evaluation, "load_policy", spying_load_policy)
+    evaluate(str(run_dir), episodes=2)
+    assert seen["updates"] and not any(seen["updates"])
+    np.testing.assert_array_equal(seen["normalizer"].stats.mean, seen["mean"])
+    assert seen["normalizer"].stats.count == seen["count"]
+
+
+def test_deterministic_evaluation_repeats_with_the_same_seed(run_dir):
+    first = evaluate(str(run_dir), episodes=3, deterministic=True, seed=7)
+    second = evaluate(str(run_dir), episodes=3, deterministic=True, seed=7)
+    assert first["deterministic"] is True
+    assert first["returns"] == second["returns"] and first["lengths"] == second["lengths"]
+
+
+def test_main_prints_the_result(run_dir, capsys):
+    assert main([str(run_dir), "--episodes", "2", "--deterministic", "--seed", "3"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("CartPole-v1: mean return")
+    result = json.loads(out[-1])
+    assert result["returns"] == evaluate(str(run_dir), episodes=2, deterministic=True, seed=3)["returns"]
+
+
+def test_evaluation_keeps_the_run_time_limit(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "Acrobot-v1", "--policy", "mlp", *TINY, "--total-timesteps", 32,
+                    "--max-episode-steps", 10, "--run-dir", run_dir]) == 0
+    result = evaluate(str(run_dir), episodes=2)  # an untrained Acrobot policy never swings up in 10 steps
+    assert result["lengths"] == [10, 10] and result["returns"] == [-10.0, -10.0]
+
+
+def test_main_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
+    assert main([str(tmp_path)]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("python -m node_rl.evaluate: error:") and "not a run folder" in lines[0]
+
+
+def test_main_refuses_a_run_without_a_checkpoint(run_dir, tmp_path, capsys):
+    folder = tmp_path / "no-checkpoint"
+    folder.mkdir()
+    (folder / "config.json").write_text((run_dir / "config.json").read_text())
+    assert main([str(folder)]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "no checkpoint at" in lines[0], lines
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_main_refuses_cuda_on_a_cpu_only_machine(run_dir, capsys):
+    """As training does (--device cuda -> one line, status 2), not a traceback."""
+    assert main([str(run_dir), "--episodes", "1", "--device", "cuda"]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "cuda" in lines[0], lines
+
+
+def test_main_refuses_zero_episodes(run_dir, capsys):
+    assert main([str(run_dir), "--episodes", "0"]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "--episodes must be a positive integer" in lines[0], lines
+
+
+@pytest.mark.skipif(importlib.util.find_spec("moviepy") is not None, reason="moviepy is installed")
+def test_video_without_moviepy_says_how_to_get_it(run_dir, tmp_path, capsys):
+    video = tmp_path / "episode.mp4"
+    assert main([str(run_dir), "--episodes", "1", "--video", str(video)]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1, lines
+    assert "--video needs moviepy: pip install moviepy" in lines[0]
+    assert not video.exists()

@@ -1,0 +1,156 @@
+"""Bad requests exit with status 2 and one line saying what is wrong, before anything is trained;
+a diverging run stops with status 1, keeping its last good checkpoint."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from node_rl.ppo import PPOConfig, TrainingStopped, train
+from node_rl.ppo.checkpoint import load_checkpoint
+
+from ppo_helpers import TINY, TINY_CONFIG, read_summary, run_cli, stderr_lines
+from tiny_envs import NAN_REWARD_ID, TEXT_OBS_ID
+
+REPO = Path(__file__).resolve().parents[1]
+
+BAD_REQUESTS = {
+    "unknown-env": (["--env-id", "Acrobot-v2"], "did you mean Acrobot-v1"),
+    "unsupported-observations": (["--env-id", TEXT_OBS_ID], "unsupported observation space"),
+    "minibatches-not-dividing": (["--num-minibatches", "3"], "--num-minibatches 3 does not divide the batch of 32"),
+    "zero-envs": (["--num-envs", "0"], "--num-envs must be a positive integer"),
+    "negative-budget": (["--total-timesteps", "-1"], "--total-timesteps must be a positive integer"),
+    "zero-steps": (["--num-steps", "0"], "--num-steps must be a positive integer"),
+    "zero-episode-limit": (["--max-episode-steps", "0"], "--max-episode-steps must be a positive integer"),
+    "unknown-solver": (["--solver", "rk5"], "rk4"),
+    "malformed-seed": (["--seed", "abc"], "--seed"),
+    "malformed-int": (["--num-envs", "2.5"], "argument --num-envs: expected int or none, got '2.5'"),
+    "bool-flag-with-a-value": (["--normalize-reward", "maybe"], "unrecognized arguments: maybe"),
+    "budget-below-one-batch": (["--total-timesteps", "10"], "less than one batch"),
+    "unknown-policy": (["--policy", "transformer"], "--policy must be one of mlp, node"),
+    "unknown-vector-mode": (["--vector", "threads"], "--vector must be one of sync, async"),
+    "unknown-preset": (["--preset", "atari"], "preset must be one of"),
+    "gamma-above-one": (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),
+    "nan-learning-rate": (["--learning-rate", "nan"], "--learning-rate must be a positive finite number"),
+    "negative-entropy-coef": (["--ent-coef", "-0.1"], "--ent-coef must be a non-negative finite number"),
+    "steps-for-adaptive-solver": (["--solver", "dopri5", "--ode-steps", "4"], "adaptive"),
+    "unknown-flag": (["--learning-rte", "0.1"], "unrecognized arguments: --learning-rte"),
+}
+
+
+def assert_one_line_error(capsys, phrase):
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("python -m node_rl.ppo: error: "), lines[0]
+    assert phrase in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize("case", sorted(BAD_REQUESTS))
+def test_bad_request_exits_2_with_one_line(tmp_path, capsys, case):
+    flags, phrase = BAD_REQUESTS[case]
+    run_dir = tmp_path / "run"
+    argv = ["--env-id", "CartPole-v1", *TINY, "--total-timesteps", 64, "--run-dir", run_dir, *flags]
+    assert run_cli(argv) == 2
+    assert_one_line_error(capsys, phrase)
+    assert not run_dir.exists()  # nothing was trained, nothing written
+
+
+def test_unknown_solver_lists_the_available_ones(capsys):
+    assert run_cli(["--solver", "rk5", "--no-progress"]) == 2
+    line = assert_one_line_error(capsys, "'rk5'")
+    assert "Did you mean 'rk4'" in line and "dopri5" in line
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_on_a_cpu_only_machine(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "CartPole-v1", *TINY, "--total-timesteps", 64, "--run-dir", run_dir,
+                    "--device", "cuda"]) == 2
+    assert_one_line_error(capsys, "--device cuda was asked for but torch sees no CUDA device")
+    assert not run_dir.exists()
+
+
+def test_negative_seed_is_a_bad_request(tmp_path, capsys):
+    """Gymnasium refuses negative seeds; the check must come before the run folder is made."""
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "CartPole-v1", *TINY, "--total-timesteps", 64, "--run-dir", run_dir,
+                    "--seed", "-1"]) == 2
+    assert_one_line_error(capsys, "--seed")
+    assert not (run_dir / "config.json").exists()
+
+
+def test_registered_but_unmakeable_env_is_a_bad_request(tmp_path, capsys):
+    """Ant-v2 is registered (and suggested for Acrobot-v2) but needs mujoco-py: one line, status 2."""
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "Ant-v2", *TINY, "--total-timesteps", 64, "--run-dir", run_dir]) == 2
+    assert_one_line_error(capsys, "Ant-v2")
+    assert not run_dir.exists()
+
+
+def test_existing_run_folder_is_not_overwritten(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    argv = ["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", 32, "--run-dir", run_dir]
+    assert run_cli(argv) == 0
+    before = (run_dir / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    assert run_cli(argv) == 2
+    assert_one_line_error(capsys, "already holds a run; continue it with --resume")
+    assert (run_dir / "checkpoint.pt").read_bytes() == before
+
+
+def test_train_raises_value_error_for_a_bad_config(tmp_path):
+    with pytest.raises(ValueError, match="--num-envs must be a positive integer"):
+        train(PPOConfig(env_id="CartPole-v1", num_envs=0, run_dir=str(tmp_path / "run")))
+    assert not (tmp_path / "run").exists()
+
+
+def test_command_line_process_exits_2_with_one_line(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    result = subprocess.run([sys.executable, "-m", "node_rl.ppo", "--env-id", "Nope-v0"], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    lines = stderr_lines(result.stderr)
+    assert len(lines) == 1, lines
+    assert "unknown environment id 'Nope-v0'" in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
+# -- divergence ------------------------------------------------------------------------------
+
+def nan_config(run_dir):
+    # TinyNanReward-v0 turns its reward nan at its 40th step: inside update 3 (steps 33-48 of each env).
+    return PPOConfig(**TINY_CONFIG, env_id=NAN_REWARD_ID, policy="mlp", total_timesteps=10 * 32,
+                     checkpoint_every=1, run_dir=str(run_dir))
+
+
+def assert_last_good_checkpoint(run_dir, failing_update):
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert checkpoint["iteration"] == failing_update - 1
+    for name, tensor in checkpoint["model"].items():
+        assert torch.isfinite(tensor).all(), name
+    assert read_summary(run_dir)["status"] == "diverged"
+
+
+def test_non_finite_loss_stops_training_keeping_the_last_good_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    with pytest.raises(TrainingStopped, match=r"training stopped at update 3 .*the PPO loss became nan") as stop:
+        train(nan_config(run_dir))
+    assert str(run_dir / "checkpoint.pt") in str(stop.value)
+    assert_last_good_checkpoint(run_dir, 3)
+
+
+def test_non_finite_loss_exits_1_from_the_command_line(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    status = run_cli(["--env-id", NAN_REWARD_ID, "--policy", "node", *TINY, "--total-timesteps", 320,
+                      "--checkpoint-every", 1, "--run-dir", run_dir])
+    assert status == 1
+    line = assert_one_line_error(capsys, "the PPO loss became nan")
+    assert "update 3" in line
+    assert_last_good_checkpoint(run_dir, 3)
+    summary = read_summary(run_dir)
+    assert summary["iterations"] == 2 and summary["total_timesteps"] == 96 and math.isnan(summary["final_return"])
