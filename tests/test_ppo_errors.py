@@ -153,4 +153,4 @@ def test_non_finite_loss_exits_1_from_the_command_line(tmp_path, capsys):
     assert "update 3" in line
     assert_last_good_checkpoint(run_dir, 3)
     summary = read_summary(run_dir)
-    assert summary["iterations"] == 2 and summary["total_timesteps"] == 96 and math.isnan(summary["final_return"])
+    assert summary["iterations"] == 2 and summary["total_timesteps"] == 96 and summary["final_return"] is None

@@ -10,6 +10,7 @@
 
 from .checks import resumed_config
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
-from .trainer import TrainingStopped, train
+from .errors import BadRequest, TrainingStopped
+from .trainer import train
 
-__all__ = ["PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopped", "resumed_config", "train"]
+__all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopped", "resumed_config", "train"]

@@ -7,7 +7,8 @@ import sys
 from ..dataclass_cli import build_parser, parse_given
 from .checks import resumed_config
 from .config import PRESETS, PPOConfig
-from .trainer import TrainingStopped, train
+from .errors import BadRequest, TrainingStopped
+from .trainer import train
 
 PROG = "python -m node_rl.ppo"
 
@@ -36,7 +37,7 @@ def main(argv=None) -> int:
         else:
             config = PPOConfig(**given)
         summary = train(config)
-    except (ValueError, TypeError) as error:  # a bad request: nothing was trained
+    except BadRequest as error:  # nothing was trained
         _fail(error, 2)
     except TrainingStopped as error:
         _fail(error, 1)

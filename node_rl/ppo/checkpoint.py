@@ -7,12 +7,15 @@ never a truncated one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
+
+from .errors import BadRequest
 
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 1
@@ -42,18 +45,31 @@ def save_checkpoint(path: Path, state: dict) -> None:
     _write_atomically(Path(path), lambda stream: torch.save({"format": FORMAT, **state}, stream), "wb")
 
 
+def _strict(value):
+    """nan and inf as null: strict JSON parsers (JavaScript's, jq) reject NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _strict(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(item) for item in value]
+    return value
+
+
 def write_json(path: Path, data: dict) -> None:
-    _write_atomically(Path(path), lambda stream: stream.write(json.dumps(data, indent=2, sort_keys=True) + "\n"), "w")
+    text = json.dumps(_strict(data), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    _write_atomically(Path(path), lambda stream: stream.write(text), "w")
 
 
 def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"no checkpoint at {path}")
+        raise BadRequest(f"no checkpoint at {path}")
     # Our own file: it holds NumPy arrays and RNG states besides tensors, so weights_only cannot load it.
+    # Like any pickle, a checkpoint from an untrusted source can run code when loaded.
     state = torch.load(path, map_location="cpu", weights_only=False)
     if state.get("format") != FORMAT:
-        raise ValueError(f"{path} is checkpoint format {state.get('format')!r}; this node-rl reads format {FORMAT}")
+        raise BadRequest(f"{path} is checkpoint format {state.get('format')!r}; this node-rl reads format {FORMAT}")
     return state
 
 

@@ -1,7 +1,7 @@
 """Everything about a run's request that can be checked before training starts.
 
-Each problem is a ValueError whose message says what was wrong and what is
-allowed; the command line prints it as one line and exits with status 2.
+Each problem is a ``BadRequest`` (a ValueError) whose message says what was wrong
+and what is allowed; the command line prints it as one line and exits with status 2.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import torch
 from ..adapters import ActorCritic
 from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
 from .envs import check_env_id, default_preset, spaces_of
+from .errors import BadRequest
 from .run_folder import RunFolder
 
 # What may differ from the saved config when a run is resumed: how it runs, and how long.
@@ -31,12 +32,15 @@ DEFAULT_ODE_STEPS = 1
 
 def _solver_info(name: str):
     from .. import solvers
-    return solvers.info(name)  # ValueError listing every method for an unknown name
+    try:
+        return solvers.info(name)
+    except ValueError as error:  # an unknown name: the message lists every method
+        raise BadRequest(str(error)) from None
 
 
 def _choice(name: str, value, allowed) -> None:
     if value not in allowed:
-        raise ValueError(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {value!r}")
+        raise BadRequest(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {value!r}")
 
 
 def _check_numbers(config: PPOConfig) -> None:
@@ -44,27 +48,30 @@ def _check_numbers(config: PPOConfig) -> None:
     for name in POSITIVE_INTS + optional_ints:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
+            raise BadRequest(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
-        raise ValueError(f"--seed must be a non-negative integer; got {config.seed!r}")
+        raise BadRequest(f"--seed must be a non-negative integer; got {config.seed!r}")
     for name in POSITIVE_FLOATS + NON_NEGATIVE_FLOATS + (("target_kl",) if config.target_kl is not None else ()):
         value = getattr(config, name)
         lower_ok = (value >= 0) if name in NON_NEGATIVE_FLOATS else (value > 0)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and lower_ok):
             bound = "non-negative" if name in NON_NEGATIVE_FLOATS else "positive"
-            raise ValueError(f"--{name.replace('_', '-')} must be a {bound} finite number; got {value!r}")
+            raise BadRequest(f"--{name.replace('_', '-')} must be a {bound} finite number; got {value!r}")
     for name in ("gamma", "gae_lambda"):
         value = getattr(config, name)
         if not 0 <= value <= 1:
-            raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1]; got {value!r}")
+            raise BadRequest(f"--{name.replace('_', '-')} must lie in [0, 1]; got {value!r}")
 
 
 def _check_batch(config: PPOConfig) -> None:
     if config.batch_size % config.num_minibatches:
-        raise ValueError(f"--num-minibatches {config.num_minibatches} does not divide the batch of "
+        raise BadRequest(f"--num-minibatches {config.num_minibatches} does not divide the batch of "
                          f"{config.batch_size} (num_envs {config.num_envs} x num_steps {config.num_steps})")
+    if config.norm_adv and config.minibatch_size < 2:
+        raise BadRequest(f"minibatches of {config.minibatch_size} sample cannot normalize advantages; use fewer "
+                         f"--num-minibatches (the batch is {config.batch_size}) or --no-norm-adv")
     if config.total_timesteps < config.batch_size:
-        raise ValueError(f"--total-timesteps {config.total_timesteps} is less than one batch "
+        raise BadRequest(f"--total-timesteps {config.total_timesteps} is less than one batch "
                          f"({config.batch_size} = num_envs x num_steps)")
 
 
@@ -73,7 +80,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto")
+        raise BadRequest("--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto")
     return torch.device(name)
 
 
@@ -98,7 +105,10 @@ def checked(config: PPOConfig):
     _check_batch(config)
     resolve_device(config.device)
     observation_space, action_space = spaces_of(config.env_id, config.max_episode_steps)
-    build_agent(config, observation_space, action_space)  # unsupported spaces, unknown solver, bad ODE controls
+    try:
+        build_agent(config, observation_space, action_space)  # unsupported spaces, bad ODE controls
+    except (ValueError, TypeError) as error:
+        raise BadRequest(str(error)) from None
     return config, observation_space, action_space
 
 
@@ -107,10 +117,10 @@ def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
     folder = RunFolder(run_dir)
     saved = folder.saved_config()
     if not folder.checkpoint.is_file():
-        raise ValueError(f"{run_dir} has no checkpoint to resume from")
+        raise BadRequest(f"{run_dir} has no checkpoint to resume from")
     for name, value in overrides.items():
         if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
-            raise ValueError(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
+            raise BadRequest(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
                              f"{name}={saved.get(name)!r}); only {', '.join(RESUMABLE_OVERRIDES)} can")
     known = {f.name for f in dataclasses.fields(PPOConfig)}
     values = {k: v for k, v in saved.items() if k in known}

@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Optional
 
+from .errors import BadRequest
+
 POLICIES = ("mlp", "node")
 VECTOR_MODES = ("sync", "async")
 DEVICES = ("cpu", "cuda", "auto")
@@ -141,7 +143,7 @@ class PPOConfig:
     def resolve(self, preset_name: str) -> "PPOConfig":
         """A copy with the preset's values wherever this config has None, and the paper's budget."""
         if preset_name not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset_name!r}")
+            raise BadRequest(f"--preset must be one of {sorted(PRESETS)}, got {preset_name!r}")
         values = {"preset": preset_name}
         for name, value in PRESETS[preset_name].items():
             if getattr(self, name) is None:

@@ -22,6 +22,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
+from .errors import BadRequest
+from .interrupt import ignore_interrupts_in_worker
+
 MUJOCO_ENTRY_POINT = "gymnasium.envs.mujoco"
 
 
@@ -32,7 +35,7 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     except gym.error.Error:
         close = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
-        raise ValueError(f"unknown environment id {env_id!r}{hint}") from None
+        raise BadRequest(f"unknown environment id {env_id!r}{hint}") from None
 
 
 def default_preset(env_id: str) -> str:
@@ -41,7 +44,10 @@ def default_preset(env_id: str) -> str:
 
 
 class EpisodeReplay(gym.Wrapper):
-    """Remembers how the current episode began and the actions since, so it can be replayed."""
+    """Remembers how the current episode began and the actions since, so it can be replayed.
+
+    The actions of one episode are kept, so an environment without a time limit makes the
+    checkpoint grow with its episode (``--max-episode-steps`` bounds it)."""
 
     def __init__(self, env: gym.Env, index: int):
         super().__init__(env)
@@ -86,15 +92,17 @@ def make_env(env_id: str, max_episode_steps: Optional[int] = None, render_mode: 
     return _flat_observations(gym.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode))
 
 
-def _maker(env_id: str, index: int, max_episode_steps: Optional[int]):
+def _maker(env_id: str, index: int, max_episode_steps: Optional[int], in_subprocess: bool):
     def make():
+        if in_subprocess:
+            ignore_interrupts_in_worker()
         return EpisodeReplay(make_env(env_id, max_episode_steps), index)
     return make
 
 
 def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
                     max_episode_steps: Optional[int] = None) -> gym.vector.VectorEnv:
-    makers = [_maker(env_id, i, max_episode_steps) for i in range(num_envs)]
+    makers = [_maker(env_id, i, max_episode_steps, in_subprocess=mode == "async") for i in range(num_envs)]
     if mode == "async":
         return AsyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
     return SyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
@@ -106,7 +114,7 @@ def spaces_of(env_id: str, max_episode_steps: Optional[int] = None) -> tuple[spa
     try:
         env = gym.make(env_id, max_episode_steps=max_episode_steps)
     except Exception as error:  # gymnasium.error.DependencyNotInstalled, ImportError, the env's own errors
-        raise ValueError(f"cannot make environment {env_id!r}: {type(error).__name__}: {error}") from None
+        raise BadRequest(f"cannot make environment {env_id!r}: {type(error).__name__}: {error}") from None
     try:
         return env.observation_space, env.action_space
     finally:

@@ -8,8 +8,9 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from .checkpoint import CHECKPOINT, write_json
+from .checkpoint import CHECKPOINT, load_checkpoint, write_json
 from .config import PPOConfig
+from .errors import BadRequest
 
 
 def default_run_dir(config: PPOConfig) -> Path:
@@ -20,6 +21,20 @@ def default_run_dir(config: PPOConfig) -> Path:
 class RunFolder:
     def __init__(self, path: Path):
         self.path = Path(path)
+
+    @classmethod
+    def claim_new(cls, base: Path) -> "RunFolder":
+        """A folder named ``base`` (or ``base-2``, ``base-3``... when taken), created here, so that two runs
+        started in the same second never share one."""
+        base.parent.mkdir(parents=True, exist_ok=True)
+        for suffix in range(1, 1000):
+            path = base if suffix == 1 else base.with_name(f"{base.name}-{suffix}")
+            try:
+                path.mkdir()
+                return cls(path)
+            except FileExistsError:
+                continue
+        raise BadRequest(f"could not find a free run folder next to {base}")
 
     @property
     def checkpoint(self) -> Path:
@@ -34,19 +49,36 @@ class RunFolder:
         return self.path / "summary.json"
 
     def create(self, config: PPOConfig) -> None:
-        """Makes the folder for a new run; refuses one that holds a run's checkpoint (nothing gets overwritten).
-
-        A folder whose run failed before its first checkpoint can be reused."""
+        """Makes the folder for a new run and writes its config; refuses one holding a run's checkpoint
+        (nothing gets overwritten). A folder whose run failed before its first checkpoint can be reused."""
         if self.checkpoint.exists():
-            raise ValueError(f"{self.path} already holds a run; continue it with --resume {self.path} "
+            raise BadRequest(f"{self.path} already holds a run; continue it with --resume {self.path} "
                              "or choose another --run-dir")
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self.write_config(config)
+        except OSError as error:
+            raise BadRequest(f"cannot write the run folder {self.path}: {error.strerror or error}") from None
+
+    def write_config(self, config: PPOConfig) -> None:
+        """config.json is the one record of a run's settings (a resume that extends the budget rewrites it)."""
         write_json(self.config_file, dataclasses.asdict(config))
 
     def saved_config(self) -> dict:
         if not self.config_file.is_file():
-            raise ValueError(f"{self.path} is not a run folder (no config.json)")
-        return json.loads(self.config_file.read_text())
+            raise BadRequest(f"{self.path} is not a run folder (no config.json)")
+        try:
+            return json.loads(self.config_file.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise BadRequest(f"cannot read {self.config_file}: {error}") from None
+
+    def load_checkpoint(self) -> dict:
+        try:
+            return load_checkpoint(self.checkpoint)
+        except BadRequest:
+            raise
+        except Exception as error:  # a truncated, foreign or corrupt file: unpickling fails in many ways
+            raise BadRequest(f"cannot read the checkpoint {self.checkpoint}: {type(error).__name__}: {error}") from None
 
     def write_summary(self, summary: dict) -> None:
         write_json(self.summary_file, summary)
@@ -54,5 +86,5 @@ class RunFolder:
     def writer(self, purge_step: Optional[int] = None):
         # Imported here: TensorBoard's import is slow and only training needs it.
         from torch.utils.tensorboard import SummaryWriter
-        # purge_step hides events a previous session logged past the checkpoint it resumes from.
+        # purge_step hides events a previous session logged at or after that step.
         return SummaryWriter(log_dir=str(self.path), purge_step=purge_step)

@@ -7,7 +7,7 @@ from torch import nn
 
 
 class NonFiniteLoss(RuntimeError):
-    """The loss became nan or inf; the parameters were left as they were before that minibatch."""
+    """The loss or its gradient became nan or inf; the parameters were left as they were before that minibatch."""
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
@@ -55,7 +55,9 @@ def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions,
 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            if not torch.isfinite(grad_norm):  # a finite loss can still overflow its gradient
+                raise NonFiniteLoss(f"the gradient norm became {grad_norm.item()} (loss {loss.item():.4g})")
             optimizer.step()
         if config.target_kl is not None and approx_kl > config.target_kl:
             break

@@ -1,0 +1,203 @@
+"""``TrainingSession``: everything one training process holds, and the PPO loop over it.
+
+Each iteration collects ``num_steps`` steps from ``num_envs`` environments, computes
+GAE advantages, runs the PPO update and logs to the run folder, as CleanRL's loop
+does. ``state_dict``/``load_state_dict`` are the checkpoint: the two sit side by
+side so that whatever is saved is also restored.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..solvers import SolverError
+from .checkpoint import restore_rng_state, rng_state, save_checkpoint
+from .checks import build_agent
+from .collect import RolloutCollector
+from .config import PPOConfig
+from .envs import make_vector_env
+from .episodes import EpisodeTracker
+from .errors import TrainingStopped
+from .interrupt import StopRequests
+from .normalization import ObservationNormalizer, RewardScaler
+from .progress import Progress
+from .rollout import RolloutBuffer
+from .run_folder import RunFolder
+from .update import NonFiniteLoss, ppo_update
+
+
+def make_optimizer(agent: torch.nn.Module, learning_rate: float) -> torch.optim.Optimizer:
+    """Adam with eps 1e-5 (as in the PPO paper's code). The fused kernel updates every parameter in one
+    call: on CPU a step costs about a quarter of the per-parameter loop's, a large share of a minibatch."""
+    try:
+        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5, fused=True)
+    except (RuntimeError, TypeError):  # a device or dtype without the fused kernel
+        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5)
+
+
+class TrainingSession:
+    def __init__(self, config: PPOConfig, device: torch.device, folder: RunFolder, observation_space, action_space):
+        self.config, self.device, self.folder = config, device, folder
+        torch.manual_seed(config.seed)
+        self.agent = build_agent(config, observation_space, action_space).to(device)
+        self.optimizer = make_optimizer(self.agent, config.learning_rate)
+        self.envs = make_vector_env(config.env_id, config.num_envs, config.vector, config.max_episode_steps)
+        obs_size = self.envs.single_observation_space.shape[0]
+        self.normalize_obs = ObservationNormalizer(obs_size, config.normalize_observation, config.observation_clip)
+        self.scale_reward = RewardScaler(config.num_envs, config.gamma, config.normalize_reward, config.reward_clip)
+        self.episodes = EpisodeTracker(config.num_envs)
+        self.buffer = RolloutBuffer(config.num_steps, config.num_envs, obs_size, device)
+        self.collector = RolloutCollector(self.envs, self.agent, self.normalize_obs, self.scale_reward,
+                                          self.episodes, config.gamma, device, on_episode=self._log_episode)
+        self.writer = None
+        self.iteration = 0  # updates completed
+        self.global_step = 0
+        self.elapsed_before = 0.0  # training seconds of earlier sessions of this run
+        self.ode_nfe = float("nan")
+        self.status = "running"
+        self.checkpointed_iteration: Optional[int] = None
+
+    # -- starting --------------------------------------------------------------------------
+
+    def start(self) -> None:
+        raw_obs, _ = self.envs.reset(seed=self.config.seed)
+        self.collector.start(raw_obs)
+        self._open_log()
+
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration, "global_step": self.global_step, "elapsed_s": self.elapsed(),
+            "model": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "obs_normalizer": self.normalize_obs.state_dict(), "reward_scaler": self.scale_reward.state_dict(),
+            "episodes": self.episodes.state_dict(), "rng": rng_state(self.device),
+            "env_replay": list(self.envs.call("replay_state")), "raw_obs": np.array(self.collector.raw_obs),
+            "obs": self.collector.obs.cpu(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continues from a checkpoint: the environments are replayed to their saved state."""
+        self.agent.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.normalize_obs.load_state_dict(state["obs_normalizer"])
+        self.scale_reward.load_state_dict(state["reward_scaler"])
+        self.episodes.load_state_dict(state["episodes"])
+        self.envs.reset(seed=self.config.seed)
+        replayed = np.stack(self.envs.call("restore_replay", state["env_replay"]))
+        if not np.array_equal(replayed, state["raw_obs"]):
+            sys.stderr.write("warning: replaying the environments did not reproduce their saved state "
+                             "(a nondeterministic environment?); training goes on from the replayed state\n")
+        self.collector.start(replayed, state["obs"])
+        restore_rng_state(state["rng"], self.device)
+        self.iteration = self.checkpointed_iteration = state["iteration"]
+        self.global_step, self.elapsed_before = state["global_step"], state["elapsed_s"]
+        self._open_log(purge_after=self.global_step)
+
+    def _open_log(self, purge_after: Optional[int] = None) -> None:
+        # On resume, hide what the previous session logged after its checkpoint (its own update stays).
+        self.writer = self.folder.writer(purge_step=None if purge_after is None else purge_after + 1)
+        self._session_start, self._session_start_step = time.perf_counter(), self.global_step
+
+    # -- clocks and records ----------------------------------------------------------------
+
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.perf_counter() - self._session_start
+
+    def sps(self) -> float:
+        seconds = time.perf_counter() - self._session_start
+        return (self.global_step - self._session_start_step) / seconds if seconds > 0 else 0.0
+
+    def summary(self) -> dict:
+        config, total = self.config, self.elapsed()
+        return {
+            "env_id": config.env_id, "policy": config.policy,
+            "solver": config.solver if config.policy == "node" else None,
+            "seed": config.seed, "total_timesteps": self.global_step, "planned_timesteps": config.total_timesteps,
+            "final_return": self.episodes.mean_return, "final_ep_len": self.episodes.mean_length,
+            "episodes": self.episodes.finished, "elapsed_s": total,
+            "sps": self.global_step / total if total > 0 else 0.0, "iterations": self.iteration,
+            "status": self.status, "preset": config.preset, "device": str(self.device), "ode_nfe": self.ode_nfe,
+        }
+
+    def _checkpoint(self) -> None:
+        save_checkpoint(self.folder.checkpoint, self.state_dict())
+        self.checkpointed_iteration = self.iteration
+        self.folder.write_summary(self.summary())
+
+    def _log_episode(self, episode_return: float, length: int, step: int) -> None:
+        self.writer.add_scalar("charts/episodic_return", episode_return, step)
+        self.writer.add_scalar("charts/episodic_length", length, step)
+
+    def _log_update(self, losses: dict, rollout_nfe: float) -> None:
+        step = self.global_step
+        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+        for tag, value in losses.items():
+            self.writer.add_scalar(tag, value, step)
+        self.writer.add_scalar("charts/SPS", self.sps(), step)
+        self.writer.add_scalar("charts/elapsed_time", self.elapsed(), step)
+        if self.config.policy == "node":
+            self.ode_nfe = rollout_nfe
+            self.writer.add_scalar("ode/nfe", rollout_nfe, step)
+
+    # -- the loop --------------------------------------------------------------------------
+
+    def _one_update(self) -> None:
+        config, agent = self.config, self.agent
+        if config.anneal_lr:  # over the run's current budget (extending a run stretches the schedule)
+            fraction = 1.0 - self.iteration / config.num_iterations
+            self.optimizer.param_groups[0]["lr"] = fraction * config.learning_rate
+        self.global_step, rollout_nfe = self.collector.collect(self.buffer, self.global_step)
+        with torch.no_grad():
+            last_value = agent.get_value(self.collector.obs)
+        advantages, returns = self.buffer.advantages(last_value, config.gamma, config.gae_lambda)
+        obs, actions, log_probs, values = self.buffer.flat()
+        losses = ppo_update(agent, self.optimizer, obs, actions, log_probs, values, advantages.reshape(-1),
+                            returns.reshape(-1), config)
+        self.iteration += 1
+        self._log_update(losses, rollout_nfe)
+
+    def run(self, stop_after_iterations: Optional[int] = None) -> dict:
+        """Trains to the budget, or until a stop request; returns the summary."""
+        config = self.config
+        progress = Progress(config.num_iterations * config.batch_size, config.progress)
+        try:
+            with StopRequests() as stop:
+                while self.iteration < config.num_iterations:
+                    self._one_update()
+                    last = self.iteration == config.num_iterations
+                    progress.update(self.global_step, self.episodes.mean_return, self.sps(), final=last)
+                    stopping = stop.requested or self.iteration == stop_after_iterations
+                    if last or stopping or self.iteration % config.checkpoint_every == 0:
+                        self._checkpoint()
+                    if stopping and not last:
+                        self.status = "interrupted"
+                        break
+                else:
+                    self.status = "finished"
+        except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
+            self.status = "interrupted"
+            raise
+        except (NonFiniteLoss, SolverError) as error:
+            self.status = "diverged"
+            kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
+                    if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
+            raise TrainingStopped(f"training stopped at update {self.iteration + 1} (step {self.global_step:,}): "
+                                  f"{error}; {kept}") from error
+        except BaseException:
+            self.status = "failed"
+            raise
+        finally:
+            self.folder.write_summary(self.summary())
+        return self.summary()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        try:
+            self.envs.close()
+        except (BrokenPipeError, EOFError, OSError):  # async workers that are already gone
+            pass
