@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from node_rl.ppo import PPOConfig, TrainingStopped, train
+from node_rl.ppo import PPOConfig, TrainingStopped, resumed_config, train
 from node_rl.ppo.checkpoint import load_checkpoint
 
 from ppo_helpers import TINY, TINY_CONFIG, read_summary, run_cli, stderr_lines
@@ -154,3 +154,38 @@ def test_non_finite_loss_exits_1_from_the_command_line(tmp_path, capsys):
     assert_last_good_checkpoint(run_dir, 3)
     summary = read_summary(run_dir)
     assert summary["iterations"] == 2 and summary["total_timesteps"] == 96 and summary["final_return"] is None
+
+
+def test_a_corrupt_checkpoint_is_a_bad_request(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", 32,
+                    "--run-dir", run_dir]) == 0
+    (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    capsys.readouterr()
+    assert run_cli(["--resume", run_dir, "--total-timesteps", 64]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "cannot read the checkpoint" in lines[0], lines
+
+
+def test_a_run_dir_that_is_a_file_is_a_bad_request(tmp_path, capsys):
+    blocker = tmp_path / "taken"
+    blocker.write_text("a file, not a folder")
+    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--run-dir", blocker / "run"]) == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "cannot write the run folder" in lines[0], lines
+
+
+def test_a_non_finite_ode_state_stops_training_keeping_the_last_good_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    config = PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="node", solver="rk4", total_timesteps=4 * 32,
+                       run_dir=str(run_dir))
+    train(config, stop_after_iterations=1)
+    # A field whose output layer sums 64 terms of 1e38 overflows float32: the solver reports a non-finite state.
+    checkpoint_path = run_dir / "checkpoint.pt"
+    state = load_checkpoint(checkpoint_path)
+    state["model"]["shared_torso.field.output.weight"].fill_(1e38)
+    torch.save(state, checkpoint_path)
+    with pytest.raises(TrainingStopped, match=r"training stopped at update 2 .*non-finite"):
+        train(resumed_config(str(run_dir), {}))
+    assert read_summary(run_dir)["status"] == "diverged"
+    assert load_checkpoint(checkpoint_path)["iteration"] == 1

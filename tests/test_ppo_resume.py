@@ -176,3 +176,19 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_130(tmp_path):
     summary = read_summary(run_dir)
     assert summary["status"] == "finished" and summary["total_timesteps"] == more
     assert summary["iterations"] == checkpoint["iteration"] + 1
+
+
+def test_extending_a_run_is_recorded_in_its_config(tmp_path):
+    run_dir = tmp_path / "run"
+    train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", total_timesteps=64, run_dir=str(run_dir)))
+    train(resumed_config(str(run_dir), {"total_timesteps": 128}))
+    # A later resume without the flag keeps the extended budget: config.json is the one record.
+    assert resumed_config(str(run_dir), {}).total_timesteps == 128
+    assert read_summary(run_dir)["total_timesteps"] == 128
+
+
+def test_default_run_folders_are_never_shared(tmp_path):
+    from node_rl.ppo.run_folder import RunFolder
+    base = tmp_path / "runs" / "same-second"
+    first, second = RunFolder.claim_new(base), RunFolder.claim_new(base)
+    assert first.path != second.path and first.path.is_dir() and second.path.is_dir()
