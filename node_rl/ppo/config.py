@@ -28,13 +28,14 @@ PAPER_BUDGETS = {
     "HumanoidStandup-v5": 15_007_744,
 }
 
-# "classic" is for classic-control and Box2D tasks: 8 envs x 256 steps (the paper's 2048-step
-# batches), 4 epochs of 64-sample minibatches, observation normalization and reward scaling
-# (which a torso shared by actor and critic needs: unscaled value losses swamp the policy). "mujoco" is
+# "classic" is for classic-control and Box2D tasks: 8 envs x 128 steps (1024-step batches divide the
+# paper's Acrobot and LunarLander budgets), 4 epochs of 32-sample minibatches, observation
+# normalization and reward scaling (which a torso shared by actor and critic needs: unscaled
+# value losses swamp the policy). "mujoco" is
 # CleanRL's ppo_continuous_action.py: 1 env x 2048 steps, 10 epochs of 32 minibatches,
 # observation normalization and reward scaling.
 PRESETS = {
-    "classic": dict(num_envs=8, num_steps=256, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
+    "classic": dict(num_envs=8, num_steps=128, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
                     num_minibatches=32, update_epochs=4, ent_coef=0.01, normalize_observation=True,
                     normalize_reward=True, total_timesteps=500_000),
     "mujoco": dict(num_envs=1, num_steps=2048, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
