@@ -50,8 +50,10 @@ def stable_baselines(steps: int) -> float:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     env = VecNormalize(DummyVecEnv([lambda: gym.make(ENV_ID)]), gamma=0.99)
-    model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=2048, batch_size=64, n_epochs=10, gamma=0.99,
-                gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, device="cpu",
+    # The same algorithm as ours: linear learning-rate decay, clipped value loss.
+    model = PPO("MlpPolicy", env, learning_rate=lambda remaining: 3e-4 * remaining, n_steps=2048, batch_size=64,
+                n_epochs=10, gamma=0.99, gae_lambda=0.95, clip_range=0.2, clip_range_vf=0.2, ent_coef=0.0,
+                vf_coef=0.5, max_grad_norm=0.5, device="cpu",
                 policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh), seed=1)
     start = time.perf_counter()
     model.learn(total_timesteps=steps)

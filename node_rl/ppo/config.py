@@ -54,7 +54,7 @@ class PPOConfig:
     solver: str = "rk4"
     """integration method of the 'node' torso: any name from node_rl.solvers.available()"""
     total_timesteps: Optional[int] = None
-    """environment steps to train for (default: the paper's budget for its six environments, else the preset's)"""
+    """environment steps to train for (whole updates of num_envs x num_steps)"""
     seed: int = 1
     """seed of the environments (env i gets seed + i) and of torch"""
     max_episode_steps: Optional[int] = None
@@ -85,15 +85,15 @@ class PPOConfig:
 
     # -- rollouts --------------------------------------------------------------------------
     num_envs: Optional[int] = None
-    """parallel environments (default: preset)"""
+    """parallel environments"""
     num_steps: Optional[int] = None
-    """steps per environment in each rollout; the batch is num_envs * num_steps (default: preset)"""
+    """steps per environment in each rollout; the batch is num_envs * num_steps"""
     vector: str = "sync"
     """'sync' steps the environments in this process, 'async' in one subprocess each"""
     normalize_observation: Optional[bool] = None
-    """normalize observations by their running mean and std (default: preset)"""
+    """normalize observations by their running mean and std"""
     normalize_reward: Optional[bool] = None
-    """scale rewards by the running std of the discounted return (default: preset)"""
+    """scale rewards by the running std of the discounted return"""
     observation_clip: float = 10.0
     """clip normalized observations to [-c, c]"""
     reward_clip: float = 10.0
@@ -101,17 +101,17 @@ class PPOConfig:
 
     # -- the PPO update --------------------------------------------------------------------
     learning_rate: Optional[float] = None
-    """Adam learning rate (default: preset)"""
+    """Adam learning rate"""
     anneal_lr: bool = True
-    """decay the learning rate linearly to zero over the run"""
+    """decay the learning rate linearly over the run (update k of n runs at lr * (1 - (k-1)/n))"""
     gamma: Optional[float] = None
-    """discount factor (default: preset)"""
+    """discount factor"""
     gae_lambda: Optional[float] = None
-    """lambda of generalized advantage estimation (default: preset)"""
+    """lambda of generalized advantage estimation"""
     num_minibatches: Optional[int] = None
-    """minibatches per epoch; must divide the batch (default: preset)"""
+    """minibatches per epoch; must divide the batch"""
     update_epochs: Optional[int] = None
-    """passes over the batch per update (default: preset)"""
+    """passes over the batch per update"""
     norm_adv: bool = True
     """normalize advantages within each minibatch"""
     clip_coef: float = 0.2
@@ -119,7 +119,7 @@ class PPOConfig:
     clip_vloss: bool = True
     """clip the value loss around the rollout's values, as in the PPO paper's code"""
     ent_coef: Optional[float] = None
-    """entropy bonus coefficient (default: preset)"""
+    """entropy bonus coefficient"""
     vf_coef: float = 0.5
     """value loss coefficient"""
     max_grad_norm: float = 0.5
@@ -133,9 +133,10 @@ class PPOConfig:
     torch_threads: int = 1
     """CPU threads for torch (one is fastest for networks this small, and leaves cores to the envs)"""
     run_dir: Optional[str] = None
-    """folder for this run's logs, checkpoints and summary (default: runs/<env>__<policy>__<seed>__<time>)"""
+    """folder for this run's logs, checkpoints and summary (default: a new runs/<env>__<model>__<seed>__<time>)"""
     resume: Optional[str] = None
-    """continue the run in this folder from its last checkpoint (its config is reused)"""
+    """continue the run in this folder from its last checkpoint, with its config; only --total-timesteps, --device,
+    --vector, --progress, --checkpoint-every and --torch-threads may change"""
     checkpoint_every: int = 10
     """write a checkpoint every this many updates (and always at the end)"""
     progress: bool = True
