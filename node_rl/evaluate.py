@@ -73,6 +73,10 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``."""
     if episodes < 1:
         raise ValueError(f"--episodes must be a positive integer; got {episodes}")
+    if seed is not None and seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer; got {seed}")
+    if video is not None and not Path(video).resolve().parent.is_dir():
+        raise ValueError(f"--video {video}: the folder {Path(video).resolve().parent} does not exist")
     device = resolve_device(device)
     config, agent, normalizer = load_policy(run_dir, device)
     if video is not None:
@@ -88,6 +92,7 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     if video is not None:
         _render_check(env)
     seed = config.seed + EVALUATION_SEED_OFFSET if seed is None else seed
+    torch.manual_seed(seed)  # sampled actions repeat with the seed, as the environments do
     returns, lengths = [], []
     try:
         for episode in range(episodes):

@@ -11,7 +11,9 @@ import node_rl.evaluate as evaluation
 from node_rl.evaluate import evaluate, load_policy, main
 from node_rl.ppo.checkpoint import load_checkpoint
 
-from ppo_helpers import TINY, run_cli, stderr_lines
+from node_rl.ppo import PPOConfig, train
+
+from ppo_helpers import TINY, TINY_CONFIG, run_cli, stderr_lines
 
 LIMIT = 50
 
@@ -135,3 +137,11 @@ def test_video_without_moviepy_says_how_to_get_it(run_dir, tmp_path, capsys):
     assert len(lines) == 1, lines
     assert "--video needs moviepy: pip install moviepy" in lines[0]
     assert not video.exists()
+
+
+def test_sampled_evaluation_repeats_with_its_seed(tmp_path):
+    run_dir = tmp_path / "run"
+    train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", total_timesteps=64, run_dir=str(run_dir)))
+    first = evaluate(str(run_dir), episodes=3, seed=5)
+    second = evaluate(str(run_dir), episodes=3, seed=5)
+    assert first["returns"] == second["returns"] and first["lengths"] == second["lengths"]
