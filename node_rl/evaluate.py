@@ -8,7 +8,6 @@ with ``MUJOCO_GL=egl`` or ``MUJOCO_GL=osmesa``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -20,7 +19,6 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser
-from .ppo.checkpoint import load_checkpoint
 from .ppo.checks import build_agent, resolve_device
 from .ppo.config import PPOConfig
 from .ppo.envs import make_env, spaces_of
@@ -43,7 +41,7 @@ def load_policy(run_dir: str, device: str = "cpu"):
     config = PPOConfig(**{k: v for k, v in saved.items() if k in known})
     if isinstance(device, str):
         device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
-    state = load_checkpoint(folder.checkpoint)
+    state = folder.load_checkpoint()  # BadRequest (a ValueError) for a missing or unreadable file
     agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
     agent.load_state_dict(state["model"])
     agent.to(device).eval()

@@ -3,7 +3,6 @@ writes (config, checkpoint, summary, TensorBoard scalars), --help, and the resol
 
 import dataclasses
 import json
-import math
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """Bad requests exit with status 2 and one line saying what is wrong, before anything is trained;
 a diverging run stops with status 1, keeping its last good checkpoint."""
 
-import math
 import os
 import subprocess
 import sys
