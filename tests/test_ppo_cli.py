@@ -109,7 +109,7 @@ def test_default_config_is_node_rk4_on_acrobot_at_the_paper_budget():
     assert (config.env_id, config.policy, config.solver) == ("Acrobot-v1", "node", "rk4")
     assert config.total_timesteps == 100_352 == PAPER_BUDGETS["Acrobot-v1"]
     assert config.preset == "classic"
-    assert config.batch_size == 2048 and config.num_iterations == 49
+    assert config.batch_size == 1024 and config.num_iterations == 98
     assert PPOConfig().resolve("classic").total_timesteps == 100_352
 
 

@@ -1,6 +1,7 @@
 """Resuming: a run stopped after N updates and resumed ends bit for bit where a straight run ends;
 the CLI's --resume extends a run and refuses changed settings; Ctrl-C saves and exits 130."""
 
+import json
 import os
 import signal
 import subprocess
@@ -167,7 +168,8 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_130(tmp_path):
     assert checkpoint["iteration"] == summary["iterations"] >= 1
 
     # The interrupted run resumes from that checkpoint for one more update.
-    more = summary["total_timesteps"] + 2048
+    saved = json.loads((run_dir / "config.json").read_text())
+    more = summary["total_timesteps"] + saved["num_envs"] * saved["num_steps"]
     resumed = subprocess.run([sys.executable, "-m", "node_rl.ppo", "--resume", str(run_dir), "--total-timesteps",
                               str(more), "--no-progress"], cwd=tmp_path, env=env, capture_output=True, text=True,
                              timeout=120)
