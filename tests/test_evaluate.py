@@ -145,3 +145,19 @@ def test_sampled_evaluation_repeats_with_its_seed(tmp_path):
     first = evaluate(str(run_dir), episodes=3, seed=5)
     second = evaluate(str(run_dir), episodes=3, seed=5)
     assert first["returns"] == second["returns"] and first["lengths"] == second["lengths"]
+
+
+class _BrokenGL:
+    """What a MuJoCo env does without a usable OpenGL back end: render raises from deep in the GL stack."""
+
+    def reset(self, seed=None):
+        return None, {}
+
+    def render(self):
+        raise AttributeError("'NoneType' object has no attribute 'glGetError'")
+
+
+def test_unavailable_rendering_says_which_gl_back_ends_work(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    with pytest.raises(evaluation.RenderingUnavailable, match=r"MUJOCO_GL=osmesa\).*MUJOCO_GL=egl or MUJOCO_GL=osmesa"):
+        evaluation._render_check(_BrokenGL())
