@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from node_rl.ppo.__main__ import main
@@ -33,6 +34,16 @@ def read_summary(run_dir) -> dict:
 
 def event_files(run_dir) -> list[Path]:
     return sorted(Path(run_dir).glob("events.out.tfevents.*"))
+
+
+def wait_until_training(process, run_dir, timeout_s: float = 60.0) -> None:
+    """Returns once a ``python -m node_rl.ppo`` subprocess has started its events file and trained a while."""
+    deadline = time.monotonic() + timeout_s
+    while not event_files(run_dir):
+        assert process.poll() is None, process.communicate()
+        assert time.monotonic() < deadline, f"no events file after {timeout_s:.0f} s"
+        time.sleep(0.1)
+    time.sleep(2.0)  # into the training loop
 
 
 def read_scalars(run_dir) -> dict[str, list]:

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +15,8 @@ from node_rl.ppo import PPOConfig, train
 from node_rl.ppo.checkpoint import load_checkpoint
 from node_rl.ppo.checks import resumed_config
 
-from ppo_helpers import TINY, TINY_CONFIG, event_files, read_scalars, read_summary, run_cli, stderr_lines
+from ppo_helpers import (TINY, TINY_CONFIG, event_files, read_scalars, read_summary, run_cli, stderr_lines,
+                         wait_until_training)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -144,12 +144,7 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_130(tmp_path):
          "--total-timesteps", "10000000", "--checkpoint-every", "100000", "--no-progress", "--run-dir", str(run_dir)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not event_files(run_dir):
-            assert process.poll() is None, process.communicate()
-            assert time.monotonic() < deadline, "no events file after 60 s"
-            time.sleep(0.1)
-        time.sleep(2.0)  # into the training loop
+        wait_until_training(process, run_dir)
         assert not (run_dir / "checkpoint.pt").exists()  # checkpoint_every is far away: only the stop writes it
         process.send_signal(signal.SIGINT)
         out, err = process.communicate(timeout=60)

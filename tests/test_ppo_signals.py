@@ -5,14 +5,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from node_rl.ppo.checkpoint import load_checkpoint
 
-from ppo_helpers import event_files, read_summary
+from ppo_helpers import read_summary, wait_until_training
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -27,12 +26,7 @@ def test_a_stop_request_saves_a_checkpoint(tmp_path, vector, signum, to_group):
          "--run-dir", str(run_dir)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        deadline = time.monotonic() + 60
-        while not event_files(run_dir):
-            assert process.poll() is None, process.communicate()
-            assert time.monotonic() < deadline, "no events file after 60 s"
-            time.sleep(0.1)
-        time.sleep(2.0)  # into the training loop
+        wait_until_training(process, run_dir)
         if to_group:  # what a terminal does with Ctrl-C: the workers get it too
             os.killpg(process.pid, signum)
         else:
