@@ -26,14 +26,18 @@ class RunFolder:
     def claim_new(cls, base: Path) -> "RunFolder":
         """A folder named ``base`` (or ``base-2``, ``base-3``... when taken), created here, so that two runs
         started in the same second never share one."""
-        base.parent.mkdir(parents=True, exist_ok=True)
-        for suffix in range(1, 1000):
-            path = base if suffix == 1 else base.with_name(f"{base.name}-{suffix}")
-            try:
-                path.mkdir()
-                return cls(path)
-            except FileExistsError:
-                continue
+        try:
+            base.parent.mkdir(parents=True, exist_ok=True)
+            for suffix in range(1, 1000):
+                path = base if suffix == 1 else base.with_name(f"{base.name}-{suffix}")
+                try:
+                    path.mkdir()
+                    return cls(path)
+                except FileExistsError:
+                    continue
+        except OSError as error:
+            raise BadRequest(f"cannot make a run folder in {base.parent}: {error.strerror or error}; "
+                             "choose one with --run-dir") from None
         raise BadRequest(f"could not find a free run folder next to {base}")
 
     @property
