@@ -46,7 +46,7 @@ def main(argv=None) -> int:
         return 130
     print(f"{summary['status']}: {summary['total_timesteps']:,} steps in {summary['elapsed_s']:.1f} s "
           f"({summary['sps']:,.0f} SPS); mean return of the last episodes {summary['final_return']:.2f}, "
-          f"length {summary['final_ep_len']:.1f}; run folder {config.run_dir or 'runs/'}")
+          f"length {summary['final_ep_len']:.1f}; run folder {summary['run_dir']}")
     return 130 if summary["status"] == "interrupted" else 0
 
 

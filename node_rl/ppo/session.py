@@ -121,6 +121,7 @@ class TrainingSession:
             "episodes": self.episodes.finished, "elapsed_s": total,
             "sps": self.global_step / total if total > 0 else 0.0, "iterations": self.iteration,
             "status": self.status, "preset": config.preset, "device": str(self.device), "ode_nfe": self.ode_nfe,
+            "run_dir": str(self.folder.path),
         }
 
     def _checkpoint(self) -> None:
