@@ -1,0 +1,12 @@
+"""node_rl.compare: the paper's Table 1 and Figure 4 over several seeds.
+
+    python -m node_rl.compare --env-id Acrobot-v1 --models ppo node-euler node-rk4 --seeds 1 2 3 --out runs/acrobot
+    python -m node_rl.compare --runs runs/acrobot --out runs/acrobot     # tabulate runs that already exist
+"""
+
+from .grid import run_dir, run_grid
+from .models import model_settings
+from .records import RunRecord, find_runs, read_run
+from .table import rows
+
+__all__ = ["RunRecord", "find_runs", "model_settings", "read_run", "rows", "run_dir", "run_grid"]

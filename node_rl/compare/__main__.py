@@ -1,0 +1,67 @@
+"""``python -m node_rl.compare``: train (or read) a grid of runs and write the table and the curves.
+
+    python -m node_rl.compare --env-id Acrobot-v1 --models ppo node-euler node-rk4 --seeds 1 2 3 --out runs/acrobot
+    python -m node_rl.compare --runs runs/acrobot runs/lunar --out results
+
+Writes ``table.md``, ``table.csv``, ``curves.png`` and ``ep_len.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..dataclass_cli import OneLineErrorParser
+from ..ppo.errors import BadRequest, TrainingStopped
+from . import curves, table
+from .grid import run_grid
+from .records import find_runs, read_run
+
+PROG = "python -m node_rl.compare"
+
+
+def parser() -> OneLineErrorParser:
+    p = OneLineErrorParser(prog=PROG, description="Compare PPO and NODE-PPO models over seeds (the paper's Table 1).",
+                           allow_abbrev=False)
+    p.add_argument("--env-id", nargs="+", default=["Acrobot-v1"], help="environments [default: Acrobot-v1]")
+    p.add_argument("--models", nargs="+", default=["ppo", "node-rk4"],
+                   help="'ppo' and any 'node-<solver>' (node-euler, node-rk4, node-dopri5...) [default: ppo node-rk4]")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3], help="seeds [default: 1 2 3]")
+    p.add_argument("--total-timesteps", type=int, default=None,
+                   help="steps per run [default: the paper's budget for each environment]")
+    p.add_argument("--out", default="runs/compare", help="folder of the runs and the outputs [default: runs/compare]")
+    p.add_argument("--runs", nargs="+", default=None,
+                   help="tabulate the finished runs under these folders instead of training a grid")
+    p.add_argument("--no-eval", action="store_true", help="skip the 10-episode deterministic evaluation of each run")
+    p.add_argument("--no-progress", action="store_true", help="no progress line while training")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    out = Path(args.out)
+    try:
+        if args.runs:
+            folders = find_runs(args.runs)
+        else:
+            if any(seed < 0 for seed in args.seeds):
+                raise BadRequest(f"--seeds must be non-negative integers; got {args.seeds}")
+            folders = run_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps,
+                               progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
+        records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
+        table_rows = table.rows(records)
+        md_path, csv_path = table.write(table_rows, out)
+        curve_paths = curves.write(records, out)
+    except BadRequest as error:
+        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        return 2
+    except TrainingStopped as error:
+        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        return 1
+    print(md_path.read_text())
+    print(f"wrote {md_path}, {csv_path}, {', '.join(map(str, curve_paths))}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

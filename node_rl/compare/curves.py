@@ -1,0 +1,83 @@
+"""Learning curves from the runs' TensorBoard events: ``curves.png`` (episodic return) and ``ep_len.png``.
+
+As in the paper's Figure 4, each run's episodes are smoothed by a rolling mean over
+25 episodes; the seeds of a model are then put on one step grid, drawn as their
+mean with a band from the lowest to the highest seed. One panel per environment.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from .records import RunRecord
+
+WINDOW = 25
+GRID_POINTS = 200
+
+
+def episode_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of one scalar tag of a run."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    accumulator = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    if tag not in accumulator.Tags()["scalars"]:
+        return np.zeros(0), np.zeros(0)
+    events = accumulator.Scalars(tag)
+    return np.array([e.step for e in events], np.float64), np.array([e.value for e in events], np.float64)
+
+
+def rolling_mean(values: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    """Mean of each value and the ``window - 1`` before it (fewer at the start)."""
+    cumulative = np.concatenate([[0.0], np.cumsum(values)])
+    counts = np.minimum(np.arange(1, len(values) + 1), window)
+    ends = np.arange(1, len(values) + 1)
+    return (cumulative[ends] - cumulative[ends - counts]) / counts
+
+
+def seed_band(series: list[tuple[np.ndarray, np.ndarray]]):
+    """``(grid, mean, low, high)`` of smoothed curves on the steps all seeds cover."""
+    series = [(s, rolling_mean(v)) for s, v in series if len(s)]
+    if not series:
+        return None
+    start, stop = max(s[0] for s, _ in series), min(s[-1] for s, _ in series)
+    grid = np.linspace(start, stop, GRID_POINTS) if stop > start else np.array([start])
+    curves = np.stack([np.interp(grid, s, v) for s, v in series])
+    return grid, curves.mean(axis=0), curves.min(axis=0), curves.max(axis=0)
+
+
+def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")  # files only: no display needed
+    import matplotlib.pyplot as plt
+
+    by_env: OrderedDict = OrderedDict()
+    for record in records:
+        by_env.setdefault(record.env_id, OrderedDict()).setdefault(record.model, []).append(record)
+    figure, axes = plt.subplots(1, len(by_env), figsize=(5 * len(by_env), 3.8), squeeze=False)
+    for axis, (env_id, models) in zip(axes[0], by_env.items()):
+        for model, runs in models.items():
+            band = seed_band([episode_series(r.path, tag) for r in runs])
+            if band is None:
+                continue
+            grid, mean, low, high = band
+            line, = axis.plot(grid / 1e6, mean, label=f"{model} (n={len(runs)})")
+            axis.fill_between(grid / 1e6, low, high, color=line.get_color(), alpha=0.2)
+        axis.set_title(env_id)
+        axis.set_xlabel("environment steps (millions)")
+        axis.set_ylabel(ylabel)
+        if axis.lines:
+            axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def write(records: list[RunRecord], out: Path) -> tuple[Path, Path]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return (plot(records, "charts/episodic_return", f"episodic return (rolling mean of {WINDOW})", out / "curves.png"),
+            plot(records, "charts/episodic_length", f"episode length (rolling mean of {WINDOW})", out / "ep_len.png"))
