@@ -49,6 +49,7 @@ def main(argv=None) -> int:
             folders = run_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps,
                                progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
         records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
+        records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
         table_rows = table.rows(records)
         md_path, csv_path = table.write(table_rows, out)
         curve_paths = curves.write(records, out)

@@ -23,10 +23,13 @@ MEASURES = {"final_return": "Final return", "final_ep_len": "Final ep_len", "ela
 
 
 def group(records: list[RunRecord]) -> "OrderedDict[tuple[str, str], list[RunRecord]]":
+    """Runs by (env, model): environments in order of appearance, ``ppo`` first within each, as in the paper."""
     groups: OrderedDict = OrderedDict()
     for record in records:
         groups.setdefault((record.env_id, record.model), []).append(record)
-    return groups
+    env_order = list(OrderedDict.fromkeys(env for env, _ in groups))
+    keys = sorted(groups, key=lambda key: (env_order.index(key[0]), key[1] != BASELINE))
+    return OrderedDict((key, sorted(groups[key], key=lambda r: r.seed)) for key in keys)
 
 
 def rows(records: list[RunRecord]) -> list[dict]:
