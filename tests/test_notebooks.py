@@ -6,7 +6,6 @@ hold the same cells as build_notebooks.py (with their full-size outputs).
 """
 
 import importlib.util
-import os
 from pathlib import Path
 
 import nbformat

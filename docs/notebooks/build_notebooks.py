@@ -10,7 +10,6 @@ reviewable diff; the .ipynb files are the rendered, executed result.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import nbformat
