@@ -26,6 +26,11 @@ class OneLineErrorParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def write_error(prog: str, error) -> None:
+    """The one line a command prints for a request it refuses (the message's own line breaks folded)."""
+    sys.stderr.write(f"{prog}: error: {' '.join(str(error).split())}\n")
+
+
 def field_docstrings(cls: type) -> dict[str, str]:
     """``{field: docstring}`` from the string literals that follow the fields in ``cls``'s source."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))

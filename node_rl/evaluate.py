@@ -8,17 +8,15 @@ with ``MUJOCO_GL=egl`` or ``MUJOCO_GL=osmesa``).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
-import sys
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import torch
 
-from .dataclass_cli import OneLineErrorParser
+from .dataclass_cli import OneLineErrorParser, write_error
 from .ppo.checks import build_agent, resolve_device
 from .ppo.config import PPOConfig
 from .ppo.envs import make_env, spaces_of
@@ -36,9 +34,7 @@ class RenderingUnavailable(RuntimeError):
 def load_policy(run_dir: str, device: str = "cpu"):
     """``(config, agent, observation normalizer)`` from the run's config.json and last checkpoint."""
     folder = RunFolder(run_dir)
-    saved = folder.saved_config()
-    known = {f.name for f in dataclasses.fields(PPOConfig)}
-    config = PPOConfig(**{k: v for k, v in saved.items() if k in known})
+    config = PPOConfig.from_saved(folder.saved_config())
     if isinstance(device, str):
         device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
     state = folder.load_checkpoint()  # BadRequest (a ValueError) for a missing or unreadable file
@@ -129,7 +125,7 @@ def main(argv=None) -> int:
     try:
         result = evaluate(args.run_dir, args.episodes, args.deterministic, args.video, args.seed, args.device)
     except (ValueError, RenderingUnavailable) as error:
-        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        write_error(PROG, error)
         return 2
     print(f"{result['env_id']}: mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} over "
           f"{args.episodes} episodes (mean length {result['mean_length']:.1f})")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..dataclass_cli import OneLineErrorParser
+from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo.errors import BadRequest, TrainingStopped
 from . import curves, table
 from .grid import run_grid
@@ -54,10 +54,10 @@ def main(argv=None) -> int:
         md_path, csv_path = table.write(table_rows, out)
         curve_paths = curves.write(records, out)
     except BadRequest as error:
-        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        write_error(PROG, error)
         return 2
     except TrainingStopped as error:
-        sys.stderr.write(f"{PROG}: error: {' '.join(str(error).split())}\n")
+        write_error(PROG, error)
         return 1
     print(md_path.read_text())
     print(f"wrote {md_path}, {csv_path}, {', '.join(map(str, curve_paths))}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ..dataclass_cli import build_parser, parse_given
+from ..dataclass_cli import build_parser, parse_given, write_error
 from .checks import resumed_config
 from .config import PRESETS, PPOConfig
 from .errors import BadRequest, TrainingStopped
@@ -25,7 +25,7 @@ def parser():
 
 
 def _fail(message: str, status: int) -> None:
-    sys.stderr.write(f"{PROG}: error: {' '.join(str(message).split())}\n")
+    write_error(PROG, message)
     raise SystemExit(status)
 
 

@@ -122,8 +122,5 @@ def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
         if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
             raise BadRequest(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
                              f"{name}={saved.get(name)!r}); only {', '.join(RESUMABLE_OVERRIDES)} can")
-    known = {f.name for f in dataclasses.fields(PPOConfig)}
-    values = {k: v for k, v in saved.items() if k in known}
-    values.update({k: v for k, v in overrides.items() if k in RESUMABLE_OVERRIDES})
-    values.update(resume=str(run_dir), run_dir=str(run_dir))
-    return PPOConfig(**values)
+    allowed = {k: v for k, v in overrides.items() if k in RESUMABLE_OVERRIDES}
+    return PPOConfig.from_saved({**saved, **allowed, "resume": str(run_dir), "run_dir": str(run_dir)})

@@ -152,6 +152,12 @@ class PPOConfig:
                 values[name] = PAPER_BUDGETS.get(self.env_id, value) if name == "total_timesteps" else value
         return dataclasses.replace(self, **values)
 
+    @classmethod
+    def from_saved(cls, values: dict) -> "PPOConfig":
+        """The config a run folder's config.json records (keys this version does not know are ignored)."""
+        known = {field.name for field in dataclasses.fields(cls)}
+        return cls(**{key: value for key, value in values.items() if key in known})
+
     @property
     def batch_size(self) -> int:
         return self.num_envs * self.num_steps
