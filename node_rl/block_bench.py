@@ -56,7 +56,8 @@ def main(argv=None) -> int:
           f"block {min(seconds['block']) * 1e3:.3f}")
     met = forward <= 1.25
     print(f"{'measure':52s} {'ratio':>7s}  {'target':>7s}  met")
-    print(f"{'block forward / encoder + 16 f-evals + decoder':52s} {forward:7.3f}  {'<= 1.25':>7s}  {'yes' if met else 'NO'}")
+    label = "block forward / encoder + 16 f-evals + decoder"
+    print(f"{label:52s} {forward:7.3f}  {'<= 1.25':>7s}  {'yes' if met else 'NO'}")
     print(f"{'  (reference) the same, forward + backward':52s} {training:7.3f}  {'-':>7s}")
     return 0 if met else 1
 

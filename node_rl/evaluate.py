@@ -54,7 +54,8 @@ def _render_check(env) -> np.ndarray:
     except Exception as error:  # GL back ends fail in many ways (AttributeError, FatalError, ImportError...)
         gl = os.environ.get("MUJOCO_GL", "unset")
         raise RenderingUnavailable(
-            f"rendering is unavailable here ({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}; "
+            f"rendering is unavailable here ({type(error).__name__}: "
+            f"{str(error).splitlines()[0] if str(error) else ''}; "
             f"MUJOCO_GL={gl}). Headless MuJoCo renders with MUJOCO_GL=egl or MUJOCO_GL=osmesa, e.g. "
             f"MUJOCO_GL=egl {PROG} ...") from None
     if frame is None:

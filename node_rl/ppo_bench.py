@@ -85,7 +85,8 @@ def main(argv=None) -> int:
             node_s = ours("node", steps, Path(scratch), args.ode_steps)
             sps_ratios.append(sb3_s / mlp_s)
             delta_times.append((node_s - mlp_s) / mlp_s)
-            print(f"round {round_}: {steps} steps each; ours mlp {steps / mlp_s:,.0f} SPS, SB3 {steps / sb3_s:,.0f} SPS, "
+            print(f"round {round_}: {steps} steps each; ours mlp {steps / mlp_s:,.0f} SPS, "
+                  f"SB3 {steps / sb3_s:,.0f} SPS, "
                   f"ours node-rk4 {steps / node_s:,.0f} SPS", flush=True)
     sps_ratio, delta_time = statistics.median(sps_ratios), statistics.median(delta_times)
     sps_ok, time_ok = sps_ratio >= SPS_TARGET, delta_time <= DELTA_TIME_TARGET

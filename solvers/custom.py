@@ -57,7 +57,8 @@ def register(
                                        final=stepper.final)
     else:
         if not callable(integrate):
-            raise TypeError(f"integrate must be callable as integrate(func, y0, t, config), got {type(integrate).__name__}")
+            raise TypeError("integrate must be callable as integrate(func, y0, t, config), "
+                            f"got {type(integrate).__name__}")
         if not isinstance(order, int) or order < 0:
             raise ValueError(f"order must be a non-negative int (0 if it varies), got {order!r}")
         info = MethodInfo(name=name, backend="user", order=order, adaptive=adaptive, implicit=implicit,

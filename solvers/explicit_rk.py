@@ -162,7 +162,8 @@ class FixedGridRK:
                 y = self.advance(func, y, ta + step * h, ta + (step + 1) * h, 1, like)
                 if not all_finite(y):
                     raise SolverError(method, ta + (step + 1) * h,
-                                      f"the state became non-finite (nan or inf) in the step from t={ta + step * h:.10g}")
+                                      "the state became non-finite (nan or inf) in the step from "
+                                      f"t={ta + step * h:.10g}")
         raise SolverError(method, tb, "the state became non-finite (nan or inf)")
 
 

@@ -18,7 +18,8 @@ from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, budgeted_steps
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
-from .newton import StageGrid, effective_rtol, error_scale, full_newton, iteration_matrix, newton_tolerance, solve_stages
+from .newton import (StageGrid, effective_rtol, error_scale, full_newton, iteration_matrix, newton_tolerance,
+                     solve_stages)
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import all_finite
@@ -84,7 +85,8 @@ class FixedStepImplicit(ImplicitIntegrator):
                                               output=torch.full((rows,), reached, dtype=torch.long, device=y.device)))
                 y = y_next
             if not all_finite(y):
-                raise SolverError(config.method, times[i], f"the state became non-finite (nan or inf) by t={times[i + 1]:.10g}")
+                raise SolverError(config.method, times[i],
+                                  f"the state became non-finite (nan or inf) by t={times[i + 1]:.10g}")
             outputs.append(y)
         steps = sum(budgeted_steps(times, config))
         return torch.stack(outputs), records, SolveStats(nfe=nfe, steps=steps, rejected=0)

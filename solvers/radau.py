@@ -29,7 +29,8 @@ from .errors import SolverError
 from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .implicit_step import StepRecord
 from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_GAMMA, RADAU_IIA_5
-from .newton import MAX_ITERATIONS, StageGrid, effective_rtol, error_scale, iteration_matrix, newton_tolerance, rms, solve_stages
+from .newton import (MAX_ITERATIONS, StageGrid, effective_rtol, error_scale, iteration_matrix, newton_tolerance, rms,
+                     solve_stages)
 from .registry import SolveConfig
 from .stats import SolveStats
 from .validation import check_numeric_options
@@ -133,7 +134,6 @@ class _RadauRun:
         return torch.stack(self.outputs), self.records, stats
 
     def attempt(self, running):
-        rows = self.rows
         target = self.times[self.next_output.clamp(max=len(self.times) - 1)]
         min_step = 10 * (torch.nextafter(self.t, self.t + self.direction * math.inf) - self.t).abs()
         too_small = running & ~(self.h_abs >= min_step)  # a nan step size counts as too small

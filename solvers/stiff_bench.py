@@ -89,17 +89,19 @@ def compare_single_problems(repeats):
         reference = scipy.integrate.solve_ivp(field_np, (0.0, end), y0, method="Radau", rtol=1e-12, atol=atol * 1e-4,
                                               jac=jacobian_np).y[:, -1]
 
-        def ours():
+        def ours(field=field, y0=y0, end=end, atol=atol):  # bound now: timed() calls it inside this iteration
             with torch.no_grad():
                 return solve(field, torch.tensor(y0, dtype=F64), torch.tensor([0.0, end], dtype=F64), "radau5",
                              rtol=RTOL, atol=atol, return_stats=True)
 
         (ys, stats), seconds = timed(ours, repeats)
-        rows.append((name, "radau5", int(stats.steps), int(stats.nfe), seconds, relative_error(ys[-1].numpy(), reference)))
+        error = relative_error(ys[-1].numpy(), reference)
+        rows.append((name, "radau5", int(stats.steps), int(stats.nfe), seconds, error))
         steps = {"radau5": int(stats.steps)}
         for method in ("Radau", "BDF"):
-            solution, seconds = timed(lambda: scipy.integrate.solve_ivp(
-                field_np, (0.0, end), y0, method=method, rtol=RTOL, atol=atol, jac=jacobian_np), repeats)
+            solution, seconds = timed(lambda method=method: scipy.integrate.solve_ivp(
+                field_np, (0.0, end), y0, method=method, rtol=RTOL, atol=atol, jac=jacobian_np),  # noqa: B023 (timed() calls it at once)
+                repeats)
             steps[method] = len(solution.t) - 1
             rows.append((name, f"scipy {method}", steps[method], solution.nfev, seconds,
                          relative_error(solution.y[:, -1], reference)))
@@ -191,9 +193,9 @@ def main(argv=None) -> int:
                    scaled["speedup"] >= 10 if args.batch == 256 else None))
     if args.unscaled:
         unscaled = compare_batch("unscaled", args.batch)
-        print_batch(f"(reference) the same mu, unscaled on a common [0, 2000]: rows with small mu run many more "
+        print_batch("(reference) the same mu, unscaled on a common [0, 2000]: rows with small mu run many more "
                     "cycles, and a batch waits for its slowest row", unscaled)
-        checks.append((f"  (reference) the same, unscaled on [0, 2000]", unscaled["speedup"], "-", None))
+        checks.append(("  (reference) the same, unscaled on [0, 2000]", unscaled["speedup"], "-", None))
     print(f"\n{'measure':62s} {'value':>7s}  {'target':>7s}  met")
     for name, value, target, met in checks:
         verdict = ("" if target == "-" else "n/a (target is for 256)") if met is None else ("yes" if met else "NO")

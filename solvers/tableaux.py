@@ -34,7 +34,8 @@ class ButcherTableau:
             raise ValueError("a Butcher tableau needs at least one stage (b is empty)")
         if len(self.c) != stages or len(self.a) != stages:
             raise ValueError(
-                f"tableau sizes disagree: len(c)={len(self.c)}, len(a)={len(self.a)}, len(b)={stages}; all must equal the stage count"
+                f"tableau sizes disagree: len(c)={len(self.c)}, len(a)={len(self.a)}, len(b)={stages}; "
+                "all must equal the stage count"
             )
         for i, row in enumerate(self.a):
             if len(row) != i:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 from dataclasses import replace
 
-import torch
 import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
 from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
@@ -122,7 +121,8 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
             raise SolverError(config.method, observer.time_reached(),
                               f"step budget exhausted ({message}); raise options['max_num_steps']") from error
         if "non-finite" in message:
-            raise SolverError(config.method, observer.time_reached(), "the state became non-finite (nan or inf)") from error
+            raise SolverError(config.method, observer.time_reached(),
+                              "the state became non-finite (nan or inf)") from error
         raise ValueError(f"{config.method}: torchdiffeq rejected the request: {message}") from error
     if ys.shape[0] != len(t):
         # torchdiffeq's scipy wrapper returns only the times solve_ivp reached.

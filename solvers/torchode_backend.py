@@ -76,7 +76,8 @@ def _raise_on_failure(solution, t: torch.Tensor, method: str) -> None:
             cause += "; raise options['max_steps']"
         # torchode does not report the time a failed row reached, only the outputs it filled.
         raise SolverError(method, float(t.detach()[max(reached, 0)]),
-                          f"torchode reported {cause} for batch row {row} ({len(failed)} of {len(status)} rows failed); "
+                          f"torchode reported {cause} for batch row {row} "
+                          f"({len(failed)} of {len(status)} rows failed); "
                           f"t is the last output time that row reached")
 
 

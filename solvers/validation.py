@@ -32,7 +32,8 @@ def check_outputs_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None
     finite = torch.isfinite(ys.reshape(len(t), -1)).all(dim=1)
     first_bad = int((~finite).nonzero()[0])
     reached = float(t.detach()[max(first_bad - 1, 0)])
-    raise SolverError(method, reached, f"the state became non-finite (nan or inf) by t={float(t.detach()[first_bad]):.10g}")
+    raise SolverError(method, reached,
+                      f"the state became non-finite (nan or inf) by t={float(t.detach()[first_bad]):.10g}")
 
 
 def gradient_needed(func, t0: torch.Tensor, y0: torch.Tensor) -> bool:
@@ -194,7 +195,8 @@ def check_derivative(dy, y: torch.Tensor, method: str) -> None:
         raise TypeError(f"{method}: func(t, y) must return a tensor, got {type(dy).__name__}")
     if dy.shape != y.shape:
         raise ValueError(
-            f"{method}: func(t, y) returned shape {tuple(dy.shape)}, but dy/dt must have the shape of y, {tuple(y.shape)}"
+            f"{method}: func(t, y) returned shape {tuple(dy.shape)}, "
+            f"but dy/dt must have the shape of y, {tuple(y.shape)}"
         )
     if dy.dtype != y.dtype:
         raise TypeError(f"{method}: func(t, y) returned dtype {dy.dtype}, but y has dtype {y.dtype}")

@@ -144,8 +144,9 @@ def test_step_size_options_are_checked(method, options):
 
 def test_scipy_failure_is_a_solver_error():
     with pytest.raises(SolverError, match=r"torchdiffeq:scipy_solver: solve stopped at t=0.9: .*stopped early"):
-        node_rl.solve(blow_up, torch.ones(1, dtype=torch.float64), torch.tensor([0.0, 0.5, 0.9, 2.0], dtype=torch.float64),
-                      "torchdiffeq:scipy_solver", options={"solver": "RK45"})
+        node_rl.solve(blow_up, torch.ones(1, dtype=torch.float64),
+                      torch.tensor([0.0, 0.5, 0.9, 2.0], dtype=torch.float64), "torchdiffeq:scipy_solver",
+                      options={"solver": "RK45"})
 
 
 def test_the_user_s_own_assertions_are_not_rewritten():

@@ -39,5 +39,6 @@ def test_committed_notebook_matches_its_cells_and_has_outputs(name):
     built = builder.build(name)
     assert [c.source for c in committed.cells] == [c.source for c in built.cells]
     assert any(cell.get("outputs") for cell in committed.cells if cell.cell_type == "code")
-    images = [o for c in committed.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]
+    images = [o for c in committed.cells if c.cell_type == "code"
+              for o in c.outputs if "image/png" in o.get("data", {})]
     assert images, "the committed notebook should show its plots"

@@ -60,7 +60,8 @@ def test_short_run_writes_a_complete_run_folder(tmp_path, capsys, env_id, policy
     assert summary["iterations"] == 2
     assert summary["status"] == "finished"
     returns, lengths = scalars["charts/episodic_return"], scalars["charts/episodic_length"]
-    assert len(returns) == len(lengths) == summary["episodes"] >= 2 * 3  # at least 3 episodes per env (32 steps, <= 10 each)
+    # at least 3 episodes per env (32 steps, <= 10 each)
+    assert len(returns) == len(lengths) == summary["episodes"] >= 2 * 3
     assert all(1 <= e.value <= 10 for e in lengths)
     assert summary["final_return"] == pytest.approx(_mean_of_last(returns), rel=1e-5, abs=1e-5)
     assert summary["final_ep_len"] == pytest.approx(_mean_of_last(lengths), rel=1e-6)

@@ -155,7 +155,8 @@ def test_gradcheck_on_a_stiff_linear_system(method, mode):
         return node_rl.solve(field, y0, torch.tensor([0.0, 0.5], dtype=F64), method, adjoint=mode,
                              adjoint_params=(matrix,), **_controls(method))
 
-    inputs = (torch.tensor(STIFF_Y0, dtype=F64, requires_grad=True), torch.tensor(STIFF_A, dtype=F64, requires_grad=True))
+    inputs = (torch.tensor(STIFF_Y0, dtype=F64, requires_grad=True),
+              torch.tensor(STIFF_A, dtype=F64, requires_grad=True))
     assert torch.autograd.gradcheck(solution, inputs, atol=1e-6, rtol=1e-4)
 
 
@@ -191,7 +192,7 @@ def test_backward_euler_gradient_converges_to_the_expm_derivative_at_first_order
     errors = []
     for steps in (200, 400):
         matrix = torch.tensor(STIFF_A, dtype=F64, requires_grad=True)
-        ys = node_rl.solve(lambda t, y: y @ matrix.T, torch.tensor(STIFF_Y0, dtype=F64),
+        ys = node_rl.solve(lambda t, y, matrix=matrix: y @ matrix.T, torch.tensor(STIFF_Y0, dtype=F64),
                            torch.tensor([0.0, 1.0], dtype=F64), "backward_euler", options={"steps": steps})
         (grad_a,) = torch.autograd.grad((ys[-1] * torch.tensor(LOSS_W, dtype=F64)).sum(), (matrix,))
         errors.append(np.abs(grad_a.numpy() - want_a).max())
@@ -346,8 +347,9 @@ def test_scipy_backsolve_with_a_first_step_longer_than_an_output_interval():
 
 def test_implicit_checkpointing_keeps_the_step_budget():
     with pytest.raises(SolverError, match="needs 20 steps but max_steps=15"):
-        node_rl.solve(lambda t, y: -y, torch.ones(1, dtype=F64, requires_grad=True), torch.tensor([0.0, 1.0], dtype=F64),
-                      "backward_euler", adjoint="checkpoint", options={"steps": 20, "max_steps": 15})
+        node_rl.solve(lambda t, y: -y, torch.ones(1, dtype=F64, requires_grad=True),
+                      torch.tensor([0.0, 1.0], dtype=F64), "backward_euler", adjoint="checkpoint",
+                      options={"steps": 20, "max_steps": 15})
 
 
 def test_radau5_graph_keeps_no_newton_matrices():

@@ -64,7 +64,10 @@ def find_runs(roots) -> list[Path]:
         root = Path(root)
         if not root.exists():
             raise BadRequest(f"no such folder: {root}")
-        candidates = [root] if (root / "summary.json").is_file() else sorted(p.parent for p in root.rglob("summary.json"))
+        if (root / "summary.json").is_file():
+            candidates = [root]
+        else:
+            candidates = sorted(p.parent for p in root.rglob("summary.json"))
         found.extend(p for p in candidates if (p / "config.json").is_file())
     if not found:
         raise BadRequest(f"no run folders (with summary.json and config.json) under {', '.join(map(str, roots))}")

@@ -20,7 +20,8 @@ def _preset_note(name: str) -> str:
 
 def parser():
     notes = {name: _preset_note(name) for name in PRESETS["classic"] if name != "total_timesteps"}
-    notes["total_timesteps"] = "default: the paper's budget for its six environments, else classic 500000, mujoco 1000000"
+    notes["total_timesteps"] = ("default: the paper's budget for its six environments, "
+                                "else classic 500000, mujoco 1000000")
     return build_parser(PPOConfig, PROG, "Train PPO or NODE-PPO on a Gymnasium environment.", notes)
 
 

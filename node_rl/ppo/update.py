@@ -38,8 +38,8 @@ def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions,
             if config.norm_adv:
                 minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (
                     minibatch_advantages.std() + 1e-8)
-            policy_loss = torch.max(-minibatch_advantages * ratio,
-                                    -minibatch_advantages * ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)).mean()
+            clipped_ratio = ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)
+            policy_loss = torch.max(-minibatch_advantages * ratio, -minibatch_advantages * clipped_ratio).mean()
 
             target = returns[index]
             if config.clip_vloss:
