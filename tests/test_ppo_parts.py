@@ -139,7 +139,7 @@ def test_save_checkpoint_is_atomic(tmp_path, error):
         save_checkpoint(path, {"iteration": 2, "weights": torch.zeros(5), "bad": Unpicklable(error)})
     assert path.read_bytes() == before  # the old checkpoint is intact
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
-    state = load_checkpoint(path)
+    state = torch.load(path, weights_only=True)
     assert state["iteration"] == 1 and torch.equal(state["weights"], torch.arange(5.0))
 
     summary = tmp_path / "summary.json"

@@ -75,8 +75,8 @@ class EpisodeReplay(gym.Wrapper):
         if start["rng_state"] is not None:
             self.env.unwrapped.np_random.bit_generator.state = copy.deepcopy(start["rng_state"])
         obs, _ = self.reset(seed=start["seed"], options=start["options"])  # records the same start again
-        for action in state["actions"]:
-            obs, *_ = self.step(action)
+        for action in state["actions"]:  # tensors in the checkpoint: the env gets the array it got before
+            obs, *_ = self.step(np.asarray(action))
         return obs
 
 

@@ -77,12 +77,7 @@ class RunFolder:
             raise BadRequest(f"cannot read {self.config_file}: {error}") from None
 
     def load_checkpoint(self) -> dict:
-        try:
-            return load_checkpoint(self.checkpoint)
-        except BadRequest:
-            raise
-        except Exception as error:  # a truncated, foreign or corrupt file: unpickling fails in many ways
-            raise BadRequest(f"cannot read the checkpoint {self.checkpoint}: {type(error).__name__}: {error}") from None
+        return load_checkpoint(self.checkpoint)
 
     def write_summary(self, summary: dict) -> None:
         write_json(self.summary_file, summary)

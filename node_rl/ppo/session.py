@@ -88,7 +88,7 @@ class TrainingSession:
         self.episodes.load_state_dict(state["episodes"])
         self.envs.reset(seed=self.config.seed)
         replayed = np.stack(self.envs.call("restore_replay", state["env_replay"]))
-        if not np.array_equal(replayed, state["raw_obs"]):
+        if not np.array_equal(replayed, np.asarray(state["raw_obs"])):
             sys.stderr.write("warning: replaying the environments did not reproduce their saved state "
                              "(a nondeterministic environment?); training goes on from the replayed state\n")
         self.collector.start(replayed, state["obs"])
