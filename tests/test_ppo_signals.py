@@ -1,5 +1,6 @@
-"""Stop requests from outside: SIGTERM saves like the first Ctrl-C, and a terminal's Ctrl-C (sent to
-the whole process group) does not kill the async environment workers before the checkpoint."""
+"""Stop requests from outside: SIGTERM saves like the first Ctrl-C, and neither a terminal's Ctrl-C nor a
+scheduler's SIGTERM (both sent to the whole process group) kills the async environment workers before the
+checkpoint."""
 
 import os
 import signal
@@ -16,7 +17,11 @@ from ppo_helpers import read_summary, wait_until_training
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("vector, signum, to_group", [("sync", signal.SIGTERM, False), ("async", signal.SIGINT, True)])
+@pytest.mark.parametrize("vector, signum, to_group", [
+    ("sync", signal.SIGTERM, False),
+    ("async", signal.SIGINT, True),  # a terminal's Ctrl-C
+    ("async", signal.SIGTERM, True),  # timeout, Slurm, Kubernetes: SIGTERM to the whole process group
+])
 def test_a_stop_request_saves_a_checkpoint(tmp_path, vector, signum, to_group):
     run_dir = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}

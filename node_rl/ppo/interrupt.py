@@ -34,6 +34,8 @@ class StopRequests:
 
 
 def ignore_interrupts_in_worker() -> None:
-    """For environment subprocesses: a terminal's Ctrl-C reaches the whole process group, and a worker
-    that dies of it takes the environments the main process still has to checkpoint."""
+    """For environment subprocesses: a terminal's Ctrl-C, and the SIGTERM that ``timeout``, Slurm and
+    Kubernetes send, reach the whole process group; a worker that dies of either takes the environments
+    the main process still has to checkpoint. The main process closes the workers when it is done."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
