@@ -13,7 +13,8 @@ from node_rl.ppo import PPOConfig, TrainingStopped, resumed_config, train
 from node_rl.ppo.checkpoint import load_checkpoint
 
 from ppo_helpers import TINY, TINY_CONFIG, read_summary, run_cli, stderr_lines
-from tiny_envs import NAN_REWARD_ID, TEXT_OBS_ID
+from tiny_envs import (HUGE_REWARD_ID, INF_FIRST_OBSERVATION_ID, NAN_OBSERVATION_ID, NAN_REWARD_ID,
+                       TEXT_OBS_ID)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,10 +122,11 @@ def test_command_line_process_exits_2_with_one_line(tmp_path):
 
 # -- divergence ------------------------------------------------------------------------------
 
-def nan_config(run_dir):
-    # TinyNanReward-v0 turns its reward nan at its 40th step: inside update 3 (steps 33-48 of each env).
-    return PPOConfig(**TINY_CONFIG, env_id=NAN_REWARD_ID, policy="mlp", total_timesteps=10 * 32,
-                     checkpoint_every=1, run_dir=str(run_dir))
+def nan_config(run_dir, env_id=NAN_REWARD_ID, **settings):
+    # The tiny env turns its reward (or observation) bad at its 40th step: inside update 3 (steps 33-48 of each env).
+    settings = {"policy": "mlp", **settings}
+    return PPOConfig(**TINY_CONFIG, env_id=env_id, total_timesteps=10 * 32, checkpoint_every=1,
+                     run_dir=str(run_dir), **settings)
 
 
 def assert_last_good_checkpoint(run_dir, failing_update):
@@ -136,17 +138,44 @@ def assert_last_good_checkpoint(run_dir, failing_update):
 
 
 def test_non_finite_loss_stops_training_keeping_the_last_good_checkpoint(tmp_path):
+    """Finite rewards of 3e38, unscaled, overflow the float32 returns: the loss is nan although no input was."""
     run_dir = tmp_path / "run"
     with pytest.raises(TrainingStopped, match=r"training stopped at update 3 .*the PPO loss became nan") as stop:
-        train(nan_config(run_dir))
+        train(nan_config(run_dir, HUGE_REWARD_ID, normalize_reward=False))
     assert str(run_dir / "checkpoint.pt") in str(stop.value)
     assert_last_good_checkpoint(run_dir, 3)
 
 
+@pytest.mark.parametrize("env_id, policy, phrase", [
+    (NAN_REWARD_ID, "mlp", "non-finite reward (nan)"),
+    (NAN_OBSERVATION_ID, "mlp", "non-finite observation (nan)"),  # a Discrete head: multinomial raised before
+    (NAN_OBSERVATION_ID, "node", "non-finite observation (nan)"),
+])
+def test_non_finite_environment_data_stops_training_as_diverged(tmp_path, env_id, policy, phrase):
+    run_dir = tmp_path / "run"
+    with pytest.raises(TrainingStopped) as stop:
+        train(nan_config(run_dir, env_id, policy=policy))
+    message = str(stop.value)
+    assert "training stopped at update 3" in message and phrase in message, message
+    assert f"environment 0 of {env_id}" in message and "at step 80" in message, message  # 2 envs: step 40 is 80
+    assert_last_good_checkpoint(run_dir, 3)
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert torch.isfinite(torch.as_tensor(checkpoint["obs_normalizer"]["mean"])).all()  # statistics kept clean
+
+
+def test_a_non_finite_first_observation_exits_1_before_training(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", INF_FIRST_OBSERVATION_ID, "--policy", "mlp", *TINY, "--total-timesteps", 64,
+                    "--run-dir", run_dir]) == 1
+    line = assert_one_line_error(capsys, "training could not start: environment 0 of")
+    assert "non-finite observation (inf) at step 0" in line
+    assert read_summary(run_dir)["status"] == "diverged"
+
+
 def test_non_finite_loss_exits_1_from_the_command_line(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    status = run_cli(["--env-id", NAN_REWARD_ID, "--policy", "node", *TINY, "--total-timesteps", 320,
-                      "--checkpoint-every", 1, "--run-dir", run_dir])
+    status = run_cli(["--env-id", HUGE_REWARD_ID, "--policy", "node", *TINY, "--total-timesteps", 320,
+                      "--no-normalize-reward", "--checkpoint-every", 1, "--run-dir", run_dir])
     assert status == 1
     line = assert_one_line_error(capsys, "the PPO loss became nan")
     assert "update 3" in line

@@ -5,7 +5,9 @@
   by the time limit (``max_episode_steps``) as truncations.
 - ``TinyCounterTerminating-v0``: the counter with ``terminate_at=4``.
 - ``TinyNanReward-v0``: like the counter, but the reward is nan from the environment's ``nan_from``-th
-  step on (counted over its whole life, not per episode).
+  step on (counted over its whole life, not per episode); ``TinyNanObservation-v0`` the same with the
+  observation, ``TinyInfFirstObservation-v0`` with an inf observation from reset on, and
+  ``TinyHugeReward-v0`` with a finite reward of 3e38, whose discounted returns overflow float32.
 - ``TinyTextObservation-v0``: an observation space (``spaces.Text``) the adapters do not support.
 """
 
@@ -21,6 +23,9 @@ COUNTER_ID = "TinyCounter-v0"
 TERMINATING_COUNTER_ID = "TinyCounterTerminating-v0"  # the counter with terminate_at=4
 TERMINATE_AT = 4
 NAN_REWARD_ID = "TinyNanReward-v0"
+NAN_OBSERVATION_ID = "TinyNanObservation-v0"  # the observation turns nan at the 40th step
+INF_FIRST_OBSERVATION_ID = "TinyInfFirstObservation-v0"  # reset already returns inf
+HUGE_REWARD_ID = "TinyHugeReward-v0"  # finite rewards of 3e38 from the 40th step: their returns overflow float32
 TEXT_OBS_ID = "TinyTextObservation-v0"
 
 
@@ -50,18 +55,27 @@ class Counter(gym.Env):
 
 
 class NanReward(Counter):
-    """A counter whose reward turns nan from its ``nan_from``-th step on (over all episodes)."""
+    """A counter whose reward (or observation, with ``in_observation``) turns ``bad`` (nan by default) from
+    its ``nan_from``-th step on (over all episodes); ``from_reset`` makes even the first observation bad."""
 
-    def __init__(self, nan_from: int = 40, render_mode: Optional[str] = None):
+    def __init__(self, nan_from: int = 40, bad: float = float("nan"), in_observation: bool = False,
+                 from_reset: bool = False, render_mode: Optional[str] = None):
         super().__init__(render_mode=render_mode)
-        self.nan_from = nan_from
+        self.nan_from, self.bad, self.in_observation, self.from_reset = nan_from, bad, in_observation, from_reset
         self.lifetime_steps = 0
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return (np.full_like(obs, self.bad) if self.from_reset else obs), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
         self.lifetime_steps += 1
         if self.lifetime_steps >= self.nan_from:
-            reward = float("nan")
+            if self.in_observation:
+                obs = np.full_like(obs, self.bad)
+            else:
+                reward = self.bad
         return obs, reward, terminated, truncated, info
 
 
@@ -87,6 +101,10 @@ def register() -> None:
     for env_id, cls, max_steps, kwargs in ((COUNTER_ID, Counter, None, {}),
                                            (TERMINATING_COUNTER_ID, Counter, None, {"terminate_at": TERMINATE_AT}),
                                            (NAN_REWARD_ID, NanReward, None, {}),
+                                           (NAN_OBSERVATION_ID, NanReward, None, {"in_observation": True}),
+                                           (INF_FIRST_OBSERVATION_ID, NanReward, None,
+                                            {"in_observation": True, "bad": float("inf"), "from_reset": True}),
+                                           (HUGE_REWARD_ID, NanReward, None, {"bad": 3e38}),
                                            (TEXT_OBS_ID, TextObservation, 50, {})):
         if env_id not in gym.envs.registry:
             gym.register(env_id, entry_point=cls, max_episode_steps=max_steps, kwargs=kwargs,

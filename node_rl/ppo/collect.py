@@ -16,11 +16,28 @@ from .normalization import ObservationNormalizer, RewardScaler
 from .rollout import RolloutBuffer
 
 
+class NonFiniteData(RuntimeError):
+    """An environment returned a nan or inf observation or reward. Caught as it arrives: once it reaches
+    the running normalization statistics, every later observation is nan too."""
+
+
+def check_finite(kind: str, values: np.ndarray, env_name: str, global_step: int) -> None:
+    if np.isfinite(values).all():  # one vectorized test per batch: the common case costs little
+        return
+    flat = values.reshape(len(values), -1)
+    bad_envs = np.flatnonzero(~np.isfinite(flat).all(axis=1))
+    first = flat[bad_envs[0]][~np.isfinite(flat[bad_envs[0]])][0]
+    raise NonFiniteData(f"environment {int(bad_envs[0])} of {env_name} returned a non-finite {kind} ({first}) at "
+                        f"step {global_step:,} (envs {', '.join(map(str, bad_envs.tolist()))} of this batch); "
+                        "observations and rewards must be finite")
+
+
 class RolloutCollector:
     def __init__(self, envs, agent, normalize_obs: ObservationNormalizer, scale_reward: RewardScaler,
                  episodes: EpisodeTracker, gamma: float, device: torch.device,
-                 on_episode: Optional[Callable[[float, int, int], None]] = None):
+                 on_episode: Optional[Callable[[float, int, int], None]] = None, env_name: str = "the vector env"):
         self.envs, self.agent, self.gamma, self.device = envs, agent, gamma, device
+        self.env_name = env_name  # for error messages
         self.normalize_obs, self.scale_reward, self.episodes = normalize_obs, scale_reward, episodes
         self.on_episode = on_episode  # (return, length, global_step) of each finished episode
         self._ode_blocks = agent.ode_blocks  # looked up once: walking the modules every step costs
@@ -30,8 +47,9 @@ class RolloutCollector:
     def observe(self, raw_obs: np.ndarray, update: bool = True) -> torch.Tensor:
         return torch.from_numpy(self.normalize_obs(raw_obs, update)).to(self.device)
 
-    def start(self, raw_obs: np.ndarray, obs: Optional[torch.Tensor] = None) -> None:
+    def start(self, raw_obs: np.ndarray, obs: Optional[torch.Tensor] = None, global_step: int = 0) -> None:
         """Begins from these observations (``obs``: their normalized form, when restored from a checkpoint)."""
+        check_finite("observation", raw_obs, self.env_name, global_step)
         self.raw_obs = raw_obs
         self.obs = self.observe(raw_obs) if obs is None else obs.to(self.device)
 
@@ -47,6 +65,8 @@ class RolloutCollector:
             nfe_total += sum(block.nfe for block in self._ode_blocks)
             buffer.store(step, self.obs, action, log_prob, value)
             raw_obs, reward, terminated, truncated, info = envs.step(agent.to_env(action))
+            check_finite("reward", reward, self.env_name, global_step)
+            check_finite("observation", raw_obs, self.env_name, global_step)
             episode_end = terminated | truncated
             for episode_return, length in self.episodes.step(reward, episode_end):
                 if self.on_episode is not None:
@@ -56,7 +76,9 @@ class RolloutCollector:
             # (with SAME_STEP autoreset, raw_obs already holds the next episode's first one).
             cut = np.flatnonzero(truncated & ~terminated)
             if cut.size:
-                final_obs = self.observe(np.stack(info["final_obs"][cut]), update=False)
+                final_raw = np.stack(info["final_obs"][cut])
+                check_finite("final observation", final_raw, self.env_name, global_step)
+                final_obs = self.observe(final_raw, update=False)
                 reward[cut] += self.gamma * agent.get_value(final_obs).cpu().numpy()
             buffer.rewards[step] = reward
             buffer.episode_ends[step] = episode_end

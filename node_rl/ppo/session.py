@@ -18,7 +18,7 @@ import torch
 from ..solvers import SolverError
 from .checkpoint import restore_rng_state, rng_state, save_checkpoint
 from .checks import build_agent
-from .collect import RolloutCollector
+from .collect import NonFiniteData, RolloutCollector
 from .config import PPOConfig
 from .envs import make_vector_env
 from .episodes import EpisodeTracker
@@ -53,7 +53,8 @@ class TrainingSession:
         self.episodes = EpisodeTracker(config.num_envs)
         self.buffer = RolloutBuffer(config.num_steps, config.num_envs, obs_size, device)
         self.collector = RolloutCollector(self.envs, self.agent, self.normalize_obs, self.scale_reward,
-                                          self.episodes, config.gamma, device, on_episode=self._log_episode)
+                                          self.episodes, config.gamma, device, on_episode=self._log_episode,
+                                          env_name=config.env_id)
         self.writer = None
         self.iteration = 0  # updates completed
         self.global_step = 0
@@ -65,9 +66,9 @@ class TrainingSession:
     # -- starting --------------------------------------------------------------------------
 
     def start(self) -> None:
+        self._open_log()
         raw_obs, _ = self.envs.reset(seed=self.config.seed)
         self.collector.start(raw_obs)
-        self._open_log()
 
     def state_dict(self) -> dict:
         return {
@@ -91,7 +92,7 @@ class TrainingSession:
         if not np.array_equal(replayed, np.asarray(state["raw_obs"])):
             sys.stderr.write("warning: replaying the environments did not reproduce their saved state "
                              "(a nondeterministic environment?); training goes on from the replayed state\n")
-        self.collector.start(replayed, state["obs"])
+        self.collector.start(replayed, state["obs"], state["global_step"])
         restore_rng_state(state["rng"], self.device)
         self.iteration = self.checkpointed_iteration = state["iteration"]
         self.global_step, self.elapsed_before = state["global_step"], state["elapsed_s"]
@@ -182,7 +183,7 @@ class TrainingSession:
         except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
             self.status = "interrupted"
             raise
-        except (NonFiniteLoss, SolverError) as error:
+        except (NonFiniteLoss, NonFiniteData, SolverError) as error:
             self.status = "diverged"
             kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
                     if self.checkpointed_iteration is not None else "no checkpoint had been written yet")

@@ -14,6 +14,7 @@ from typing import Optional
 import torch
 
 from .checks import checked, resolve_device
+from .collect import NonFiniteData
 from .config import PPOConfig
 from .errors import BadRequest, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
@@ -51,10 +52,15 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> 
 
     session = TrainingSession(config, device, folder, observation_space, action_space)
     try:
-        if state is None:
-            session.start()
-        else:
-            session.load_state_dict(state)
+        try:
+            if state is None:
+                session.start()
+            else:
+                session.load_state_dict(state)
+        except NonFiniteData as error:  # the very first observation: nothing has been trained
+            session.status = "diverged"
+            folder.write_summary(session.summary())
+            raise TrainingStopped(f"training could not start: {error}") from error
         return session.run(stop_after_iterations)
     finally:
         session.close()
