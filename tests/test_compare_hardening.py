@@ -5,7 +5,10 @@ summary.json files, rows mixing budgets, event files of an earlier failed run, b
 import hashlib
 import json
 
+import pytest
+
 from node_rl.compare import read_run, run_grid
+from node_rl.ppo import BadRequest
 
 from ppo_helpers import TINY_CONFIG
 
@@ -18,6 +21,33 @@ def tiny_grid(out, steps, env_ids=("CartPole-v1",), models=("ppo",), seeds=(1,),
     folders = run_grid(list(env_ids), list(models), list(seeds), out, steps, progress=False,
                        overrides=TINY_OVERRIDES, log=lines.append if log is None else log)
     return folders, lines
+
+
+GOOD_SUMMARY = {"env_id": "CartPole-v1", "policy": "mlp", "solver": None, "seed": 1, "total_timesteps": 64,
+                "planned_timesteps": 64, "final_return": 20.0, "final_ep_len": 20.0, "episodes": 3, "elapsed_s": 1.5,
+                "sps": 42.0, "iterations": 2, "status": "finished"}
+GOOD_CONFIG = {"env_id": "CartPole-v1", "policy": "mlp", "solver": "rk4", "seed": 1, "total_timesteps": 64}
+
+
+def fake_run(folder, summary=None, config=None, **changes):
+    """A run folder of summary.json and config.json only (enough for the table with evaluation off)."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(GOOD_CONFIG) if config is None else config)
+    summary = json.dumps({**GOOD_SUMMARY, **changes}) if summary is None else summary
+    (folder / "summary.json").write_bytes(summary if isinstance(summary, bytes) else summary.encode())
+    return folder
+
+
+# Corrupt summary.json files, and the words that must name the problem.
+CORRUPT_SUMMARIES = {
+    "invalid JSON": (b'{"status": "finished",', "is not valid JSON (Expecting property name"),
+    "a list": (b"[]", "holds a JSON array, not an object"),
+    "binary bytes": (b"\x80\x04\x95\x1a\x00\x00binary", "is not JSON text (an undecodable byte at offset 0)"),
+    "missing keys": (json.dumps({k: v for k, v in GOOD_SUMMARY.items() if k not in ("seed", "final_return")}),
+                     "lacks 'seed', 'final_return'"),
+    "wrong types": (json.dumps({**GOOD_SUMMARY, "seed": "1", "elapsed_s": True}),
+                    "'seed' should be an integer, not \"1\"; 'elapsed_s' should be a number, not true"),
+}
 
 
 def sha256(path) -> str:
@@ -42,3 +72,40 @@ def test_a_run_extended_since_its_evaluation_is_evaluated_again(tmp_path):
     assert extended.steps == 2 * BATCH and extended.eval_return != -12345.0
     assert extended.eval_return == evaluation["mean_return"]
     assert evaluation["checkpoint_sha256"] == sha256(folder / "checkpoint.pt") and evaluation["steps"] == 2 * BATCH
+
+
+# -- corrupt summary.json -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", sorted(CORRUPT_SUMMARIES))
+def test_a_corrupt_summary_is_a_one_line_error_naming_the_file(tmp_path, case):
+    content, problem = CORRUPT_SUMMARIES[case]
+    folder = fake_run(tmp_path / "run", summary=content)
+    with pytest.raises(BadRequest) as caught:
+        read_run(folder, evaluate=False)
+    message = str(caught.value)
+    assert message.startswith(f"{folder / 'summary.json'}") and problem in message and "\n" not in message, message
+
+
+@pytest.mark.parametrize("case", ["a list", "binary bytes", "missing keys"])
+def test_the_grid_resumes_a_run_whose_summary_is_corrupt(tmp_path, case):
+    (folder,), _ = tiny_grid(tmp_path, BATCH)
+    checkpoint = (folder / "checkpoint.pt").read_bytes()
+    content, problem = CORRUPT_SUMMARIES[case]
+    (folder / "summary.json").write_bytes(content if isinstance(content, bytes) else content.encode())
+    _, lines = tiny_grid(tmp_path, None)  # without --total-timesteps: the run's own budget
+    warning = [line for line in lines if "warning" in line]
+    assert len(warning) == 1 and problem in warning[0] and str(folder / "summary.json") in warning[0], lines
+    assert warning[0].endswith("resuming from its checkpoint, which rewrites it")
+    summary = json.loads((folder / "summary.json").read_text())  # rewritten, with nothing trained again
+    assert summary["status"] == "finished" and summary["total_timesteps"] == BATCH
+    assert (folder / "checkpoint.pt").read_bytes() == checkpoint
+    assert read_run(folder, evaluate=False).steps == BATCH
+
+
+def test_the_grid_trains_again_a_run_with_a_corrupt_summary_and_no_checkpoint(tmp_path):
+    (folder,), _ = tiny_grid(tmp_path, BATCH)
+    (folder / "checkpoint.pt").unlink()
+    (folder / "summary.json").write_text("[]")
+    _, lines = tiny_grid(tmp_path, BATCH)
+    assert any(line.endswith("it has no checkpoint, so it is trained again") for line in lines), lines
+    assert read_run(folder, evaluate=False).steps == BATCH and (folder / "checkpoint.pt").is_file()

@@ -1,30 +1,39 @@
 """Running a comparison grid (environments x models x seeds) into ``OUT/<env>/<model>/seed-<s>``.
 
 A run that already finished with at least the requested steps is read, not redone;
-one that stopped early (Ctrl-C, a crash after a checkpoint) is resumed.
+one that stopped early (Ctrl-C, a crash after a checkpoint) is resumed. A run whose
+summary.json cannot be read (corrupt, truncated, edited by hand) counts as unfinished,
+with a warning: it is resumed from its checkpoint, which rewrites summary.json (or
+trained again when it has no checkpoint, as a run that failed before its first one).
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
-from ..ppo import PPOConfig, resumed_config, train
+from ..ppo import BadRequest, PPOConfig, resumed_config, train
+from ..ppo.checkpoint import CHECKPOINT
 from .models import folder_name, model_settings
+from .records import read_summary
 
 
 def run_dir(out: Path, env_id: str, model: str, seed: int) -> Path:
     return Path(out) / env_id / folder_name(model) / f"seed-{seed}"
 
 
-def _finished(folder: Path, total_timesteps: Optional[int]) -> bool:
-    summary_file = folder / "summary.json"
-    if not summary_file.is_file():
+def _finished(folder: Path, total_timesteps: Optional[int], log, cell: str) -> bool:
+    if not (folder / "summary.json").exists():
         return False
-    summary = json.loads(summary_file.read_text())
+    try:
+        summary = read_summary(folder)
+    except BadRequest as error:
+        then = ("resuming from its checkpoint, which rewrites it" if (folder / CHECKPOINT).is_file()
+                else "it has no checkpoint, so it is trained again")
+        log(f"{cell}: warning: {error}; {then}")
+        return False
     planned = summary.get("planned_timesteps")
-    return summary.get("status") == "finished" and (total_timesteps is None or planned == total_timesteps)
+    return summary["status"] == "finished" and (total_timesteps is None or planned == total_timesteps)
 
 
 def run_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
@@ -38,15 +47,16 @@ def run_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] =
             for seed in seeds:
                 folder = run_dir(out, env_id, model, seed)
                 folders.append(folder)
-                if _finished(folder, total_timesteps):
-                    log(f"{env_id} {model} seed {seed}: finished, read from {folder}")
+                cell = f"{env_id} {model} seed {seed}"
+                if _finished(folder, total_timesteps, log, cell):
+                    log(f"{cell}: finished, read from {folder}")
                     continue
-                if (folder / "checkpoint.pt").is_file():
-                    log(f"{env_id} {model} seed {seed}: resuming {folder}")
+                if (folder / CHECKPOINT).is_file():
+                    log(f"{cell}: resuming {folder}")
                     extra = {"total_timesteps": total_timesteps} if total_timesteps else {}
                     train(resumed_config(str(folder), {"progress": progress, **extra}))
                     continue
-                log(f"{env_id} {model} seed {seed}: training into {folder}")
+                log(f"{cell}: training into {folder}")
                 train(PPOConfig(env_id=env_id, seed=seed, total_timesteps=total_timesteps, run_dir=str(folder),
                                 progress=progress, **model_settings(model), **(overrides or {})))
     return folders

@@ -1,4 +1,9 @@
-"""What a comparison reads from one finished run folder."""
+"""What a comparison reads from one finished run folder.
+
+``summary.json`` and ``config.json`` are checked as they are read: a file that is not
+JSON, not an object, or lacks a field the table needs (or holds one of the wrong type)
+is a ``BadRequest`` naming the file and what is wrong, never a traceback.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +18,31 @@ from .models import model_of
 EVALUATION_EPISODES = 10
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)  # JSON true/false are not counts
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+KINDS = {"a string": lambda v: isinstance(v, str), "an integer": _is_int, "a number": _is_number,
+         "a number or null": lambda v: v is None or _is_number(v),  # null: no episode had finished
+         "an integer or null": lambda v: v is None or _is_int(v)}
+# The summary.json fields a comparison reads, and what each must hold.
+SUMMARY_FIELDS = {"status": "a string", "env_id": "a string", "seed": "an integer", "total_timesteps": "an integer",
+                  "final_return": "a number or null", "final_ep_len": "a number or null", "elapsed_s": "a number"}
+OPTIONAL_SUMMARY_FIELDS = {"planned_timesteps": "an integer or null"}
+JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean",
+              type(None): "null"}
+
+
+def _shown(value) -> str:
+    """A value as its JSON text, cut short."""
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 @dataclass(frozen=True)
 class RunRecord:
     path: Path
@@ -24,6 +54,41 @@ class RunRecord:
     final_ep_len: float
     elapsed_s: float
     eval_return: float  # deterministic, 10 episodes, with the run's saved normalization
+
+
+def read_json_object(path: Path) -> dict:
+    """The JSON object in ``path``; BadRequest naming the file for anything else."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BadRequest(f"{path} is missing") from None
+    except OSError as error:
+        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
+    try:
+        value = json.loads(data)
+    except UnicodeDecodeError as error:
+        raise BadRequest(f"{path} is not JSON text (an undecodable byte at offset {error.start})") from None
+    except json.JSONDecodeError as error:
+        raise BadRequest(f"{path} is not valid JSON ({error.msg}, line {error.lineno} column {error.colno})") from None
+    if not isinstance(value, dict):
+        raise BadRequest(f"{path} holds a JSON {JSON_TYPES[type(value)]}, not an object")
+    return value
+
+
+def read_summary(folder: Path) -> dict:
+    """A run's summary.json, checked to hold every field a comparison reads, each of the right type."""
+    path = Path(folder) / "summary.json"
+    summary = read_json_object(path)
+    missing = [name for name in SUMMARY_FIELDS if name not in summary]
+    if missing:
+        raise BadRequest(f"{path} lacks {', '.join(map(repr, missing))}")
+    expected = {**SUMMARY_FIELDS, **{k: v for k, v in OPTIONAL_SUMMARY_FIELDS.items() if k in summary}}
+    wrong = [f"{name!r} should be {kind}, not {_shown(summary[name])}" for name, kind in expected.items()
+             if not KINDS[kind](summary[name])]
+    if wrong:
+        raise BadRequest(f"{path}: {'; '.join(wrong)}")
+    return summary
 
 
 def checkpoint_sha256(path: Path) -> str:
@@ -57,9 +122,8 @@ def _evaluation(folder: Path, steps: int) -> dict:
     cache = folder / "evaluation.json"
     sha256 = checkpoint_sha256(folder / CHECKPOINT)
     cached = _cached_evaluation(cache)
-    mean = cached.get("mean_return")
     if (cached.get("checkpoint_sha256") == sha256 and cached.get("steps") == steps
-            and isinstance(mean, (int, float)) and not isinstance(mean, bool)):
+            and _is_number(cached.get("mean_return"))):
         return cached
     result = {**evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True),
               "checkpoint_sha256": sha256, "steps": steps}
@@ -72,18 +136,15 @@ def _evaluation(folder: Path, steps: int) -> dict:
 
 def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
     folder = Path(folder)
-    try:
-        config = json.loads((folder / "config.json").read_text())
-        summary = json.loads((folder / "summary.json").read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise BadRequest(f"{folder} is not a finished run folder: {error}") from None
-    if summary.get("status") != "finished":
-        raise BadRequest(f"{folder} has not finished (status {summary.get('status')!r}); resume it first")
-    eval_return = _evaluation(folder, summary["total_timesteps"])["mean_return"] if evaluate else float("nan")
-    return RunRecord(path=folder, env_id=summary["env_id"], model=model_of(config), seed=summary["seed"],
-                     steps=summary["total_timesteps"], final_return=_number(summary["final_return"]),
-                     final_ep_len=_number(summary["final_ep_len"]), elapsed_s=summary["elapsed_s"],
-                     eval_return=eval_return)
+    summary = read_summary(folder)
+    config = read_json_object(folder / "config.json")
+    if summary["status"] != "finished":
+        raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
+    steps = summary["total_timesteps"]
+    eval_return = _evaluation(folder, steps)["mean_return"] if evaluate else float("nan")
+    return RunRecord(path=folder, env_id=summary["env_id"], model=model_of(config), seed=summary["seed"], steps=steps,
+                     final_return=_number(summary["final_return"]), final_ep_len=_number(summary["final_ep_len"]),
+                     elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return)
 
 
 def _number(value) -> float:
