@@ -12,7 +12,7 @@ import torch
 from node_rl.ppo import PPOConfig, TrainingStopped, resumed_config, train
 from node_rl.ppo.checkpoint import load_checkpoint
 
-from ppo_helpers import TINY, TINY_CONFIG, read_summary, run_cli, stderr_lines
+from ppo_helpers import TINY, TINY_CONFIG, event_files, read_summary, run_cli, stderr_lines
 from tiny_envs import (HUGE_REWARD_ID, INF_FIRST_OBSERVATION_ID, NAN_OBSERVATION_ID, NAN_REWARD_ID,
                        TEXT_OBS_ID)
 
@@ -217,3 +217,18 @@ def test_a_non_finite_ode_state_stops_training_keeping_the_last_good_checkpoint(
         train(resumed_config(str(run_dir), {}))
     assert read_summary(run_dir)["status"] == "diverged"
     assert load_checkpoint(checkpoint_path)["iteration"] == 1
+
+
+def test_a_reused_folder_forgets_the_failed_run_before_it(tmp_path):
+    """A run that stopped before its first checkpoint leaves events and a summary; the next run in the
+    folder must not show them in its curves or table."""
+    run_dir = tmp_path / "run"
+    with pytest.raises(RuntimeError):  # TrainingStopped is one
+        train(PPOConfig(**TINY_CONFIG, env_id=INF_FIRST_OBSERVATION_ID, policy="mlp", total_timesteps=64,
+                        run_dir=str(run_dir)))
+    assert len(event_files(run_dir)) == 1 and read_summary(run_dir)["status"] != "finished"
+    stale = event_files(run_dir)[0]
+    train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", total_timesteps=64, run_dir=str(run_dir)))
+    assert stale not in event_files(run_dir) and len(event_files(run_dir)) == 1
+    summary = read_summary(run_dir)
+    assert summary["env_id"] == "CartPole-v1" and summary["status"] == "finished"

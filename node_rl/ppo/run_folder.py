@@ -12,6 +12,8 @@ from .checkpoint import CHECKPOINT, load_checkpoint, write_json
 from .config import PPOConfig
 from .errors import BadRequest
 
+EVENTS_PATTERN = "events.out.tfevents.*"  # TensorBoard's event files
+
 
 def default_run_dir(config: PPOConfig) -> Path:
     model = config.policy if config.policy == "mlp" else f"node-{config.solver.replace(':', '-')}"
@@ -60,9 +62,19 @@ class RunFolder:
                              "or choose another --run-dir")
         try:
             self.path.mkdir(parents=True, exist_ok=True)
+            self._forget_failed_run()
             self.write_config(config)
         except OSError as error:
             raise BadRequest(f"cannot write the run folder {self.path}: {error.strerror or error}") from None
+
+    def event_files(self) -> list[Path]:
+        return sorted(self.path.glob(EVENTS_PATTERN))
+
+    def _forget_failed_run(self) -> None:
+        """A run that stopped before its first checkpoint leaves events and a summary; a new run in the folder
+        replaces them, or its curves and table would mix the two."""
+        for stale in (*self.event_files(), self.summary_file, self.path / "evaluation.json"):
+            stale.unlink(missing_ok=True)
 
     def write_config(self, config: PPOConfig) -> None:
         """config.json is the one record of a run's settings (a resume that extends the budget rewrites it)."""
