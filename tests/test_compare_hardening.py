@@ -2,12 +2,15 @@
 summary.json files, rows mixing budgets, event files of an earlier failed run, bad folders under
 ``--runs``, and a grid with a bad cell that must be refused before anything trains."""
 
+import csv
 import hashlib
 import json
+from pathlib import Path
 
 import pytest
 
-from node_rl.compare import read_run, run_grid
+from node_rl.compare import RunRecord, read_run, rows, run_grid
+from node_rl.compare.__main__ import main
 from node_rl.ppo import BadRequest
 
 from ppo_helpers import TINY_CONFIG
@@ -109,3 +112,37 @@ def test_the_grid_trains_again_a_run_with_a_corrupt_summary_and_no_checkpoint(tm
     _, lines = tiny_grid(tmp_path, BATCH)
     assert any(line.endswith("it has no checkpoint, so it is trained again") for line in lines), lines
     assert read_run(folder, evaluate=False).steps == BATCH and (folder / "checkpoint.pt").is_file()
+
+
+# -- rows never mix budgets ----------------------------------------------------------------------
+
+def record(model, seed, steps, elapsed_s, final_return) -> RunRecord:
+    return RunRecord(path=Path("unused"), env_id="Acrobot-v1", model=model, seed=seed, steps=steps,
+                     final_return=final_return, final_ep_len=100.0, elapsed_s=elapsed_s, eval_return=float("nan"))
+
+
+def test_runs_of_different_budgets_get_a_row_each_compared_with_ppo_of_their_budget():
+    records = [record("node-rk4", 1, 200, 40.0, -80.0), record("ppo", 1, 100, 10.0, -200.0),
+               record("ppo", 2, 100, 12.0, -100.0), record("node-rk4", 1, 100, 22.0, -120.0),
+               record("ppo", 3, 200, 20.0, -90.0)]
+    table_rows = rows(records)
+    assert [(r["model"], r["steps"], r["seeds"]) for r in table_rows] == [
+        ("ppo", [100], [1, 2]), ("node-rk4", [100], [1]), ("ppo", [200], [3]), ("node-rk4", [200], [1])]
+    ppo_100, node_100, ppo_200, node_200 = table_rows
+    assert ppo_100["final_return"].mean == -150.0 and ppo_200["final_return"].mean == -90.0
+    assert node_100["delta_time"].mean == pytest.approx((22.0 - 11.0) / 11.0)
+    assert node_100["delta_norm"].mean == pytest.approx((-120.0 + 150.0) / 150.0)
+    assert node_200["delta_time"].mean == pytest.approx((40.0 - 20.0) / 20.0)
+    assert node_200["delta_norm"].mean == pytest.approx((-80.0 + 90.0) / 90.0)
+
+
+def test_compare_runs_writes_one_row_per_budget(tmp_path, capsys):
+    for seed, steps in ((1, 64), (2, 64), (3, 128)):
+        fake_run(tmp_path / "runs" / f"seed-{seed}", seed=seed, total_timesteps=steps, planned_timesteps=steps,
+                 final_return=10.0 * seed)
+    assert main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--no-eval"]) == 0
+    with (tmp_path / "out" / "table.csv").open() as stream:
+        table = [(row["model"], row["steps"], row["seeds"], float(row["final_return_mean"]))
+                 for row in csv.DictReader(stream)]
+    assert table == [("ppo", "64", "1 2", 15.0), ("ppo", "128", "3", 30.0)]
+    assert "| CartPole-v1 | ppo | 2 | 64 |" in capsys.readouterr().out

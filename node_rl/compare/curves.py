@@ -2,7 +2,8 @@
 
 As in the paper's Figure 4, each run's episodes are smoothed by a rolling mean over
 25 episodes; the seeds of a model are then put on one step grid, drawn as their
-mean with a band from the lowest to the highest seed. One panel per environment.
+mean with a band from the lowest to the highest seed. One panel per environment; runs
+of different budgets are separate curves, as they are separate rows of the table.
 """
 
 from __future__ import annotations
@@ -55,15 +56,17 @@ def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
 
     by_env: OrderedDict = OrderedDict()
     for record in records:
-        by_env.setdefault(record.env_id, OrderedDict()).setdefault(record.model, []).append(record)
+        by_env.setdefault(record.env_id, OrderedDict()).setdefault((record.model, record.steps), []).append(record)
     figure, axes = plt.subplots(1, len(by_env), figsize=(5 * len(by_env), 3.8), squeeze=False)
     for axis, (env_id, models) in zip(axes[0], by_env.items()):
-        for model, runs in models.items():
+        several_budgets = len({steps for _, steps in models}) > 1
+        for (model, steps), runs in models.items():
             band = seed_band([episode_series(r.path, tag) for r in runs])
             if band is None:
                 continue
             grid, mean, low, high = band
-            line, = axis.plot(grid / 1e6, mean, label=f"{model} (n={len(runs)})")
+            budget = f", {steps:,} steps" if several_budgets else ""
+            line, = axis.plot(grid / 1e6, mean, label=f"{model}{budget} (n={len(runs)})")
             axis.fill_between(grid / 1e6, low, high, color=line.get_color(), alpha=0.2)
         axis.set_title(env_id)
         axis.set_xlabel("environment steps (millions)")

@@ -1,8 +1,10 @@
 """The paper's Table 1 with spread over seeds: ``table.md`` and ``table.csv``.
 
-One row per environment and model, in the order they first appear. Each number is
-the mean over seeds with its 95% bootstrap interval; delta_time and delta_norm are
-against the ``ppo`` row of the same environment (blank where there is none).
+One row per environment, model and step count: runs of different budgets never share
+a row. Environments come in the order they first appear, each budget of one in
+increasing order, ``ppo`` first within it. Each number is the mean over seeds with
+its 95% bootstrap interval; delta_time and delta_norm are against the ``ppo`` row of
+the same environment and step count (blank where there is none).
 """
 
 from __future__ import annotations
@@ -22,24 +24,25 @@ MEASURES = {"final_return": "Final return", "final_ep_len": "Final ep_len", "ela
             "delta_time": "delta_time", "delta_norm": "delta_norm", "eval_return": "Eval return"}
 
 
-def group(records: list[RunRecord]) -> "OrderedDict[tuple[str, str], list[RunRecord]]":
-    """Runs by (env, model): environments in order of appearance, ``ppo`` first within each, as in the paper."""
+def group(records: list[RunRecord]) -> "OrderedDict[tuple[str, str, int], list[RunRecord]]":
+    """Runs by (env, model, steps): environments in order of appearance, then budgets in increasing order,
+    ``ppo`` first within each, as in the paper."""
     groups: OrderedDict = OrderedDict()
     for record in records:
-        groups.setdefault((record.env_id, record.model), []).append(record)
-    env_order = list(OrderedDict.fromkeys(env for env, _ in groups))
-    keys = sorted(groups, key=lambda key: (env_order.index(key[0]), key[1] != BASELINE))
+        groups.setdefault((record.env_id, record.model, record.steps), []).append(record)
+    env_order = list(OrderedDict.fromkeys(env for env, _, _ in groups))
+    keys = sorted(groups, key=lambda key: (env_order.index(key[0]), key[2], key[1] != BASELINE))
     return OrderedDict((key, sorted(groups[key], key=lambda r: r.seed)) for key in keys)
 
 
 def rows(records: list[RunRecord]) -> list[dict]:
-    """One dict per (env, model): Estimates for each measure, plus the seed count and steps."""
+    """One dict per (env, model, steps): Estimates for each measure, plus the seeds and ``steps`` (a list of
+    the one step count)."""
     groups = group(records)
     result = []
-    for (env_id, model), runs in groups.items():
-        baseline = groups.get((env_id, BASELINE))
-        row = {"env_id": env_id, "model": model, "seeds": sorted(r.seed for r in runs),
-               "steps": sorted({r.steps for r in runs})}
+    for (env_id, model, steps), runs in groups.items():
+        baseline = groups.get((env_id, BASELINE, steps))
+        row = {"env_id": env_id, "model": model, "seeds": sorted(r.seed for r in runs), "steps": [steps]}
         for field in ("final_return", "final_ep_len", "elapsed_s", "eval_return"):
             row[field] = bootstrap_mean([getattr(r, field) for r in runs])
         if baseline is not None and model != BASELINE:
