@@ -39,6 +39,18 @@ BAD_REQUESTS = {
     "negative-entropy-coef": (["--ent-coef", "-0.1"], "--ent-coef must be a non-negative finite number"),
     "steps-for-adaptive-solver": (["--solver", "dopri5", "--ode-steps", "4"], "adaptive"),
     "unknown-flag": (["--learning-rte", "0.1"], "unrecognized arguments: --learning-rte"),
+    # Settings the run would silently ignore (issue 10, item 5)
+    "solver-with-mlp": (["--policy", "mlp", "--solver", "rk5"], "--solver only apply to --policy node"),
+    "default-solver-named-with-mlp": (["--policy", "mlp", "--solver", "rk4"], "--solver only apply to --policy node"),
+    "adjoint-with-mlp": (["--policy", "mlp", "--adjoint", "sideways"], "--adjoint only apply to --policy node"),
+    "ode-settings-with-mlp": (["--policy", "mlp", "--ode-steps", "3", "--latent-dim", "8"],
+                              "--latent-dim, --ode-steps only apply to --policy node"),
+    "tolerance-with-fixed-step": (["--solver", "rk4", "--rtol", "1e-6"],
+                                  "--rtol only apply to adaptive or implicit solvers; rk4 takes fixed steps"),
+    "reward-clip-without-scaling": (["--no-normalize-reward", "--reward-clip", "5"],
+                                    "--reward-clip only applies with --normalize-reward"),
+    "observation-clip-without-normalization": (["--no-normalize-observation", "--observation-clip", "5"],
+                                               "--observation-clip only applies with --normalize-observation"),
 }
 
 
@@ -101,6 +113,21 @@ def test_existing_run_folder_is_not_overwritten(tmp_path, capsys):
     assert run_cli(argv) == 2
     assert_one_line_error(capsys, "already holds a run; continue it with --resume")
     assert (run_dir / "checkpoint.pt").read_bytes() == before
+
+
+def test_the_python_api_refuses_ignored_settings_too(tmp_path):
+    with pytest.raises(ValueError, match="--solver only apply to --policy node"):
+        train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", solver="dopri5",
+                        run_dir=str(tmp_path / "run")))
+    assert not (tmp_path / "run").exists()
+
+
+def test_tolerances_are_accepted_where_a_solver_reads_them(tmp_path):
+    """Implicit fixed-step methods use rtol/atol for Newton's iteration: not an ignored setting."""
+    for solver in ("dopri5", "backward_euler"):
+        run_dir = tmp_path / solver
+        assert run_cli(["--env-id", "CartPole-v1", *TINY, "--total-timesteps", 32, "--solver", solver,
+                        "--rtol", "1e-3", "--run-dir", run_dir]) == 0
 
 
 def test_train_raises_value_error_for_a_bad_config(tmp_path):

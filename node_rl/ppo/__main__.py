@@ -34,10 +34,10 @@ def main(argv=None) -> int:
     given = parse_given(parser(), argv)
     try:
         if given.get("resume"):
-            config = resumed_config(given.pop("resume"), given)
+            config, explicit = resumed_config(given.pop("resume"), given), None
         else:
-            config = PPOConfig(**given)
-        summary = train(config)
+            config, explicit = PPOConfig(**given), set(given)
+        summary = train(config, explicit=explicit)
     except BadRequest as error:  # nothing was trained
         _fail(error, 2)
     except TrainingStopped as error:

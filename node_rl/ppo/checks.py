@@ -29,6 +29,14 @@ NON_NEGATIVE_FLOATS = ("ent_coef", "vf_coef")
 
 DEFAULT_ODE_STEPS = 1
 
+# Settings of the neural-ODE torso: an MLP run would ignore them.
+NODE_ONLY = ("solver", "latent_dim", "ode_hidden", "ode_steps", "ode_t1", "rtol", "atol", "adjoint",
+             "separate_torsos")
+# Settings that only an adaptive or implicit solver reads (a fixed-step explicit one ignores them).
+TOLERANCES = ("rtol", "atol")
+# A clip that only applies when its normalization is on.
+CLIP_NEEDS = {"reward_clip": "normalize_reward", "observation_clip": "normalize_observation"}
+
 
 def _solver_info(name: str):
     from .. import solvers
@@ -75,6 +83,36 @@ def _check_batch(config: PPOConfig) -> None:
                          f"({config.batch_size} = num_envs x num_steps)")
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def explicit_settings(config: PPOConfig) -> set:
+    """The fields set to something other than their default (what a Python caller chose)."""
+    return {field.name for field in dataclasses.fields(PPOConfig)
+            if field.default is not dataclasses.MISSING and getattr(config, field.name) != field.default}
+
+
+def check_nothing_ignored(config: PPOConfig, explicit) -> None:
+    """Refuses a setting in ``explicit`` that this run would silently ignore. ``config`` is resolved."""
+    explicit = set(explicit)
+    if config.policy == "mlp":
+        ignored = [name for name in NODE_ONLY if name in explicit]
+        if ignored:
+            raise BadRequest(f"{', '.join(map(_flag, ignored))} only apply to --policy node (the neural-ODE torso); "
+                             "--policy mlp would ignore them: drop them or use --policy node")
+        return
+    solver = _solver_info(config.solver)
+    if not (solver.adaptive or solver.implicit):
+        ignored = [name for name in TOLERANCES if name in explicit]
+        if ignored:
+            raise BadRequest(f"{', '.join(map(_flag, ignored))} only apply to adaptive or implicit solvers; "
+                             f"{config.solver} takes fixed steps (set --ode-steps instead)")
+    for clip, switch in CLIP_NEEDS.items():
+        if clip in explicit and not getattr(config, switch):
+            raise BadRequest(f"{_flag(clip)} only applies with {_flag(switch)}, which is off for this run")
+
+
 def resolve_device(name: str) -> torch.device:
     _choice("device", name, DEVICES)
     if name == "auto":
@@ -91,12 +129,17 @@ def build_agent(config: PPOConfig, observation_space, action_space) -> ActorCrit
         adjoint=config.adjoint, rtol=config.rtol, atol=config.atol, shared=not config.separate_torsos)
 
 
-def checked(config: PPOConfig):
-    """``(resolved config, observation space, action space)``, or ValueError for the first problem found."""
+def checked(config: PPOConfig, explicit=None):
+    """``(resolved config, observation space, action space)``, or ValueError for the first problem found.
+
+    ``explicit``: the settings the user gave (the command line's flags); by default those that differ
+    from their defaults. One that this run would ignore is refused."""
     check_env_id(config.env_id)
     _choice("policy", config.policy, POLICIES)
     _choice("vector", config.vector, VECTOR_MODES)
+    explicit = explicit_settings(config) if explicit is None else explicit
     config = config.resolve(config.preset or default_preset(config.env_id))
+    check_nothing_ignored(config, explicit)
     if config.policy == "node" and config.ode_steps is None and not _solver_info(config.solver).adaptive:
         # One step over [0, t1] keeps NODE-PPO's cost near plain PPO's; each further rk4 step adds four
         # field evaluations to every forward pass (see node_rl.ppo_bench).

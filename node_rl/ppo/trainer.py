@@ -23,19 +23,22 @@ from .session import TrainingSession, make_optimizer
 __all__ = ["BadRequest", "TrainingStopped", "make_optimizer", "train"]
 
 
-def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None) -> dict:
+def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None) -> dict:
     """Trains as ``config`` says and returns the summary (also written to ``summary.json``).
 
     ``config.resume`` continues the run in that folder; build such a config with
     ``node_rl.ppo.resumed_config``. ``stop_after_iterations`` ends this session early,
     with a checkpoint, as an interruption would (the run can be resumed to its budget).
+    ``explicit`` names the settings the user gave (the command line passes its flags); one that the
+    run would ignore (``--solver`` with ``--policy mlp``, say) is refused. By default, the settings that
+    differ from their defaults.
     Raises ``BadRequest`` (a ValueError) before anything starts, and ``TrainingStopped``
     when training diverges.
     """
     if config.resume and (config.run_dir is None or Path(config.run_dir) != Path(config.resume)):
         raise BadRequest("a resumed run continues its own config and folder: build the config with "
                          "node_rl.ppo.resumed_config(run_dir, overrides)")
-    config, observation_space, action_space = checked(config)
+    config, observation_space, action_space = checked(config, explicit)
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
     if config.run_dir is None:
