@@ -1,6 +1,8 @@
 """The PPO pipeline's parts on their own: running statistics, normalization, reward scaling, the
 episode window, atomic checkpoints, episode replay, and the PPO update's clipping and early stop."""
 
+import os
+import stat
 from types import SimpleNamespace
 
 import numpy as np
@@ -263,3 +265,30 @@ def test_progress_line_and_its_rate_in_a_log_file():
     silent = io.StringIO()
     Progress(1000, enabled=False, stream=silent).update(1000, 1.0, 1.0, final=True)
     assert silent.getvalue() == ""
+
+
+def test_atomic_writes_set_modes_without_the_umask_and_sync_the_folder(tmp_path, monkeypatch):
+    """Issue 10, item 6: the rename is made durable by syncing the folder after it, and the file mode is
+    set on the file (changing the process umask, even for a moment, races other threads creating files)."""
+    def no_umask(mask):
+        raise AssertionError("os.umask must not be called: it is process-wide")
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(descriptor):
+        events.append(("fsync-folder" if stat.S_ISDIR(os.fstat(descriptor).st_mode) else "fsync-file"))
+        real_fsync(descriptor)
+
+    def replace(source, target):
+        events.append("replace")
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "umask", no_umask)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    for path, write in ((tmp_path / "checkpoint.pt", lambda p: save_checkpoint(p, {"iteration": 1})),
+                        (tmp_path / "summary.json", lambda p: write_json(p, {"a": 1}))):
+        events.clear()
+        write(path)
+        assert events == ["fsync-file", "replace", "fsync-folder"], events
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644

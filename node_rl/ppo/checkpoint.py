@@ -28,24 +28,37 @@ REQUIRED_KEYS = ("format", "iteration", "global_step", "elapsed_s", "model", "op
                  "reward_scaler", "episodes", "rng", "env_replay", "raw_obs", "obs")
 
 
+# mkstemp makes files private (0600); run files get the usual rw-r--r--. Set on the file itself: reading
+# the umask means changing it for a moment, which races other threads (TensorBoard's writer) that create files.
+FILE_MODE = 0o644
+
+
 def _write_atomically(path: Path, write: Callable[[Any], None], mode: str) -> None:
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(handle, mode) as stream:
             write(stream)
             stream.flush()
+            os.fchmod(stream.fileno(), FILE_MODE)
             os.fsync(stream.fileno())
-        os.chmod(temporary, 0o666 & ~_umask())  # mkstemp makes files private; keep the usual permissions
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+    _fsync_folder(path.parent)
 
 
-def _umask() -> int:
-    current = os.umask(0)
-    os.umask(current)
-    return current
+def _fsync_folder(folder: Path) -> None:
+    """Makes the rename itself durable: until the folder's entry is on disk, a power cut can bring back the
+    old file (or none)."""
+    try:
+        descriptor = os.open(folder, os.O_RDONLY)
+    except OSError:  # a platform whose folders cannot be opened (Windows): the rename is all there is
+        return
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
 
 
 def tensors_not_arrays(value):
