@@ -7,11 +7,13 @@ import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from node_rl.compare import RunRecord, read_run, rows, run_grid
 from node_rl.compare.__main__ import main
-from node_rl.ppo import BadRequest
+from node_rl.compare.curves import episode_series
+from node_rl.ppo import BadRequest, PPOConfig, resumed_config, train
 
 from ppo_helpers import TINY_CONFIG
 
@@ -146,3 +148,42 @@ def test_compare_runs_writes_one_row_per_budget(tmp_path, capsys):
                  for row in csv.DictReader(stream)]
     assert table == [("ppo", "64", "1 2", 15.0), ("ppo", "128", "3", 30.0)]
     assert "| CartPole-v1 | ppo | 2 | 64 |" in capsys.readouterr().out
+
+
+# -- curves read the current run's events only ------------------------------------------------------
+
+RETURNS = "charts/episodic_return"
+
+
+def write_events(folder, points, purge_step=None):
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(log_dir=str(folder), purge_step=purge_step)
+    for step, value in points:
+        writer.add_scalar(RETURNS, value, step)
+    writer.close()
+
+
+def test_curves_skip_the_events_of_an_earlier_run_and_honour_resumed_sessions(tmp_path):
+    write_events(tmp_path, [(5, -999.0), (15, -999.0), (35, -999.0)])  # an earlier run that failed here
+    write_events(tmp_path, [(10, 1.0), (20, 2.0), (30, 3.0), (40, 4.0)])  # this run's first session
+    write_events(tmp_path, [(30, 30.5), (40, 40.5), (50, 50.0)], purge_step=25)  # resumed from step 24
+    steps, values = episode_series(tmp_path, RETURNS)
+    assert steps.tolist() == [10, 20, 30, 40, 50] and values.tolist() == [1.0, 2.0, 30.5, 40.5, 50.0]
+
+
+def test_a_run_trained_into_the_folder_of_a_failed_one_has_its_own_curve(tmp_path):
+    def run(folder, seed=1, stop=None):
+        return train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", seed=seed,
+                               total_timesteps=4 * BATCH, run_dir=str(folder)), stop_after_iterations=stop)
+
+    run(tmp_path / "straight")
+    run(tmp_path / "reused", seed=2)  # a run whose checkpoint is gone, as if it failed before writing one
+    (tmp_path / "reused" / "checkpoint.pt").unlink()
+    run(tmp_path / "reused")
+    run(tmp_path / "split", stop=2)  # stopped, then resumed: both sessions' episodes are the run's
+    train(resumed_config(str(tmp_path / "split"), {}))
+    expected = episode_series(tmp_path / "straight", RETURNS)
+    assert len(expected[0]) > 0
+    for folder in ("reused", "split"):
+        got = episode_series(tmp_path / folder, RETURNS)
+        assert np.array_equal(got[0], expected[0]) and np.array_equal(got[1], expected[1]), folder
