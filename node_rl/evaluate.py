@@ -38,7 +38,8 @@ def load_policy(run_dir: str, device: str = "cpu"):
     if isinstance(device, str):
         device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
     state = folder.load_checkpoint()  # BadRequest (a ValueError) for a missing or unreadable file
-    agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
+    with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: draw them from no one's RNG
+        agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
     agent.load_state_dict(state["model"])
     agent.to(device).eval()
     normalizer = ObservationNormalizer(int(state["obs"].shape[-1]), config.normalize_observation,
@@ -84,25 +85,29 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
                 raise ValueError("--video needs moviepy: pip install moviepy") from None
     env = make_env(config.env_id, config.max_episode_steps, render_mode="rgb_array" if video else None)
     frames = []
-    if video is not None:
-        _render_check(env)
     seed = config.seed + EVALUATION_SEED_OFFSET if seed is None else seed
-    torch.manual_seed(seed)  # sampled actions repeat with the seed, as the environments do
     returns, lengths = [], []
+    # Sampled actions repeat with the seed, as the environments do. The seeded RNG is this call's own:
+    # fork_rng restores the caller's (compare, a notebook, a training script) when the evaluation ends.
+    rng_devices = [device.index or 0] if device.type == "cuda" else []
     try:
-        for episode in range(episodes):
-            raw_obs, _ = env.reset(seed=seed + episode)
-            done, total, length = False, 0.0, 0
-            while not done:
-                if video is not None and episode == 0:
-                    frames.append(env.render())
-                obs = torch.from_numpy(normalizer(raw_obs[None], update=False)).to(device)
-                with torch.no_grad():
-                    action = agent.act_deterministic(obs) if deterministic else agent.act(obs)[0]
-                raw_obs, reward, terminated, truncated, _ = env.step(agent.to_env(action)[0])
-                total, length, done = total + float(reward), length + 1, terminated or truncated
-            returns.append(total)
-            lengths.append(length)
+        if video is not None:
+            _render_check(env)
+        with torch.random.fork_rng(devices=rng_devices):
+            torch.manual_seed(seed)
+            for episode in range(episodes):
+                raw_obs, _ = env.reset(seed=seed + episode)
+                done, total, length = False, 0.0, 0
+                while not done:
+                    if video is not None and episode == 0:
+                        frames.append(env.render())
+                    obs = torch.from_numpy(normalizer(raw_obs[None], update=False)).to(device)
+                    with torch.no_grad():
+                        action = agent.act_deterministic(obs) if deterministic else agent.act(obs)[0]
+                    raw_obs, reward, terminated, truncated, _ = env.step(agent.to_env(action)[0])
+                    total, length, done = total + float(reward), length + 1, terminated or truncated
+                returns.append(total)
+                lengths.append(length)
     finally:
         env.close()
     if video is not None:

@@ -161,3 +161,14 @@ def test_unavailable_rendering_says_which_gl_back_ends_work(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     with pytest.raises(evaluation.RenderingUnavailable, match=r"MUJOCO_GL=osmesa\).*MUJOCO_GL=egl or MUJOCO_GL=osmesa"):
         evaluation._render_check(_BrokenGL())
+
+
+def test_evaluation_leaves_the_callers_random_state_alone(run_dir):
+    """Issue 10, item 7: compare evaluates between training runs; seeding the global RNG there would change
+    whatever the caller draws next."""
+    torch.manual_seed(123)
+    expected = torch.rand(4)
+    torch.manual_seed(123)
+    first = evaluate(str(run_dir), episodes=2, seed=7)  # sampled actions draw from the RNG
+    assert torch.equal(torch.rand(4), expected)
+    assert evaluate(str(run_dir), episodes=2, seed=7)["returns"] == first["returns"]  # and still repeat
