@@ -1,0 +1,60 @@
+"""What the guides say about the code is checked against the code (issue 10, item 8)."""
+
+import dataclasses
+import re
+from pathlib import Path
+
+import pytest
+
+from node_rl.ppo import PPOConfig
+from node_rl.ppo.__main__ import parser as ppo_parser
+
+REPO = Path(__file__).resolve().parents[1]
+PPO_GUIDE = (REPO / "docs" / "ppo.md").read_text()
+ADAPTERS_GUIDE = (REPO / "docs" / "adapters.md").read_text()
+
+
+def test_the_file_named_as_holding_the_ppo_loop_holds_it():
+    named = re.search(r"loop reads top to bottom in `(\w+)\.run`.*?in\s+`([\w/]+\.py)`", PPO_GUIDE, re.S)
+    assert named, "docs/ppo.md must say where the loop reads top to bottom"
+    class_name, path = named.groups()
+    source = (REPO / path).read_text()
+    assert f"class {class_name}" in source and "def run(" in source
+    # the loop's steps, in this file: rollout, advantages, update, checkpoint
+    for step in ("self.collector.collect(", "self.buffer.advantages(", "ppo_update(", "self._checkpoint()"):
+        assert step in source, step
+
+
+def test_ppo_trains_a_reconstruction_term_only_where_the_guide_says_so():
+    claims_ppo_uses_it = re.search(r"PPO can add it", ADAPTERS_GUIDE) is not None
+    has_a_setting = any("recon" in field.name for field in dataclasses.fields(PPOConfig))
+    assert claims_ppo_uses_it == has_a_setting
+
+
+FLAG = r"(?<![\w-])--[a-z][a-z0-9-]*[a-z0-9]"
+OUR_COMMANDS = re.compile(r"python -m node_rl\.(ppo|evaluate|compare)\b")
+GENERATED_FORM_EXAMPLES = {"--some-field", "--flag", "--no-flag"}  # how docs/ppo.md explains the generated CLI
+
+
+def _flags_in(text: str) -> set:
+    """Flags on our three commands' lines, and in inline code spans."""
+    flags = set()
+    for line in text.splitlines():
+        if OUR_COMMANDS.search(line):
+            flags |= set(re.findall(FLAG, line))
+        for span in re.findall(r"`([^`]+)`", line):
+            flags |= set(re.findall(FLAG, span))
+    return flags - GENERATED_FORM_EXAMPLES
+
+
+@pytest.mark.parametrize("guide", ["README.md", "docs/ppo.md", "docs/rl.md", "docs/adapters.md"])
+def test_every_training_flag_a_guide_names_exists(guide):
+    """A flag in a guide is one of the three commands' flags (or pip's/pytest's, listed here)."""
+    from node_rl.compare.__main__ import parser as compare_parser
+    known = {option for action in ppo_parser()._actions for option in action.option_strings}
+    known |= {option for action in compare_parser()._actions for option in action.option_strings}
+    known |= {"--episodes", "--deterministic", "--video", "--seed", "--device"}  # python -m node_rl.evaluate
+    known |= {"--help", "--index-url", "--extra-index-url", "--upgrade", "--quiet", "--no-deps"}  # pip
+    known |= {"--logdir"}  # tensorboard
+    unknown = _flags_in((REPO / guide).read_text()) - known
+    assert not unknown, f"{guide} names flags no command has: {sorted(unknown)}"
