@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import sys
 import textwrap
+import types
 import typing
 from typing import Any, Callable, Optional
 
@@ -45,11 +46,13 @@ def field_docstrings(cls: type) -> dict[str, str]:
 
 
 def _base_type(annotation) -> tuple[type, bool]:
-    """``(T, optional)`` for ``T`` or ``Optional[T]``."""
+    """``(T, optional)`` for ``T``, ``Optional[T]`` or ``T | None``; TypeError for other unions."""
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return annotation, False
     args = [a for a in typing.get_args(annotation) if a is not type(None)]
-    if typing.get_origin(annotation) is typing.Union and len(args) == 1:
-        return args[0], True
-    return annotation, False
+    if len(args) != 1 or len(args) == len(typing.get_args(annotation)):
+        raise TypeError(f"a command-line field must be T or T | None, got {annotation}")
+    return args[0], True
 
 
 def _parser_of(kind: type, optional: bool) -> Callable[[str], Any]:
