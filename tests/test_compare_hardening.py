@@ -5,6 +5,7 @@ summary.json files, rows mixing budgets, event files of an earlier failed run, b
 import csv
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -187,3 +188,61 @@ def test_a_run_trained_into_the_folder_of_a_failed_one_has_its_own_curve(tmp_pat
     for folder in ("reused", "split"):
         got = episode_series(tmp_path / folder, RETURNS)
         assert np.array_equal(got[0], expected[0]) and np.array_equal(got[1], expected[1]), folder
+
+
+# -- compare --runs skips bad folders -------------------------------------------------------------
+
+BAD_FOLDERS = {  # folder: (summary.json, config.json or None for none, words of its warning)
+    "list": (b"[]", json.dumps(GOOD_CONFIG), "summary.json holds a JSON array, not an object"),
+    "binary": (b"\x80\x04\x95binary", json.dumps(GOOD_CONFIG), "summary.json is not JSON text"),
+    "missing-key": (json.dumps({k: v for k, v in GOOD_SUMMARY.items() if k != "elapsed_s"}), json.dumps(GOOD_CONFIG),
+                    "summary.json lacks 'elapsed_s'"),
+    "binary-config": (json.dumps(GOOD_SUMMARY), b"\x89PNG\r\n\x1a\n\x00", "config.json is not JSON text"),
+    "bad-config": (json.dumps(GOOD_SUMMARY), "[1, 2]", "config.json holds a JSON array, not an object"),
+    "no-config": (json.dumps(GOOD_SUMMARY), None, "config.json is missing"),
+    "unfinished": (json.dumps({**GOOD_SUMMARY, "status": "interrupted"}), json.dumps(GOOD_CONFIG),
+                   "has not finished (status 'interrupted'); resume it first"),
+    "no-checkpoint": (json.dumps(GOOD_SUMMARY), json.dumps(GOOD_CONFIG),
+                      "checkpoint.pt is missing: the run has no policy to evaluate (--no-eval skips evaluation)"),
+}
+
+
+def bad_folders(root):
+    for name, (summary, config, _) in BAD_FOLDERS.items():
+        folder = fake_run(root / name, summary=summary, config="{}")
+        config_file = folder / "config.json"
+        config_file.unlink() if config is None else config_file.write_bytes(
+            config if isinstance(config, bytes) else config.encode())
+
+
+def test_compare_runs_skips_each_bad_folder_with_a_one_line_warning(tmp_path, capsys):
+    (good,), _ = tiny_grid(tmp_path / "runs", BATCH)
+    bad_folders(tmp_path / "runs" / "bad")
+    problems = {name: problem for name, (_, _, problem) in BAD_FOLDERS.items()}
+    # A checkpoint that does not fit its config.json (the networks' width edited since).
+    mismatched = shutil.copytree(good, tmp_path / "runs" / "bad" / "mismatched")
+    config = json.loads((mismatched / "config.json").read_text())
+    (mismatched / "config.json").write_text(json.dumps({**config, "hidden": 32}))
+    problems["mismatched"] = (f"cannot evaluate {mismatched.resolve()}: RuntimeError: Error(s) in loading state_dict "
+                              "for ActorCritic: size mismatch")
+    # Overlapping roots name the good run twice: it is read once.
+    assert main(["--runs", str(tmp_path / "runs"), str(good), "--out", str(tmp_path / "out")]) == 0
+    out, err = capsys.readouterr()
+    warnings = [line for line in err.splitlines() if line.strip()]
+    assert len(warnings) == len(problems), warnings
+    for line, (name, problem) in zip(warnings, sorted(problems.items())):
+        folder = (tmp_path / "runs" / "bad" / name).resolve()
+        assert line.startswith(f"python -m node_rl.compare: warning: skipped {folder}: ") and problem in line, line
+    with (tmp_path / "out" / "table.csv").open() as stream:
+        assert [(row["model"], row["seeds"]) for row in csv.DictReader(stream)] == [("ppo", "1")]
+    assert "| CartPole-v1 | ppo | 1 |" in out
+
+
+def test_compare_runs_fails_when_every_folder_is_bad(tmp_path, capsys):
+    bad_folders(tmp_path / "runs")
+    assert main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == len(BAD_FOLDERS) + 1 and all("warning: skipped" in line for line in lines[:-1])
+    assert lines[-1] == (f"python -m node_rl.compare: error: none of the {len(BAD_FOLDERS)} run folders under "
+                         f"{tmp_path / 'runs'} could be tabulated (see the warnings above)")
+    assert not (tmp_path / "out" / "table.md").exists()

@@ -4,6 +4,9 @@
     python -m node_rl.compare --runs runs/acrobot runs/lunar --out results
 
 Writes ``table.md``, ``table.csv``, ``curves.png`` and ``ep_len.png`` into ``--out``.
+With ``--runs``, a folder that cannot be tabulated (unreadable summary.json or config.json,
+an unfinished run, a policy that cannot be evaluated) is skipped with a one-line warning;
+when none is left, the command fails (status 2).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo.errors import BadRequest, TrainingStopped
 from . import curves, table
 from .grid import run_grid
-from .records import find_runs, read_run
+from .records import RunRecord, find_runs, read_run
 
 PROG = "python -m node_rl.compare"
 
@@ -37,18 +40,32 @@ def parser() -> OneLineErrorParser:
     return p
 
 
+def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
+    """The records of the folders that can be read; a one-line warning on stderr for each of the others."""
+    records = []
+    for folder in folders:
+        try:
+            records.append(read_run(folder, evaluate=evaluate))
+        except BadRequest as error:
+            sys.stderr.write(f"{PROG}: warning: skipped {folder}: {' '.join(str(error).split())}\n")
+    if not records:
+        raise BadRequest(f"none of the {len(folders)} run folders under {', '.join(map(str, roots))} could be "
+                         "tabulated (see the warnings above)")
+    return records
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     out = Path(args.out)
     try:
         if args.runs:
-            folders = find_runs(args.runs)
+            records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
         else:
             if any(seed < 0 for seed in args.seeds):
                 raise BadRequest(f"--seeds must be non-negative integers; got {args.seeds}")
             folders = run_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps,
                                progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
-        records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
+            records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
         records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
         table_rows = table.rows(records)
         md_path, csv_path = table.write(table_rows, out)

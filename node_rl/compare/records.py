@@ -125,8 +125,15 @@ def _evaluation(folder: Path, steps: int) -> dict:
     if (cached.get("checkpoint_sha256") == sha256 and cached.get("steps") == steps
             and _is_number(cached.get("mean_return"))):
         return cached
-    result = {**evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True),
-              "checkpoint_sha256": sha256, "steps": steps}
+    try:
+        result = evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True)
+    except BadRequest:
+        raise
+    except (ValueError, KeyError, RuntimeError) as error:  # e.g. a checkpoint that does not fit its config.json
+        text = " ".join(str(error).split())  # load_state_dict lists every mismatch, a line each
+        raise BadRequest(f"cannot evaluate {folder}: {type(error).__name__}: "
+                         f"{text if len(text) <= 200 else text[:197] + '...'}") from None
+    result = {**result, "checkpoint_sha256": sha256, "steps": steps}
     try:
         write_json(cache, result)
     except OSError:  # a read-only folder: the evaluation is still used, only not cached
@@ -134,15 +141,29 @@ def _evaluation(folder: Path, steps: int) -> dict:
     return result
 
 
+def _model(folder: Path) -> str:
+    """The model name a run's config.json records."""
+    path = folder / "config.json"
+    config = read_json_object(path)
+    policy = config.get("policy")
+    if policy not in ("mlp", "node"):
+        raise BadRequest(f"{path}: 'policy' should be \"mlp\" or \"node\", not {_shown(policy)}")
+    if policy == "node" and not isinstance(config.get("solver"), str):
+        raise BadRequest(f"{path}: 'solver' should be a solver name, not {_shown(config.get('solver'))}")
+    return model_of(config)
+
+
 def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
+    """The table's record of a finished run; BadRequest, naming the file and the problem, for a folder that
+    cannot be read (or whose policy cannot be evaluated)."""
     folder = Path(folder)
     summary = read_summary(folder)
-    config = read_json_object(folder / "config.json")
+    model = _model(folder)
     if summary["status"] != "finished":
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
     steps = summary["total_timesteps"]
     eval_return = _evaluation(folder, steps)["mean_return"] if evaluate else float("nan")
-    return RunRecord(path=folder, env_id=summary["env_id"], model=model_of(config), seed=summary["seed"], steps=steps,
+    return RunRecord(path=folder, env_id=summary["env_id"], model=model, seed=summary["seed"], steps=steps,
                      final_return=_number(summary["final_return"]), final_ep_len=_number(summary["final_ep_len"]),
                      elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return)
 
@@ -152,17 +173,17 @@ def _number(value) -> float:
 
 
 def find_runs(roots) -> list[Path]:
-    """Every run folder (one holding summary.json and config.json) under the given folders."""
+    """Every run folder (one holding a summary.json) under the given folders, readable or not."""
     found = []
     for root in roots:
         root = Path(root)
         if not root.exists():
             raise BadRequest(f"no such folder: {root}")
-        if (root / "summary.json").is_file():
-            candidates = [root]
+        if (root / "summary.json").exists():
+            found.append(root)
         else:
-            candidates = sorted(p.parent for p in root.rglob("summary.json"))
-        found.extend(p for p in candidates if (p / "config.json").is_file())
+            found.extend(sorted(p.parent for p in root.rglob("summary.json")))
+    found = list(dict.fromkeys(path.resolve() for path in found))  # overlapping roots: each run once
     if not found:
-        raise BadRequest(f"no run folders (with summary.json and config.json) under {', '.join(map(str, roots))}")
+        raise BadRequest(f"no run folders (with a summary.json) under {', '.join(map(str, roots))}")
     return found
