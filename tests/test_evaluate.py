@@ -1,7 +1,7 @@
 """node_rl.evaluate: runs a trained policy with the run's saved (frozen) normalization statistics."""
 
-import importlib.util
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -129,8 +129,19 @@ def test_main_refuses_zero_episodes(run_dir, capsys):
     assert len(lines) == 1 and "--episodes must be a positive integer" in lines[0], lines
 
 
-@pytest.mark.skipif(importlib.util.find_spec("moviepy") is not None, reason="moviepy is installed")
-def test_video_without_moviepy_says_how_to_get_it(run_dir, tmp_path, capsys):
+def test_video_writes_the_first_episode(run_dir, tmp_path):
+    """moviepy is in the dev extra, so the video path runs in CI (CartPole renders headless via pygame)."""
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")  # moviepy's ffmpeg
+    video = tmp_path / "episode.mp4"
+    result = evaluate(str(run_dir), episodes=2, deterministic=True, video=str(video))
+    assert result["video"] == str(video) and video.stat().st_size > 0
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(str(video))
+    assert frames == result["lengths"][0]  # one frame per step of the first episode
+
+
+def test_video_without_moviepy_says_how_to_get_it(run_dir, tmp_path, capsys, monkeypatch):
+    for name in ("moviepy", "moviepy.editor"):  # as if it were not installed: importing it fails
+        monkeypatch.setitem(sys.modules, name, None)
     video = tmp_path / "episode.mp4"
     assert main([str(run_dir), "--episodes", "1", "--video", str(video)]) == 2
     lines = stderr_lines(capsys.readouterr().err)
