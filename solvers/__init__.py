@@ -16,6 +16,7 @@ from .custom import register
 from .errors import SolverError
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
+from .radau import DEFAULT_MAX_STEPS as RADAU_MAX_STEPS
 from .radau import RADAU_OPTIONS, Radau5
 from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
@@ -55,7 +56,7 @@ def _implicit_methods() -> list:
                                         split=split_fixed_grid))
     radau = Radau5()
     info_record = MethodInfo(name="radau5", backend="node_rl", order=5, adaptive=True, implicit=True,
-                             per_sample=True, options=RADAU_OPTIONS,
+                             per_sample=True, options=RADAU_OPTIONS, budget=("max_steps", RADAU_MAX_STEPS),
                              description="Radau IIA order 5: adaptive, L-stable, each batch row with its own step")
     methods.append(_registry.Method(info=info_record, integrate=radau, backsolve=radau.backsolve))
     return methods

@@ -52,6 +52,10 @@ class MethodInfo:
         options: the keys this method accepts in ``options=``.
         time_gradient_modes: the adjoint modes under which gradients reach ``t``.
         description: one line for listings and docs.
+        budget: ``(option, default)`` for an adaptive method: the option that bounds its
+            work (attempted steps or evaluations of ``func``) and the bound it has when the
+            option is not given; running out raises ``SolverError``. None for fixed-step
+            methods, whose work is set by the grid.
     """
 
     name: str
@@ -64,6 +68,7 @@ class MethodInfo:
     options: tuple = ()
     time_gradient_modes: tuple = ()
     description: str = ""
+    budget: Optional[tuple] = None
 
 
 @dataclass(frozen=True)

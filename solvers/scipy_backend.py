@@ -201,7 +201,7 @@ def _make(name: str) -> Method:
         return ys.reshape(len(t), *y0.shape), stats_out[0]
 
     info = MethodInfo(name=method_name, backend="scipy", order=order, adaptive=True, implicit=True,
-                      adjoint_modes=(None, "backsolve"), options=options,
+                      adjoint_modes=(None, "backsolve"), options=options, budget=("max_nfe", DEFAULT_MAX_NFE),
                       description=f"scipy.integrate.solve_ivp(method='{name}') with torch Jacobians; "
                                   "gradients with adjoint='backsolve'")
     return Method(info=info, integrate=integrate, backsolve=backsolve)

@@ -5,6 +5,11 @@ with the same arguments, so it returns exactly what odeint returns. The only
 addition is a thin observer around ``func`` that counts evaluations, remembers
 the last time reached (for error messages) and checks the first output, and
 torchdiffeq's own step callbacks for the accepted/rejected counts.
+
+Two defaults differ from odeint's, so that no solve runs unbounded: adaptive methods
+get ``max_num_steps=100000`` (torchdiffeq's own option, which counts attempted steps
+per output interval; its own default is 2**31 - 1), and ``scipy_solver`` gets
+``max_nfe=200000``, a bound on evaluations of ``func`` (solve_ivp has none).
 """
 
 from __future__ import annotations
@@ -26,10 +31,25 @@ _ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "ju
                      "safety", "ifactor", "dfactor", "max_num_steps", "dtype")
 _FIXED_OPTIONS = ("grid_constructor", "interp", "perturb")
 _ADAMS_OPTIONS = _FIXED_OPTIONS + ("implicit", "max_iters", "max_order")
-_SCIPY_OPTIONS = ("min_step", "max_step", "solver")
+_SCIPY_OPTIONS = ("min_step", "max_step", "solver", "max_nfe")
+
+# torchdiffeq's max_num_steps defaults to 2**31 - 1, which lets a stiff problem run for
+# hours: this bound (attempted steps per output interval, as torchdiffeq counts them)
+# stops it in about a minute, far above what a non-stiff problem needs at tight
+# tolerances (adaptive_heun, order 2, at rtol 1e-7 on t in [0, 10] takes ~63000).
+DEFAULT_MAX_NUM_STEPS = 100_000
+# scipy_solver goes through solve_ivp, which has no step budget: a bound on evaluations
+# of func stands in for one (as for the scipy:* methods).
+DEFAULT_MAX_NFE = 200_000
+# What a budget message suggests when an explicit method runs out.
+STIFF_HINT = "if the problem is stiff, an implicit method (radau5, scipy:BDF) needs far fewer steps"
 
 # Plain names that mean the torchdiffeq implementation (the design's list).
 PLAIN_NAMES = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+
+
+class _BudgetExhausted(Exception):
+    """Raised inside the solve when scipy_solver has used up its evaluations of func."""
 
 
 class _ObservedFunc:
@@ -39,10 +59,12 @@ class _ObservedFunc:
     Python call; parameters reach the adjoint through ``adjoint_params``.
     """
 
-    def __init__(self, func, method: str, direction: float):
+    def __init__(self, func, method: str, direction: float, start: float, max_nfe=None):
         self.func = func
         self.method = method
         self.direction = direction
+        self.start = start
+        self.max_nfe = max_nfe
         self.accepted_t = None
         self.nfe = 0
         self.steps = 0
@@ -52,6 +74,8 @@ class _ObservedFunc:
 
     def __call__(self, t, y):
         self.nfe += 1
+        if self.max_nfe is not None and self.nfe > self.max_nfe:
+            raise _BudgetExhausted()
         self.last_t = t
         dy = self.func(t, y)
         if not self._checked:
@@ -85,10 +109,13 @@ def _check_options(config: SolveConfig) -> None:
     options = config.options
     check_numeric_options(config.method, options, positive=("first_step", "max_step", "safety", "ifactor", "dfactor"),
                           non_negative=("min_step",))
-    if "max_num_steps" in options:
-        value = options["max_num_steps"]
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{config.method}: options['max_num_steps'] must be a positive int, got {value!r}")
+    for key in ("max_num_steps", "max_nfe"):
+        if key in options:
+            value = options[key]
+            # torchdiffeq keeps max_num_steps as an int32 tensor.
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value < 2 ** 31:
+                raise ValueError(f"{config.method}: options[{key!r}] must be a positive int below 2**31, "
+                                 f"got {value!r}")
 
 
 def _kind(solver_class) -> str:
@@ -99,8 +126,11 @@ def _kind(solver_class) -> str:
     return "fixed"
 
 
-def _torchdiffeq_kwargs(config: SolveConfig) -> dict:
+def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
     options = dict(config.options)
+    options.pop("max_nfe", None)  # ours (scipy_solver), not torchdiffeq's
+    if kind == "adaptive":
+        options.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
     if config.step_size is not None:
         options["step_size"] = config.step_size
     return dict(rtol=config.rtol, atol=config.atol, method=config.method.split(":")[-1], options=options or None)
@@ -108,9 +138,15 @@ def _torchdiffeq_kwargs(config: SolveConfig) -> dict:
 
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     observer_class = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)
-    observer = observer_class(func, config.method, 1.0 if float(t.detach()[-1]) > float(t.detach()[0]) else -1.0)
+    start, end = float(t.detach()[0]), float(t.detach()[-1])
+    max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE) if kind == "scipy" else None
+    observer = observer_class(func, config.method, 1.0 if end > start else -1.0, start, max_nfe)
     try:
-        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config), **extra)
+        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config, kind), **extra)
+    except _BudgetExhausted:
+        raise SolverError(config.method, observer.time_reached(),
+                          f"evaluation budget exhausted ({max_nfe} evaluations of func); raise options['max_nfe'], "
+                          f"or {STIFF_HINT}") from None
     except AssertionError as error:
         if not _raised_by_torchdiffeq(error):
             raise  # the user's own assertion inside func
@@ -119,11 +155,13 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
             raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})") from error
         if "max_num_steps" in message:
             raise SolverError(config.method, observer.time_reached(),
-                              f"step budget exhausted ({message}); raise options['max_num_steps']") from error
+                              f"step budget exhausted ({message}: torchdiffeq counts attempted steps per output "
+                              f"interval); raise options['max_num_steps'], or {STIFF_HINT}") from error
         if "non-finite" in message:
             raise SolverError(config.method, observer.time_reached(),
                               "the state became non-finite (nan or inf)") from error
         raise ValueError(f"{config.method}: torchdiffeq rejected the request: {message}") from error
+    observer.max_nfe = None  # the budget is the forward solve's; odeint_adjoint calls func again in backward
     if ys.shape[0] != len(t):
         # torchdiffeq's scipy wrapper returns only the times solve_ivp reached.
         raise SolverError(config.method, float(t.detach()[ys.shape[0] - 1]) if ys.shape[0] else None,
@@ -167,6 +205,7 @@ def _make_method(name: str, solver_class) -> Method:
         description += "; multistep with functional iteration, not for stiff problems"
     if name == "explicit_adams":
         description += "; inaccurate in torchdiffeq 0.2.5 (its error grows as the step shrinks)"
+    budget = {"adaptive": ("max_num_steps", DEFAULT_MAX_NUM_STEPS), "scipy": ("max_nfe", DEFAULT_MAX_NFE)}.get(kind)
     info = MethodInfo(
         name=f"torchdiffeq:{name}",
         backend="torchdiffeq",
@@ -176,6 +215,7 @@ def _make_method(name: str, solver_class) -> Method:
         options=options,
         time_gradient_modes=() if kind == "scipy" else (None, "backsolve"),
         description=description,
+        budget=budget,
     )
     return Method(info=info, integrate=integrate, backsolve=backsolve)
 

@@ -23,6 +23,9 @@ _STEPPERS = {"dopri5": (torchode.Dopri5, 5), "tsit5": (torchode.Tsit5, 5)}
 _OPTIONS = ("max_steps", "first_step", "min_step", "max_step", "safety", "factor_min", "factor_max",
             "pcoeff", "icoeff", "dcoeff")
 _STATUS = {int(s.value): s.name.lower().replace("_", " ") for s in torchode.Status}
+# torchode has no step limit by default; this one (attempted steps per row) ends a stiff
+# problem in about a minute, far above what a non-stiff one needs.
+DEFAULT_MAX_STEPS = 100_000
 
 
 def _controller(term, config: SolveConfig):
@@ -45,14 +48,14 @@ def _make_integrate(stepper_class):
         rows = flat.shape[0]
         term = torchode.ODETerm(RowwiseField(func, state_shape, batched, config.method))
         solver = torchode.AutoDiffAdjoint(stepper_class(term=term), _controller(term, config),
-                                          max_steps=config.options.get("max_steps"))
+                                          max_steps=config.options.get("max_steps", DEFAULT_MAX_STEPS))
         problem = torchode.InitialValueProblem(y0=flat, t_eval=t.expand(rows, -1))
         dt0 = config.options.get("first_step")
         if dt0 is not None:
             direction = 1.0 if float(t.detach()[-1]) > float(t.detach()[0]) else -1.0
             dt0 = torch.full((rows,), direction * dt0, dtype=t.dtype, device=t.device)
         solution = solver.solve(problem, term=term, dt0=dt0)
-        _raise_on_failure(solution, t, config.method)
+        _raise_on_failure(solution, t, config)
         ys = solution.ys.transpose(0, 1).reshape(len(t), *y0.shape)
         accepted = solution.stats["n_accepted"].cpu()
         attempted = solution.stats["n_steps"].cpu()
@@ -64,7 +67,7 @@ def _make_integrate(stepper_class):
     return integrate
 
 
-def _raise_on_failure(solution, t: torch.Tensor, method: str) -> None:
+def _raise_on_failure(solution, t: torch.Tensor, config: SolveConfig) -> None:
     status = solution.status.cpu()
     failed = (status != 0).nonzero().flatten()
     if len(failed):
@@ -72,13 +75,16 @@ def _raise_on_failure(solution, t: torch.Tensor, method: str) -> None:
         reached = int(solution.stats["n_initialized"][row]) - 1
         code = int(status[row])
         cause = _STATUS.get(code, f"status {code}")
+        advice = ""
         if code == int(torchode.Status.REACHED_MAX_STEPS.value):
-            cause += "; raise options['max_steps']"
+            cause += f" (step budget exhausted: {config.options.get('max_steps', DEFAULT_MAX_STEPS)} attempted steps)"
+            advice = ("; raise options['max_steps'], or if the problem is stiff, an implicit method (radau5, "
+                      "scipy:BDF) needs far fewer steps")
         # torchode does not report the time a failed row reached, only the outputs it filled.
-        raise SolverError(method, float(t.detach()[max(reached, 0)]),
+        raise SolverError(config.method, float(t.detach()[max(reached, 0)]),
                           f"torchode reported {cause} for batch row {row} "
                           f"({len(failed)} of {len(status)} rows failed); "
-                          f"t is the last output time that row reached")
+                          f"t is the last output time that row reached{advice}")
 
 
 def methods() -> list[Method]:
@@ -86,7 +92,7 @@ def methods() -> list[Method]:
     for name, (stepper_class, order) in _STEPPERS.items():
         info = MethodInfo(
             name=f"torchode:{name}", backend="torchode", order=order, adaptive=True, per_sample=True,
-            options=_OPTIONS, time_gradient_modes=(None,),
+            options=_OPTIONS, time_gradient_modes=(None,), budget=("max_steps", DEFAULT_MAX_STEPS),
             description=f"torchode's {name}: each batch row with its own adaptive step size",
         )
         out.append(Method(info=info, integrate=_make_integrate(stepper_class)))

@@ -1,0 +1,103 @@
+"""Issue 10 (hardening): default step budgets, empty states, messages that name the cause,
+and what the solvers guide promises."""
+
+import time
+
+import pytest
+import torch
+
+import node_rl
+from node_rl import solvers
+from node_rl.solvers import SolverError, radau, scipy_backend, torchdiffeq_backend, torchode_backend
+
+F64 = torch.float64
+
+
+def stiff(t, y):
+    # Fast relaxation (rate 1e6) onto cos(t): an explicit method's step is bounded by
+    # its stability region, ~3e-6, so [0, 1] takes ~3e5 steps.
+    return -1e6 * (y - torch.cos(t))
+
+
+STIFF_T = torch.linspace(0, 1, 3)
+
+# Where each backend keeps the default of its budget option.
+DEFAULT_BUDGETS = {
+    "torchdiffeq": (torchdiffeq_backend, "DEFAULT_MAX_NUM_STEPS"),
+    "torchode": (torchode_backend, "DEFAULT_MAX_STEPS"),
+}
+ADAPTIVE = [name for name in solvers.available() if solvers.info(name).adaptive]
+EXPLICIT_ADAPTIVE = [name for name in ADAPTIVE if not solvers.info(name).implicit]
+
+
+@pytest.mark.parametrize("name", ADAPTIVE)
+def test_every_adaptive_method_has_a_default_budget_it_declares(name):
+    record = solvers.info(name)
+    assert record.budget is not None, f"{name} has no default step or evaluation budget"
+    option, default = record.budget
+    assert option in record.options  # and so it can be overridden
+    # Far above what a non-stiff solve needs (the tests' and notebooks' largest is ~63000 attempted steps).
+    assert isinstance(default, int) and default >= 100_000
+
+
+def test_fixed_step_methods_declare_no_budget():
+    assert all(solvers.info(name).budget is None for name in solvers.available() if not solvers.info(name).adaptive)
+
+
+def _small_default_budget(monkeypatch, name, value):
+    """Lowers the default budget of ``name``'s backend, so that running into it takes a moment."""
+    backend = solvers.info(name).backend
+    if name == "torchdiffeq:scipy_solver":
+        monkeypatch.setattr(torchdiffeq_backend, "DEFAULT_MAX_NFE", value)
+    elif backend in DEFAULT_BUDGETS:
+        module, constant = DEFAULT_BUDGETS[backend]
+        monkeypatch.setattr(module, constant, value)
+    else:
+        raise AssertionError(f"no default budget known for {name}")
+
+
+@pytest.mark.parametrize("name", EXPLICIT_ADAPTIVE)
+def test_a_stiff_problem_runs_into_the_default_budget(monkeypatch, name):
+    # The real default takes about a minute to exhaust (test_the_real_default_budget_ends_a_stiff_solve);
+    # here it is lowered to keep the test short. Before issue 10 there was no default and this ran for hours.
+    _small_default_budget(monkeypatch, name, 300)
+    options = {"solver": "RK45"} if name == "torchdiffeq:scipy_solver" else None
+    start = time.perf_counter()
+    with pytest.raises(SolverError) as caught:
+        node_rl.solve(stiff, torch.zeros(2), STIFF_T, name, options=options)
+    assert time.perf_counter() - start < 30
+    message = str(caught.value)
+    option = solvers.info(name).budget[0]
+    assert "budget exhausted" in message and f"options['{option}']" in message and "300" in message
+    assert "radau5" in message and "scipy:BDF" in message and "stiff" in message
+
+
+@pytest.mark.parametrize("name", ["dopri5", "torchode:tsit5", "torchdiffeq:scipy_solver"])
+def test_the_default_budget_can_be_raised(monkeypatch, name):
+    _small_default_budget(monkeypatch, name, 300)
+    option = solvers.info(name).budget[0]
+    options = {option: 10**6}
+    if name == "torchdiffeq:scipy_solver":
+        options["solver"] = "RK45"
+    # Mildly stiff: a few thousand steps, more than the lowered default allows.
+    field = lambda t, y: -3e3 * (y - torch.cos(t))
+    ys = node_rl.solve(field, torch.zeros(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), name, rtol=1e-6,
+                       atol=1e-9, options=options)
+    assert abs(float(ys[-1, 0]) - 0.5403) < 1e-3
+
+
+def test_implicit_methods_keep_their_budgets():
+    assert radau.DEFAULT_MAX_STEPS == solvers.info("radau5").budget[1]
+    assert all(solvers.info(f"scipy:{name}").budget == ("max_nfe", scipy_backend.DEFAULT_MAX_NFE)
+               for name in ("BDF", "Radau", "LSODA"))
+    with pytest.raises(SolverError, match=r"step budget exhausted: 5 attempted steps; raise options\['max_steps'\]"):
+        node_rl.solve(stiff, torch.zeros(2, dtype=F64), STIFF_T.double(), "radau5", options={"max_steps": 5})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dopri5", "torchode:dopri5"])
+def test_the_real_default_budget_ends_a_stiff_solve(name):
+    start = time.perf_counter()
+    with pytest.raises(SolverError, match="budget exhausted"):
+        node_rl.solve(stiff, torch.zeros(2), STIFF_T, name)
+    assert time.perf_counter() - start < 300  # about a minute on a laptop core
