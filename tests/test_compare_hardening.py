@@ -17,6 +17,7 @@ from node_rl.compare.curves import episode_series
 from node_rl.ppo import BadRequest, PPOConfig, resumed_config, train
 
 from ppo_helpers import TINY_CONFIG
+from tiny_envs import TEXT_OBS_ID
 
 BATCH = TINY_CONFIG["num_envs"] * TINY_CONFIG["num_steps"]
 TINY_OVERRIDES = {k: v for k, v in TINY_CONFIG.items() if k != "progress"}
@@ -246,3 +247,37 @@ def test_compare_runs_fails_when_every_folder_is_bad(tmp_path, capsys):
     assert lines[-1] == (f"python -m node_rl.compare: error: none of the {len(BAD_FOLDERS)} run folders under "
                          f"{tmp_path / 'runs'} could be tabulated (see the warnings above)")
     assert not (tmp_path / "out" / "table.md").exists()
+
+
+# -- the whole grid is checked before anything trains -----------------------------------------------
+
+BAD_GRIDS = {  # extra flags (the last of a flag wins): what the one-line error must say
+    "unknown second env": (["--env-id", "CartPole-v1", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    "second env's batch over the budget": (["--env-id", "CartPole-v1", "HalfCheetah-v5"],
+                                           "HalfCheetah-v5 ppo: --total-timesteps 1024 is less than one batch (2048"),
+    "second env's spaces unsupported": (["--env-id", "CartPole-v1", TEXT_OBS_ID], f"{TEXT_OBS_ID} ppo: "),
+    "seed given twice": (["--seeds", "1", "2", "1"], "--seeds gives 1 more than once"),
+    "env given twice": (["--env-id", "CartPole-v1", "Acrobot-v1", "CartPole-v1"],
+                        "--env-id gives CartPole-v1 more than once"),
+    "negative seed": (["--seeds", "1", "-1"], "--seeds must be non-negative integers; got [1, -1]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_GRIDS))
+def test_a_bad_cell_anywhere_in_the_grid_is_refused_before_anything_trains(tmp_path, capsys, case):
+    flags, message = BAD_GRIDS[case]
+    out = tmp_path / "out"
+    argv = ["--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "--total-timesteps", "1024", "--no-progress",
+            "--out", str(out), *flags]
+    assert main(argv) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("python -m node_rl.compare: error: ") and message in lines[0], lines
+    assert not out.exists()  # no run folder, no table: nothing was trained or written
+
+
+def test_solver_settings_of_the_second_model_are_checked_before_the_first_trains(tmp_path):
+    # Tolerances suit the adaptive dopri5; the fixed-step rk4 would ignore them, which the run's checks refuse.
+    with pytest.raises(BadRequest, match="^CartPole-v1 node-rk4: --rtol"):
+        run_grid(["CartPole-v1"], ["node-dopri5", "node-rk4"], [1], tmp_path, BATCH, progress=False,
+                 overrides={**TINY_OVERRIDES, "rtol": 1e-4}, log=lambda line: None)
+    assert not any(tmp_path.iterdir())

@@ -4,9 +4,9 @@
     python -m node_rl.compare --runs runs/acrobot --out runs/acrobot     # tabulate runs that already exist
 """
 
-from .grid import run_dir, run_grid
+from .grid import check_grid, run_dir, run_grid
 from .models import model_settings
 from .records import RunRecord, find_runs, read_run
 from .table import rows
 
-__all__ = ["RunRecord", "find_runs", "model_settings", "read_run", "rows", "run_dir", "run_grid"]
+__all__ = ["RunRecord", "check_grid", "find_runs", "model_settings", "read_run", "rows", "run_dir", "run_grid"]

@@ -61,8 +61,6 @@ def main(argv=None) -> int:
         if args.runs:
             records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
         else:
-            if any(seed < 0 for seed in args.seeds):
-                raise BadRequest(f"--seeds must be non-negative integers; got {args.seeds}")
             folders = run_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps,
                                progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
             records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
