@@ -58,6 +58,10 @@ def check_y0(y0) -> None:
         raise TypeError(f"y0 must be a torch.Tensor, got {type(y0).__name__}")
     if not (y0.is_floating_point() or y0.is_complex()):
         raise TypeError(f"y0 must have a floating-point dtype (float32, float64, ...), got {y0.dtype}")
+    if y0.numel() == 0:
+        # Backends disagree on an empty state (some return it, others fail inside torch): refused for all.
+        raise ValueError(f"y0 has no elements (shape {tuple(y0.shape)}); the initial state needs at least one, "
+                         "and a batch at least one row of at least one element")
     if not all_finite(y0):
         raise ValueError("y0 contains nan or inf; the initial state must be finite")
 

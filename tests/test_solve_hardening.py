@@ -1,6 +1,7 @@
 """Issue 10 (hardening): default step budgets, empty states, messages that name the cause,
 and what the solvers guide promises."""
 
+import re
 import time
 
 import pytest
@@ -101,3 +102,13 @@ def test_the_real_default_budget_ends_a_stiff_solve(name):
     with pytest.raises(SolverError, match="budget exhausted"):
         node_rl.solve(stiff, torch.zeros(2), STIFF_T, name)
     assert time.perf_counter() - start < 300  # about a minute on a laptop core
+
+
+@pytest.mark.parametrize("shape", [(0,), (0, 2), (3, 0)], ids=str)
+@pytest.mark.parametrize("name", solvers.available())
+def test_an_empty_state_is_refused_up_front_by_every_method(name, shape):
+    # Before issue 10: raw torch RuntimeErrors (radau5, scipy, torchode), "step size underflow
+    # at t=nan" (dopri5), or an empty result (rk4).
+    expected = re.escape(f"y0 has no elements (shape {tuple(shape)}); the initial state needs at least one")
+    with pytest.raises(ValueError, match=expected):
+        node_rl.solve(lambda t, y: -y, torch.zeros(shape, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), name)
