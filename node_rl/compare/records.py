@@ -104,14 +104,6 @@ def checkpoint_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _cached_evaluation(path: Path) -> dict:
-    try:
-        cached = json.loads(path.read_bytes())
-    except (OSError, ValueError):  # none yet, or unreadable: evaluate again
-        return {}
-    return cached if isinstance(cached, dict) else {}
-
-
 def _evaluation(folder: Path, steps: int) -> dict:
     """Deterministic evaluation of the run's policy, cached in the folder (evaluation.json).
 
@@ -121,7 +113,10 @@ def _evaluation(folder: Path, steps: int) -> dict:
     from ..ppo.checkpoint import CHECKPOINT, write_json
     cache = folder / "evaluation.json"
     sha256 = checkpoint_sha256(folder / CHECKPOINT)
-    cached = _cached_evaluation(cache)
+    try:
+        cached = read_json_object(cache)
+    except BadRequest:  # none yet, or unreadable: evaluate again
+        cached = {}
     if (cached.get("checkpoint_sha256") == sha256 and cached.get("steps") == steps
             and _is_number(cached.get("mean_return"))):
         return cached
