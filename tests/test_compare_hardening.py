@@ -224,8 +224,9 @@ def test_compare_runs_skips_each_bad_folder_with_a_one_line_warning(tmp_path, ca
     mismatched = shutil.copytree(good, tmp_path / "runs" / "bad" / "mismatched")
     config = json.loads((mismatched / "config.json").read_text())
     (mismatched / "config.json").write_text(json.dumps({**config, "hidden": 32}))
-    problems["mismatched"] = (f"cannot evaluate {mismatched.resolve()}: RuntimeError: Error(s) in loading state_dict "
-                              "for ActorCritic: size mismatch")
+    # Evaluation's own check names the mismatch; without it, load_state_dict's error is wrapped.
+    problems["mismatched"] = ("was trained with hidden=64", f"cannot evaluate {mismatched.resolve()}: RuntimeError: "
+                              "Error(s) in loading state_dict for ActorCritic: size mismatch")
     # Overlapping roots name the good run twice: it is read once.
     assert main(["--runs", str(tmp_path / "runs"), str(good), "--out", str(tmp_path / "out")]) == 0
     out, err = capsys.readouterr()
@@ -233,7 +234,9 @@ def test_compare_runs_skips_each_bad_folder_with_a_one_line_warning(tmp_path, ca
     assert len(warnings) == len(problems), warnings
     for line, (name, problem) in zip(warnings, sorted(problems.items())):
         folder = (tmp_path / "runs" / "bad" / name).resolve()
-        assert line.startswith(f"python -m node_rl.compare: warning: skipped {folder}: ") and problem in line, line
+        either = (problem,) if isinstance(problem, str) else problem
+        assert line.startswith(f"python -m node_rl.compare: warning: skipped {folder}: "), line
+        assert any(words in line for words in either), line
     with (tmp_path / "out" / "table.csv").open() as stream:
         assert [(row["model"], row["seeds"]) for row in csv.DictReader(stream)] == [("ppo", "1")]
     assert "| CartPole-v1 | ppo | 1 |" in out
