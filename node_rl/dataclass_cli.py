@@ -45,7 +45,7 @@ def field_docstrings(cls: type) -> dict[str, str]:
     return docs
 
 
-def _base_type(annotation) -> tuple[type, bool]:
+def base_type(annotation) -> tuple[type, bool]:
     """``(T, optional)`` for ``T``, ``Optional[T]`` or ``T | None``; TypeError for other unions."""
     if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
         return annotation, False
@@ -86,7 +86,7 @@ def build_parser(cls: type, prog: str, description: str, defaults_note: Optional
     for field in dataclasses.fields(cls):
         if field.name not in docs:
             raise TypeError(f"{cls.__name__}.{field.name} has no docstring; every flag needs its help")
-        kind, optional = _base_type(hints[field.name])
+        kind, optional = base_type(hints[field.name])
         flag = "--" + field.name.replace("_", "-")
         help_text = docs[field.name]
         if defaults_note and field.name in defaults_note:

@@ -17,9 +17,8 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser, write_error
-from .ppo.checks import build_agent, resolve_device
-from .ppo.config import PPOConfig
-from .ppo.envs import make_env, spaces_of
+from .ppo.checks import build_agent, check_checkpoint_fits, checkpoint_must_fit, resolve_device
+from .ppo.envs import check_env_id, make_env, spaces_of
 from .ppo.normalization import ObservationNormalizer
 from .ppo.run_folder import RunFolder
 
@@ -34,13 +33,16 @@ class RenderingUnavailable(RuntimeError):
 def load_policy(run_dir: str, device: str = "cpu"):
     """``(config, agent, observation normalizer)`` from the run's config.json and last checkpoint."""
     folder = RunFolder(run_dir)
-    config = PPOConfig.from_saved(folder.saved_config())
+    config = folder.saved_run_config()  # BadRequest (a ValueError) naming config.json when it is not one
     if isinstance(device, str):
         device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
-    state = folder.load_checkpoint()  # BadRequest (a ValueError) for a missing or unreadable file
+    state = folder.load_checkpoint()  # BadRequest for a missing or unreadable file
+    check_checkpoint_fits(config, state, folder)
+    check_env_id(config.env_id)
     with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: draw them from no one's RNG
         agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
-    agent.load_state_dict(state["model"])
+    with checkpoint_must_fit(folder.checkpoint):
+        agent.load_state_dict(state["model"])
     agent.to(device).eval()
     normalizer = ObservationNormalizer(int(state["obs"].shape[-1]), config.normalize_observation,
                                        config.observation_clip)

@@ -109,7 +109,7 @@ def test_a_torch_file_that_is_not_a_dict_or_lacks_keys_is_a_bad_request(tmp_path
     with pytest.raises(ValueError, match="holds a list, not a dict"):
         load_checkpoint(path)
     torch.save({"format": 2, "model": {}}, path)
-    with pytest.raises(ValueError, match="lacks iteration, global_step"):
+    with pytest.raises(ValueError, match="lacks config, iteration, global_step"):
         load_checkpoint(path)
 
 

@@ -24,7 +24,7 @@ CHECKPOINT = "checkpoint.pt"
 # pickled NumPy arrays, which only an unrestricted, code-running unpickler can read).
 FORMAT = 2
 # What every checkpoint holds; a file without these keys is not one of ours.
-REQUIRED_KEYS = ("format", "iteration", "global_step", "elapsed_s", "model", "optimizer", "obs_normalizer",
+REQUIRED_KEYS = ("format", "config", "iteration", "global_step", "elapsed_s", "model", "optimizer", "obs_normalizer",
                  "reward_scaler", "episodes", "rng", "env_replay", "raw_obs", "obs")
 
 

@@ -6,8 +6,10 @@ and what is allowed; the command line prints it as one line and exits with statu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+from pathlib import Path
 
 import torch
 
@@ -153,6 +155,44 @@ def checked(config: PPOConfig, explicit=None):
     except (ValueError, TypeError) as error:
         raise BadRequest(str(error)) from None
     return config, observation_space, action_space
+
+
+# Fields that say where a run lives, not what it is: a moved folder keeps its checkpoint.
+LOCATION_FIELDS = ("run_dir", "resume")
+
+
+def check_checkpoint_fits(config: PPOConfig, state: dict, folder: RunFolder) -> None:
+    """config.json must describe the run that wrote the checkpoint (an edited env_id or hidden would build
+    other networks, or the same shapes on another task), except for what a resume may change."""
+    trained_with = state["config"]
+    if not isinstance(trained_with, dict):
+        raise BadRequest(f"{folder.checkpoint} is not a complete node-rl checkpoint: its config is not a dict")
+    for field in dataclasses.fields(PPOConfig):
+        name = field.name
+        if name in RESUMABLE_OVERRIDES or name in LOCATION_FIELDS:
+            continue
+        if trained_with.get(name) != getattr(config, name):
+            raise BadRequest(f"{folder.config_file} says {name}={getattr(config, name)!r}, but {folder.checkpoint} "
+                             f"was trained with {name}={trained_with.get(name)!r}: config.json was edited, or the "
+                             "two files come from different runs")
+
+
+@contextlib.contextmanager
+def checkpoint_must_fit(checkpoint: Path):
+    """Loading a checkpoint's states into networks built from config.json: a mismatch is a BadRequest."""
+    try:
+        yield
+    except (RuntimeError, KeyError, ValueError) as error:  # other shapes, missing entries, a damaged state
+        raise BadRequest(f"{checkpoint} does not fit the networks config.json describes: "
+                         f"{str(error).strip().splitlines()[0]}") from None
+
+
+def check_budget_covers(config: PPOConfig, state: dict) -> None:
+    """A resume may extend the budget, never cut it below what was trained (config.json would lose it)."""
+    trained = state["global_step"]
+    if config.total_timesteps < trained:
+        raise BadRequest(f"--total-timesteps {config.total_timesteps:,} is less than the {trained:,} steps this run "
+                         "has already trained; a resume can only keep or extend the budget")
 
 
 def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:

@@ -9,9 +9,12 @@ for the budget, from the paper's per-environment step counts (``PAPER_BUDGETS``)
 from __future__ import annotations
 
 import dataclasses
+import json
+import typing
 from dataclasses import dataclass
 from typing import Optional
 
+from ..dataclass_cli import base_type
 from .errors import BadRequest
 
 POLICIES = ("mlp", "node")
@@ -153,10 +156,21 @@ class PPOConfig:
         return dataclasses.replace(self, **values)
 
     @classmethod
-    def from_saved(cls, values: dict) -> "PPOConfig":
-        """The config a run folder's config.json records (keys this version does not know are ignored)."""
-        known = {field.name for field in dataclasses.fields(cls)}
-        return cls(**{key: value for key, value in values.items() if key in known})
+    def from_saved(cls, values, source: str = "config.json") -> "PPOConfig":
+        """The config a run folder's config.json records; BadRequest naming ``source`` for anything else.
+
+        Every field must be there with its type (a missing ``env_id`` must not fall back to the default);
+        keys this version does not know are ignored. Ranges are checked where the config is used."""
+        if not isinstance(values, dict):
+            raise BadRequest(f"{source} must hold a JSON object of settings, not a {_json_kind(values)}")
+        fields = dataclasses.fields(cls)
+        missing = [field.name for field in fields if field.name not in values]
+        if missing:
+            raise BadRequest(f"{source} lacks {', '.join(missing)} (not a node-rl run's config, or edited)")
+        hints = typing.get_type_hints(cls)
+        for field in fields:
+            _check_saved_type(field.name, values[field.name], hints[field.name], source)
+        return cls(**{field.name: values[field.name] for field in fields})
 
     @property
     def batch_size(self) -> int:
@@ -169,3 +183,23 @@ class PPOConfig:
     @property
     def num_iterations(self) -> int:
         return self.total_timesteps // self.batch_size
+
+
+def _json_kind(value) -> str:
+    return {dict: "object", list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(value), "number")
+
+
+def _check_saved_type(name: str, value, annotation, source: str) -> None:
+    kind, optional = base_type(annotation)
+    if value is None and optional:
+        return
+    if kind is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        expected = f"{'an' if kind is int else 'a'} {kind.__name__}{' or null' if optional else ''}"
+        raise BadRequest(f"{source}: {name} must be {expected}, got {json.dumps(value)}")

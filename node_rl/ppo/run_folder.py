@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Optional
@@ -12,7 +15,13 @@ from .checkpoint import CHECKPOINT, load_checkpoint, write_json
 from .config import PPOConfig
 from .errors import BadRequest
 
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None
+
 EVENTS_PATTERN = "events.out.tfevents.*"  # TensorBoard's event files
+LOCK_FILE = ".lock"  # held by the process training in the folder; names it (pid, host) for the refusal message
 
 
 def default_run_dir(config: PPOConfig) -> Path:
@@ -41,6 +50,33 @@ class RunFolder:
             raise BadRequest(f"cannot make a run folder in {base.parent}: {error.strerror or error}; "
                              "choose one with --run-dir") from None
         raise BadRequest(f"could not find a free run folder next to {base}")
+
+    @contextlib.contextmanager
+    def locked(self):
+        """Holds an advisory lock on the folder while training in it: a second process that would train in
+        the same folder (two resumes, two grids) is refused instead of interleaving checkpoints. The kernel
+        drops the lock when the process ends, however it ends (kill -9 included)."""
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            handle = open(self.path / LOCK_FILE, "a+")
+        except OSError as error:
+            raise BadRequest(f"cannot write the run folder {self.path}: {error.strerror or error}") from None
+        try:
+            if fcntl is not None:  # not on Windows: there, nothing stops a second process
+                try:
+                    fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    handle.seek(0)
+                    holder = handle.read().strip() or "another process"
+                    raise BadRequest(f"{self.path} is in use by another training process ({holder}); wait for it "
+                                     "to end, or stop it, before training in this folder") from None
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+            handle.flush()
+            yield self
+        finally:
+            handle.close()  # releases the lock
 
     @property
     def checkpoint(self) -> Path:
@@ -81,12 +117,17 @@ class RunFolder:
         write_json(self.config_file, dataclasses.asdict(config))
 
     def saved_config(self) -> dict:
+        """config.json's settings as a dict, checked (``PPOConfig.from_saved``)."""
+        return dataclasses.asdict(self.saved_run_config())
+
+    def saved_run_config(self) -> PPOConfig:
         if not self.config_file.is_file():
             raise BadRequest(f"{self.path} is not a run folder (no config.json)")
         try:
-            return json.loads(self.config_file.read_text())
-        except (OSError, json.JSONDecodeError) as error:
-            raise BadRequest(f"cannot read {self.config_file}: {error}") from None
+            values = json.loads(self.config_file.read_text())
+        except (OSError, ValueError) as error:  # ValueError: not JSON, or not UTF-8 text at all
+            raise BadRequest(f"cannot read {self.config_file}: {type(error).__name__}: {error}") from None
+        return PPOConfig.from_saved(values, str(self.config_file))
 
     def load_checkpoint(self) -> dict:
         return load_checkpoint(self.checkpoint)

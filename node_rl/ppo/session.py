@@ -8,6 +8,7 @@ side so that whatever is saved is also restored.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from typing import Optional
@@ -17,7 +18,7 @@ import torch
 
 from ..solvers import SolverError
 from .checkpoint import restore_rng_state, rng_state, save_checkpoint
-from .checks import build_agent
+from .checks import build_agent, checkpoint_must_fit
 from .collect import NonFiniteData, RolloutCollector
 from .config import PPOConfig
 from .envs import make_vector_env
@@ -72,6 +73,7 @@ class TrainingSession:
 
     def state_dict(self) -> dict:
         return {
+            "config": dataclasses.asdict(self.config),  # what trained it: config.json is checked against it
             "iteration": self.iteration, "global_step": self.global_step, "elapsed_s": self.elapsed(),
             "model": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "obs_normalizer": self.normalize_obs.state_dict(), "reward_scaler": self.scale_reward.state_dict(),
@@ -82,8 +84,9 @@ class TrainingSession:
 
     def load_state_dict(self, state: dict) -> None:
         """Continues from a checkpoint: the environments are replayed to their saved state."""
-        self.agent.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        with checkpoint_must_fit(self.folder.checkpoint):
+            self.agent.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
         self.normalize_obs.load_state_dict(state["obs_normalizer"])
         self.scale_reward.load_state_dict(state["reward_scaler"])
         self.episodes.load_state_dict(state["episodes"])

@@ -13,7 +13,7 @@ from typing import Optional
 
 import torch
 
-from .checks import checked, resolve_device
+from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .collect import NonFiniteData
 from .config import PPOConfig
 from .errors import BadRequest, TrainingStopped
@@ -38,21 +38,28 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
     if config.resume and (config.run_dir is None or Path(config.run_dir) != Path(config.resume)):
         raise BadRequest("a resumed run continues its own config and folder: build the config with "
                          "node_rl.ppo.resumed_config(run_dir, overrides)")
+    if config.resume:
+        folder = RunFolder(config.run_dir)
+        with folder.locked():
+            # The files first: an edited config.json is named as such, whatever it now says.
+            state = folder.load_checkpoint()
+            check_checkpoint_fits(config, state, folder)
+            config, observation_space, action_space = checked(config, explicit)
+            check_budget_covers(config, state)
+            return _train_in(folder, config, observation_space, action_space, state, stop_after_iterations)
     config, observation_space, action_space = checked(config, explicit)
+    folder = RunFolder.claim_new(default_run_dir(config)) if config.run_dir is None else RunFolder(config.run_dir)
+    config = dataclasses.replace(config, run_dir=str(folder.path))
+    with folder.locked():
+        folder.create(config)
+        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations)
+
+
+def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, state: Optional[dict],
+              stop_after_iterations: Optional[int]) -> dict:
+    """Runs a session in a folder this process holds; ``state`` is the checkpoint a resume continues."""
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
-    if config.run_dir is None:
-        folder = RunFolder.claim_new(default_run_dir(config))
-    else:
-        folder = RunFolder(config.run_dir)
-    config = dataclasses.replace(config, run_dir=str(folder.path))
-    if config.resume:
-        state = folder.load_checkpoint()
-        folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
-    else:
-        state = None
-        folder.create(config)
-
     session = TrainingSession(config, device, folder, observation_space, action_space)
     try:
         try:
@@ -60,6 +67,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
                 session.start()
             else:
                 session.load_state_dict(state)
+                folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
         except NonFiniteData as error:  # the very first observation: nothing has been trained
             session.status = "diverged"
             folder.write_summary(session.summary())
