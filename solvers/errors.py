@@ -7,18 +7,22 @@ class SolverError(RuntimeError):
     """A solve stopped before the last requested time.
 
     Raised for step-size underflow, an exhausted step budget, a state that became
-    non-finite, or a backend reporting failure. Never returned silently: a solve
-    either reaches every requested time or raises this.
+    non-finite, a ``func`` that returned nan or inf, or a backend reporting failure.
+    Never returned silently: a solve either reaches every requested time or raises
+    this (what a fixed-step method cannot see is a large-step error that stays finite:
+    see docs/solvers.md, Errors).
 
     Attributes:
         method: registry name of the method that failed.
         t: the time the solver had reached (a float), or None when unknown.
         cause: a short description of what went wrong.
+        budget: True when the solve ran out of its step or evaluation budget.
     """
 
-    def __init__(self, method: str, t: float | None, cause: str):
+    def __init__(self, method: str, t: float | None, cause: str, *, budget: bool = False):
         self.method = method
         self.t = t
         self.cause = cause
+        self.budget = budget
         where = "at an unknown time" if t is None else f"at t={t:.10g}"
         super().__init__(f"{method}: solve stopped {where}: {cause}")

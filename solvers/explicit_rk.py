@@ -50,6 +50,7 @@ def budgeted_steps(times: list[float], config: SolveConfig) -> list[int]:
         raise SolverError(
             config.method, times[0],
             f"the grid needs {sum(counts)} steps but max_steps={max_steps}; raise max_steps or the step size",
+            budget=True,
         )
     return counts
 

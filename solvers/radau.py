@@ -126,7 +126,7 @@ class _RadauRun:
             attempts += 1
             if attempts > self.max_steps:
                 self.fail(running, f"step budget exhausted: {self.max_steps} attempted steps; "
-                                   "raise options['max_steps']")
+                                   "raise options['max_steps']", budget=True)
             self.attempt(running)
         stats = SolveStats(nfe=self.nfe, steps=self.steps, rejected=self.rejected)
         if not self.setup.batched:
@@ -289,7 +289,7 @@ class _RadauRun:
                          (0.01 / torch.maximum(d1, d2)) ** (1 / 4))
         return torch.minimum(torch.minimum(100 * h0, h1), torch.full_like(h0, min(interval, self.max_step)))
 
-    def fail(self, rows_failed, cause):
+    def fail(self, rows_failed, cause, budget=False):
         row = int(rows_failed.nonzero()[0])
         where = f" (batch row {row}, {int(rows_failed.sum())} of {self.rows} rows failed)" if self.setup.batched else ""
-        raise SolverError(self.config.method, float(self.t[row]), cause + where)
+        raise SolverError(self.config.method, float(self.t[row]), cause + where, budget=budget)

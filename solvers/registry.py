@@ -113,11 +113,20 @@ def get(name: str) -> Method:
     try:
         return _METHODS[name]
     except KeyError:
-        close = difflib.get_close_matches(name, _METHODS, n=3)
+        close = close_names(name)
         hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
         raise ValueError(
             f"unknown method {name!r}.{hint} Available methods: {', '.join(available())}"
         ) from None
+
+
+def close_names(name: str) -> list[str]:
+    """Up to three registered names close to ``name``, ignoring case ('RK4' -> 'rk4')."""
+    by_lower: dict[str, list[str]] = {}
+    for registered in _METHODS:
+        by_lower.setdefault(registered.lower(), []).append(registered)
+    close = difflib.get_close_matches(name.lower(), by_lower, n=3)
+    return [registered for lower in close for registered in by_lower[lower]][:3]
 
 
 def unregister(name: str) -> None:

@@ -67,7 +67,8 @@ class _TorchProblem:
 
     def fun(self, s, flat):
         self.evaluations += 1
-        self.last_time = float(s)
+        if np.isfinite(s):  # scipy evaluates at t=nan once a nan derivative has spoilt its step size
+            self.last_time = float(s)
         if self.evaluations > self.max_nfe:
             raise _BudgetExhausted()
         with torch.no_grad():
@@ -101,7 +102,7 @@ def _solve(problem: _TorchProblem, fun, jac, y_start, t_span, config: SolveConfi
     except _BudgetExhausted:
         raise SolverError(problem.method, problem.last_time,
                           f"evaluation budget exhausted ({problem.max_nfe} evaluations of func); "
-                          "raise options['max_nfe']") from None
+                          "raise options['max_nfe']", budget=True) from None
     except (RuntimeError, np.linalg.LinAlgError) as error:
         raise SolverError(problem.method, problem.last_time, f"scipy {scipy_method} failed: {error}") from error
     if solution.status != 0:

@@ -8,6 +8,8 @@ import torch
 
 from . import registry
 from .adjoint import backsolve, checkpointed
+from .diagnosis import explained
+from .errors import SolverError
 from .registry import Method, SolveConfig
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
@@ -74,7 +76,10 @@ def solve(
 def run_final(method: Method, func, y0, t, config: SolveConfig, adjoint, params):
     """Like ``run_checked``, but only the state at ``t[-1]``: ``(y, stats)``."""
     if adjoint is None and method.final is not None:
-        return method.final(func, y0, t, config)
+        try:
+            return method.final(func, y0, t, config)
+        except SolverError as error:
+            _raise_explained(error, method, func, y0, t, config)
     ys, stats = run_checked(method, func, y0, t, config, adjoint, params)
     return ys[-1], stats
 
@@ -83,9 +88,20 @@ def run_checked(method: Method, func, y0, t, config: SolveConfig, adjoint, param
     """The solve itself, for a request already checked; ``(ys, stats)``.
 
     Callers that check once and solve many times (``LatentODEBlock``) come in here.
+    A failure caused by ``func`` returning nan or inf is named as such (``diagnosis``).
     """
-    if adjoint == "backsolve":
-        return backsolve(method, func, y0, t, config, params)
-    if adjoint == "checkpoint":
-        return checkpointed(method, func, y0, t, config)
-    return method.integrate(func, y0, t, config)
+    try:
+        if adjoint == "backsolve":
+            return backsolve(method, func, y0, t, config, params)
+        if adjoint == "checkpoint":
+            return checkpointed(method, func, y0, t, config)
+        return method.integrate(func, y0, t, config)
+    except SolverError as error:
+        _raise_explained(error, method, func, y0, t, config)
+
+
+def _raise_explained(error: SolverError, method: Method, func, y0, t, config: SolveConfig):
+    better = explained(error, method.integrate, func, y0, t, config)
+    if better is error:
+        raise error
+    raise better from error

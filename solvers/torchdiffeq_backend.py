@@ -14,6 +14,7 @@ per output interval; its own default is 2**31 - 1), and ``scipy_solver`` gets
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import replace
 
@@ -84,10 +85,14 @@ class _ObservedFunc:
         return dy
 
     def time_reached(self):
-        """The end of the last accepted step where known, else the last time evaluated."""
+        """The end of the last accepted step where known, else the last (finite) time evaluated.
+
+        A nan step size makes torchdiffeq evaluate at t=nan before it gives up: that is no time reached.
+        """
         if self.accepted_t is not None:
             return self.accepted_t
-        return None if self.last_t is None else float(self.last_t.detach())
+        last = None if self.last_t is None else float(self.last_t.detach())
+        return last if last is not None and math.isfinite(last) else self.start
 
 
 class _ObservedFixedGrid(_ObservedFunc):
@@ -96,6 +101,10 @@ class _ObservedFixedGrid(_ObservedFunc):
 
 
 class _ObservedAdaptive(_ObservedFunc):
+    def time_reached(self):
+        """The end of the last accepted step; the start while none was accepted."""
+        return self.start if self.accepted_t is None else self.accepted_t
+
     def callback_accept_step(self, t0, y0, dt):
         # torchdiffeq hands over the real t0 but dt of its (possibly negated) time axis.
         self.steps += 1
@@ -146,7 +155,7 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     except _BudgetExhausted:
         raise SolverError(config.method, observer.time_reached(),
                           f"evaluation budget exhausted ({max_nfe} evaluations of func); raise options['max_nfe'], "
-                          f"or {STIFF_HINT}") from None
+                          f"or {STIFF_HINT}", budget=True) from None
     except AssertionError as error:
         if not _raised_by_torchdiffeq(error):
             raise  # the user's own assertion inside func
@@ -156,7 +165,7 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
         if "max_num_steps" in message:
             raise SolverError(config.method, observer.time_reached(),
                               f"step budget exhausted ({message}: torchdiffeq counts attempted steps per output "
-                              f"interval); raise options['max_num_steps'], or {STIFF_HINT}") from error
+                              f"interval); raise options['max_num_steps'], or {STIFF_HINT}", budget=True) from error
         if "non-finite" in message:
             raise SolverError(config.method, observer.time_reached(),
                               "the state became non-finite (nan or inf)") from error

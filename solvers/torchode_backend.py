@@ -76,7 +76,8 @@ def _raise_on_failure(solution, t: torch.Tensor, config: SolveConfig) -> None:
         code = int(status[row])
         cause = _STATUS.get(code, f"status {code}")
         advice = ""
-        if code == int(torchode.Status.REACHED_MAX_STEPS.value):
+        budget = code == int(torchode.Status.REACHED_MAX_STEPS.value)
+        if budget:
             cause += f" (step budget exhausted: {config.options.get('max_steps', DEFAULT_MAX_STEPS)} attempted steps)"
             advice = ("; raise options['max_steps'], or if the problem is stiff, an implicit method (radau5, "
                       "scipy:BDF) needs far fewer steps")
@@ -84,7 +85,7 @@ def _raise_on_failure(solution, t: torch.Tensor, config: SolveConfig) -> None:
         raise SolverError(config.method, float(t.detach()[max(reached, 0)]),
                           f"torchode reported {cause} for batch row {row} "
                           f"({len(failed)} of {len(status)} rows failed); "
-                          f"t is the last output time that row reached{advice}")
+                          f"t is the last output time that row reached{advice}", budget=budget)
 
 
 def methods() -> list[Method]:

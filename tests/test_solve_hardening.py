@@ -112,3 +112,65 @@ def test_an_empty_state_is_refused_up_front_by_every_method(name, shape):
     expected = re.escape(f"y0 has no elements (shape {tuple(shape)}); the initial state needs at least one")
     with pytest.raises(ValueError, match=expected):
         node_rl.solve(lambda t, y: -y, torch.zeros(shape, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), name)
+
+
+def _nan_after_half(t, y):
+    # Finite up to t = 0.5, nan beyond; t may be 0-d or (B, 1) (per-sample methods).
+    return torch.where(t > 0.5, torch.full_like(y, float("nan")), -y)
+
+
+def _nan_everywhere(t, y):
+    return y * float("nan")
+
+
+@pytest.mark.parametrize("field, where", [(_nan_everywhere, 0.0), (_nan_after_half, None)], ids=["always", "late"])
+@pytest.mark.parametrize("name", solvers.available())
+def test_a_nan_derivative_is_named_as_such_by_every_method(name, field, where):
+    # Before issue 10: "step size underflow at t=nan" (dopri5), "Factor is exactly singular"
+    # (scipy:BDF), "infinite norm" (torchode), "the state became non-finite" (the others).
+    # Every method evaluates func somewhere in (0.5, 1] on this grid, even with one step per interval.
+    t = torch.tensor([0.0, 0.75, 1.0], dtype=F64)
+    with pytest.raises(SolverError) as caught:
+        node_rl.solve(field, torch.ones(2, dtype=F64), t, name)
+    error = caught.value
+    found = re.search(r"func returned a non-finite value \(nan or inf\) at t=(\S+) for a finite state", str(error))
+    assert found, str(error)
+    assert error.method == name and error.t is not None and 0.0 <= error.t <= 1.0
+    evaluated = float(found.group(1))
+    assert evaluated == where if where is not None else 0.5 < evaluated <= 1.0
+
+
+def test_inf_from_func_is_named_too_also_for_a_batch_and_backsolve():
+    field = lambda t, y: torch.where(t > 0.5, torch.full_like(y, float("inf")), -y)
+    t = torch.tensor([0.0, 1.0], dtype=F64)
+    for name, kwargs in [("torchode:tsit5", {}), ("radau5", {}),
+                         ("dopri5", dict(adjoint="backsolve", adjoint_params=())),
+                         ("rk4", dict(adjoint="checkpoint", options={"steps": 8}))]:
+        with pytest.raises(SolverError, match=r"func returned a non-finite value \(nan or inf\) at t=0\.[5-9]"):
+            node_rl.solve(field, torch.ones(3, 2, dtype=F64, requires_grad=True), t, name, **kwargs)
+
+
+def test_a_state_that_blows_up_is_not_blamed_on_func():
+    # y' = y^2 blows up at t = 1 while func stays finite for every finite state it is given.
+    with pytest.raises(SolverError) as caught:
+        node_rl.solve(lambda t, y: y * y, torch.ones(1, dtype=F64), torch.tensor([0.0, 2.0], dtype=F64), "dopri5")
+    assert "underflow" in caught.value.cause and "func returned" not in caught.value.cause
+
+
+def test_a_budget_failure_is_not_run_again(monkeypatch):
+    calls = []
+
+    def counted(t, y):
+        calls.append(1)
+        return -1e6 * (y - torch.cos(t))
+
+    with pytest.raises(SolverError) as caught:
+        node_rl.solve(counted, torch.zeros(2), STIFF_T, "dopri5", options={"max_num_steps": 50})
+    assert caught.value.budget and len(calls) < 50 * 6 + 20  # one run only (6 evaluations per dopri5 step)
+
+
+@pytest.mark.parametrize("typed, suggested", [("RK4", "rk4"), ("Dopri5", "dopri5"), ("SCIPY:bdf", "scipy:BDF"),
+                                              ("torchode:TSIT5", "torchode:tsit5")])
+def test_a_method_name_in_the_wrong_case_gets_a_suggestion(typed, suggested):
+    with pytest.raises(ValueError, match=f"unknown method '{typed}'. Did you mean '{suggested}'"):
+        node_rl.solve(lambda t, y: -y, torch.ones(1), torch.tensor([0.0, 1.0]), method=typed)
