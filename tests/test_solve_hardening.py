@@ -3,6 +3,7 @@ and what the solvers guide promises."""
 
 import re
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -174,3 +175,21 @@ def test_a_budget_failure_is_not_run_again(monkeypatch):
 def test_a_method_name_in_the_wrong_case_gets_a_suggestion(typed, suggested):
     with pytest.raises(ValueError, match=f"unknown method '{typed}'. Did you mean '{suggested}'"):
         node_rl.solve(lambda t, y: -y, torch.ones(1), torch.tensor([0.0, 1.0]), method=typed)
+
+
+def _guide() -> str:
+    return (Path(__file__).resolve().parents[1] / "docs" / "solvers.md").read_text()
+
+
+def test_a_fixed_step_cannot_see_a_large_step_error_that_stays_finite_and_the_guide_says_so():
+    blow_up = lambda t, y: y * y  # y = 1 / (1 - t): infinite at t = 1
+    t = torch.tensor([0.0, 2.0], dtype=F64)
+    one_step = node_rl.solve(blow_up, torch.ones(1, dtype=F64), t, "rk4")
+    # k = 1, 4, 25, 2601: y = 1 + 2/6 (1 + 8 + 50 + 2601), finite and wrong.
+    assert float(one_step[-1, 0]) == pytest.approx(1 + 2660 / 3, rel=1e-12)
+    with pytest.raises(SolverError):
+        node_rl.solve(blow_up, torch.ones(1, dtype=F64), t, "dopri5")
+    guide = " ".join(_guide().split())
+    assert "never returns garbage silently" not in guide  # the claim this example disproves
+    assert "one `rk4` step over `y' = y^2`, `y(0) = 1`, to `t = 2` returns 887.67" in guide
+    assert "A fixed-step method" in guide and "has no error estimate" in guide
