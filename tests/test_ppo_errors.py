@@ -188,6 +188,9 @@ def test_non_finite_environment_data_stops_training_as_diverged(tmp_path, env_id
     assert_last_good_checkpoint(run_dir, 3)
     checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
     assert torch.isfinite(torch.as_tensor(checkpoint["obs_normalizer"]["mean"])).all()  # statistics kept clean
+    summary = read_summary(run_dir)  # of the saved state, not of the steps collected since
+    assert summary["total_timesteps"] == checkpoint["global_step"] == 64
+    assert summary["episodes"] == checkpoint["episodes"]["finished"]
 
 
 def test_a_non_finite_first_observation_exits_1_before_training(tmp_path, capsys):
@@ -207,8 +210,12 @@ def test_non_finite_loss_exits_1_from_the_command_line(tmp_path, capsys):
     line = assert_one_line_error(capsys, "the PPO loss became nan")
     assert "update 3" in line
     assert_last_good_checkpoint(run_dir, 3)
+    # The summary is that of the last checkpoint (update 2, 64 steps), not of the 96 steps collected when
+    # update 3 failed: summary.json and checkpoint.pt agree (issue 10, item 10).
     summary = read_summary(run_dir)
-    assert summary["iterations"] == 2 and summary["total_timesteps"] == 96 and summary["final_return"] is None
+    assert summary["iterations"] == 2 and summary["total_timesteps"] == 64 and summary["final_return"] is None
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert summary["elapsed_s"] == pytest.approx(checkpoint["elapsed_s"], abs=0.05)
 
 
 def test_a_corrupt_checkpoint_is_a_bad_request(tmp_path, capsys):

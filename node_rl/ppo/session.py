@@ -68,6 +68,7 @@ class TrainingSession:
 
     def start(self) -> None:
         self._open_log()
+        self._saved_summary = self.summary()
         raw_obs, _ = self.envs.reset(seed=self.config.seed)
         self.collector.start(raw_obs)
 
@@ -97,9 +98,10 @@ class TrainingSession:
                              "(a nondeterministic environment?); training goes on from the replayed state\n")
         self.collector.start(replayed, state["obs"], state["global_step"])
         restore_rng_state(state["rng"], self.device)
-        self.iteration = self.checkpointed_iteration = state["iteration"]
+        self.iteration = state["iteration"]
         self.global_step, self.elapsed_before = state["global_step"], state["elapsed_s"]
         self._open_log(purge_after=self.global_step)
+        self.checkpointed_iteration, self._saved_summary = self.iteration, self.summary()  # what the file holds
 
     def _open_log(self, purge_after: Optional[int] = None) -> None:
         # On resume, hide what the previous session logged after its checkpoint (its own update stays).
@@ -131,7 +133,17 @@ class TrainingSession:
     def _checkpoint(self) -> None:
         save_checkpoint(self.folder.checkpoint, self.state_dict())
         self.checkpointed_iteration = self.iteration
-        self.folder.write_summary(self.summary())
+        self._saved_summary = self.summary()
+        self.folder.write_summary(self._saved_summary)
+
+    def final_summary(self) -> dict:
+        """The summary a stop leaves: of the state last saved, so that summary.json and checkpoint.pt agree on
+        the steps, the episodes and the time (a stop inside an update has already collected steps that no
+        checkpoint holds, and a resume repeats them)."""
+        saved = self._saved_summary  # of the last checkpoint, or of the start when none has been written
+        if self.iteration == saved["iterations"] and self.global_step == saved["total_timesteps"]:
+            return self.summary()
+        return {**saved, "status": self.status}
 
     def _log_episode(self, episode_return: float, length: int, step: int) -> None:
         self.writer.add_scalar("charts/episodic_return", episode_return, step)
@@ -196,8 +208,8 @@ class TrainingSession:
             self.status = "failed"
             raise
         finally:
-            self.folder.write_summary(self.summary())
-        return self.summary()
+            self.folder.write_summary(self.final_summary())
+        return self.final_summary()
 
     def close(self) -> None:
         if self.writer is not None:
