@@ -33,6 +33,7 @@ from . import solve
 
 F64 = torch.float64
 RTOL = 1e-6
+STEP_RATIO_TARGET = 1.5  # radau5's accepted steps / scipy Radau's, at most
 
 
 def robertson(t, y):
@@ -187,7 +188,8 @@ def main(argv=None) -> int:
     scaled = compare_batch("scaled", args.batch)
     print_batch(f"batch of {args.batch} Van der Pol problems, mu in [100, 1000], scaled form on [0, 2] "
                 "(each problem over [0, 2 mu])", scaled)
-    checks = [(f"radau5 / scipy Radau accepted steps, {name}", ratio, "<= 1.5", ratio <= 1.5)
+    checks = [(f"radau5 / scipy Radau accepted steps, {name}", ratio, f"<= {STEP_RATIO_TARGET}",
+               ratio <= STEP_RATIO_TARGET)
               for name, ratio in ratios.items()]
     checks.append((f"scipy loop / radau5 batch, {args.batch} scaled Van der Pol", scaled["speedup"], ">= 10",
                    scaled["speedup"] >= 10 if args.batch == 256 else None))

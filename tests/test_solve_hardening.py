@@ -193,3 +193,15 @@ def test_a_fixed_step_cannot_see_a_large_step_error_that_stays_finite_and_the_gu
     assert "never returns garbage silently" not in guide  # the claim this example disproves
     assert "one `rk4` step over `y' = y^2`, `y(0) = 1`, to `t = 2` returns 887.67" in guide
     assert "A fixed-step method" in guide and "has no error estimate" in guide
+
+
+def test_the_guide_states_the_radau5_step_count_tolerance_that_is_checked():
+    from node_rl.solvers.stiff_bench import STEP_RATIO_TARGET
+    from test_stiff import SCIPY_RADAU_STEP_TOLERANCE
+
+    guide = " ".join(_guide().split())
+    # It used to say "the same number of steps as scipy's Radau", which no test checks.
+    assert "same number of steps" not in guide
+    assert (f"`tests/test_stiff.py` requires the Robertson `[0, 100]` counts to agree within "
+            f"{SCIPY_RADAU_STEP_TOLERANCE:.0%}") in guide
+    assert f"fails if radau5's exceed {STEP_RATIO_TARGET}x scipy's" in guide

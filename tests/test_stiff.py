@@ -67,12 +67,16 @@ def test_hires_against_the_published_reference():
     assert int(stats.steps) < 2000
 
 
+# How far radau5's accepted steps may be from scipy Radau's (docs/solvers.md states it).
+SCIPY_RADAU_STEP_TOLERANCE = 0.1
+
+
 def test_radau5_matches_scipy_radau_step_for_step():
     ours = node_rl.solve(robertson, torch.tensor(ROBERTSON_Y0, dtype=F64), torch.tensor([0.0, 100.0], dtype=F64),
                          "radau5", rtol=1e-6, atol=1e-10, return_stats=True)[1]
     theirs = scipy.integrate.solve_ivp(robertson_numpy, (0.0, 100.0), ROBERTSON_Y0, method="Radau", rtol=1e-6,
                                        atol=1e-10)
-    assert abs(int(ours.steps) - (len(theirs.t) - 1)) <= 0.1 * (len(theirs.t) - 1)
+    assert abs(int(ours.steps) - (len(theirs.t) - 1)) <= SCIPY_RADAU_STEP_TOLERANCE * (len(theirs.t) - 1)
 
 
 def test_a_batch_of_rows_steps_independently_and_equals_solo_solves():
