@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import importlib
 from typing import Optional
 
 import gymnasium as gym
@@ -29,13 +30,26 @@ MUJOCO_ENTRY_POINT = "gymnasium.envs.mujoco"
 
 
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
-    """The registered spec, or ValueError suggesting the closest registered ids."""
+    """The registered spec, or ValueError suggesting the closest registered ids.
+
+    ``module:EnvId`` (gymnasium's own form, as ``gym.make`` takes it) imports ``module`` first, which
+    registers the environment: how a custom environment is trained (see docs/ppo.md)."""
+    if not isinstance(env_id, str) or not env_id:
+        raise BadRequest(f"--env-id must be a Gymnasium environment id, got {env_id!r}")
+    module, _, name = env_id.rpartition(":")
+    if module:
+        try:
+            importlib.import_module(module)
+        except Exception as error:  # ImportError, or the module's own failure while registering
+            raise BadRequest(f"--env-id {env_id}: cannot import {module!r} to register {name!r}: "
+                             f"{type(error).__name__}: {error}") from None
     try:
-        return gym.spec(env_id)
+        return gym.spec(name)
     except gym.error.Error:
-        close = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
+        close = difflib.get_close_matches(name, list(gym.envs.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
-        raise BadRequest(f"unknown environment id {env_id!r}{hint}") from None
+        where = f" (after importing {module!r}, which did not register it)" if module else ""
+        raise BadRequest(f"unknown environment id {name!r}{where}{hint}") from None
 
 
 def default_preset(env_id: str) -> str:
@@ -87,9 +101,21 @@ def _flat_observations(env: gym.Env) -> gym.Env:
     return gym.wrappers.FlattenObservation(env)  # the layout adapters.spaces describes
 
 
+def _make(env_id: str, max_episode_steps: Optional[int], render_mode: Optional[str] = None) -> gym.Env:
+    # render_mode goes to the constructor only when asked for: many custom envs take no such argument.
+    extra = {} if render_mode is None else {"render_mode": render_mode}
+    try:
+        return gym.make(env_id, max_episode_steps=max_episode_steps, **extra)
+    except TypeError as error:
+        if render_mode is not None and "render_mode" in str(error):
+            raise BadRequest(f"{env_id} cannot render: its constructor takes no render_mode argument "
+                             "(needed for --video)") from None
+        raise
+
+
 def make_env(env_id: str, max_episode_steps: Optional[int] = None, render_mode: Optional[str] = None) -> gym.Env:
     """One environment with flat observations (``max_episode_steps`` None keeps the registered limit)."""
-    return _flat_observations(gym.make(env_id, max_episode_steps=max_episode_steps, render_mode=render_mode))
+    return _flat_observations(_make(env_id, max_episode_steps, render_mode))
 
 
 def _maker(env_id: str, index: int, max_episode_steps: Optional[int], in_subprocess: bool):
@@ -112,7 +138,7 @@ def spaces_of(env_id: str, max_episode_steps: Optional[int] = None) -> tuple[spa
     """The raw observation and action spaces of one instance (made and closed); ValueError when the
     environment is registered but cannot be made here (a missing dependency, say)."""
     try:
-        env = gym.make(env_id, max_episode_steps=max_episode_steps)
+        env = _make(env_id, max_episode_steps)  # as training makes it, so what passes here trains
     except Exception as error:  # gymnasium.error.DependencyNotInstalled, ImportError, the env's own errors
         raise BadRequest(f"cannot make environment {env_id!r}: {type(error).__name__}: {error}") from None
     try:

@@ -25,8 +25,9 @@ LOCK_FILE = ".lock"  # held by the process training in the folder; names it (pid
 
 
 def default_run_dir(config: PPOConfig) -> Path:
-    model = config.policy if config.policy == "mlp" else f"node-{config.solver.replace(':', '-')}"
-    return Path("runs") / f"{config.env_id}__{model}__{config.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    model = config.policy if config.policy == "mlp" else f"node-{config.solver}"
+    name = f"{config.env_id}__{model}__{config.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    return Path("runs") / name.replace(":", "-")  # module:EnvId and torchode:tsit5 make valid names everywhere
 
 
 class RunFolder:
