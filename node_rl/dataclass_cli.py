@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import decimal
 import inspect
 import sys
 import textwrap
@@ -55,6 +56,22 @@ def base_type(annotation) -> tuple[type, bool]:
     return args[0], True
 
 
+def _whole_number(text: str) -> int:
+    """``int(text)``, also for exact scientific notation (``1e6``, ``2.5e5``), as budgets are often written;
+    ValueError for anything with a fraction (``2.5``) or not a number."""
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            value = decimal.Decimal(text.strip())  # exact: float("1e26") would not be 10**26
+        except decimal.InvalidOperation:
+            raise ValueError(text) from None
+        # adjusted() is the exponent: building int(1e999999999) would take minutes; no setting needs 1e100
+        if not value.is_finite() or value.adjusted() > 100 or value != value.to_integral_value():
+            raise ValueError(text) from None
+        return int(value)
+
+
 def _parser_of(kind: type, optional: bool) -> Callable[[str], Any]:
     def parse(text: str):
         if optional and text.lower() == "none":
@@ -67,7 +84,7 @@ def _parser_of(kind: type, optional: bool) -> Callable[[str], Any]:
                 return False
             raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
         try:
-            return kind(text)
+            return _whole_number(text) if kind is int else kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {kind.__name__}{' or none' if optional else ''}, "
                                              f"got {text!r}") from None

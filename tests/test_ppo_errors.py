@@ -39,6 +39,9 @@ BAD_REQUESTS = {
     "negative-entropy-coef": (["--ent-coef", "-0.1"], "--ent-coef must be a non-negative finite number"),
     "steps-for-adaptive-solver": (["--solver", "dopri5", "--ode-steps", "4"], "adaptive"),
     "unknown-flag": (["--learning-rte", "0.1"], "unrecognized arguments: --learning-rte"),
+    "huge-budget": (["--total-timesteps", "1e26"], "--total-timesteps must be at most 1,000,000,000,000"),
+    "huge-budget-digits": (["--total-timesteps", "1" + "0" * 26], "got 100,000,000,000,000,000,000,000,000"),
+    "fractional-scientific": (["--num-envs", "2.5e0"], "argument --num-envs: expected int or none, got '2.5e0'"),
     # Settings the run would silently ignore (issue 10, item 5)
     "solver-with-mlp": (["--policy", "mlp", "--solver", "rk5"], "--solver only apply to --policy node"),
     "default-solver-named-with-mlp": (["--policy", "mlp", "--solver", "rk4"], "--solver only apply to --policy node"),
@@ -113,6 +116,13 @@ def test_existing_run_folder_is_not_overwritten(tmp_path, capsys):
     assert run_cli(argv) == 2
     assert_one_line_error(capsys, "already holds a run; continue it with --resume")
     assert (run_dir / "checkpoint.pt").read_bytes() == before
+
+
+def test_integer_flags_take_exact_scientific_notation(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", "6.4e1",
+                    "--run-dir", run_dir]) == 0
+    assert read_summary(run_dir)["total_timesteps"] == 64
 
 
 def test_the_python_api_refuses_ignored_settings_too(tmp_path):

@@ -30,6 +30,8 @@ NON_NEGATIVE_FLOATS = ("ent_coef", "vf_coef")
 
 
 DEFAULT_ODE_STEPS = 1
+# A budget beyond any run (a million steps a second for eleven days): a larger one is a typo, such as 1e26.
+MAX_TIMESTEPS = 10**12
 
 # Settings of the neural-ODE torso: an MLP run would ignore them.
 NODE_ONLY = ("solver", "latent_dim", "ode_hidden", "ode_steps", "ode_t1", "rtol", "atol", "adjoint",
@@ -59,6 +61,9 @@ def _check_numbers(config: PPOConfig) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise BadRequest(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
+    if config.total_timesteps > MAX_TIMESTEPS:
+        raise BadRequest(f"--total-timesteps must be at most {MAX_TIMESTEPS:,} (the paper's longest run is 30M); "
+                         f"got {config.total_timesteps:,}")
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         raise BadRequest(f"--seed must be a non-negative integer; got {config.seed!r}")
     for name in POSITIVE_FLOATS + NON_NEGATIVE_FLOATS + (("target_kl",) if config.target_kl is not None else ()):
