@@ -43,7 +43,8 @@ def solve(
         step_size: largest step of a fixed-step method (each output interval is cut
             into equal steps no longer than this).
         adjoint: ``None`` backpropagates through the solver; ``"backsolve"`` solves the
-            adjoint ODE backwards (memory independent of the step count);
+            adjoint ODE backwards (memory independent of the step count, except for the
+            implicit methods, which keep each step's state but no graph);
             ``"checkpoint"`` stores a few states and recomputes between them.
         adjoint_params: the tensors to differentiate with ``"backsolve"`` when ``func``
             is not an ``nn.Module`` (``()`` if none).

@@ -205,3 +205,77 @@ def test_the_guide_states_the_radau5_step_count_tolerance_that_is_checked():
     assert (f"`tests/test_stiff.py` requires the Robertson `[0, 100]` counts to agree within "
             f"{SCIPY_RADAU_STEP_TOLERANCE:.0%}") in guide
     assert f"fails if radau5's exceed {STEP_RATIO_TARGET}x scipy's" in guide
+
+
+def _bytes_held_for_backward(grad_fn) -> int:
+    """Bytes of the tensors and numpy arrays an autograd graph keeps alive for its backward pass.
+
+    Walks the graph's nodes (their saved tensors and, for Python autograd Functions, the
+    context's attributes) and the solver objects and scipy solutions they hold; not the
+    user's func (a plain function) or a method's own caches (the registry's Method).
+    """
+    import numpy as np
+
+    from node_rl.solvers.registry import Method
+
+    seen, storages, arrays, stack = set(), {}, {}, [grad_fn]
+    while stack:
+        obj = stack.pop()
+        if id(obj) in seen or isinstance(obj, Method):
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, torch.Tensor):
+            storage = obj.untyped_storage()
+            storages[storage.data_ptr()] = max(storages.get(storage.data_ptr(), 0), storage.nbytes())
+        elif isinstance(obj, np.ndarray):
+            base = obj if obj.base is None else obj.base
+            arrays[id(base)] = base.nbytes
+        elif isinstance(obj, (list, tuple, set, frozenset)):
+            stack.extend(obj)
+        elif isinstance(obj, dict):
+            stack.extend(obj.values())
+        elif hasattr(obj, "next_functions"):  # an autograd node
+            stack.extend(node for node, _ in obj.next_functions if node is not None)
+            try:
+                stack.extend(obj.saved_tensors)
+            except (AttributeError, RuntimeError):
+                pass
+            stack.extend(getattr(obj, name) for name in dir(obj) if name.startswith("_saved_"))
+            stack.extend(getattr(obj, "__dict__", {}).values())
+        elif type(obj).__module__.startswith(("node_rl.solvers", "scipy.integrate")) and hasattr(obj, "__dict__"):
+            stack.extend(vars(obj).values())
+    return sum(storages.values()) + sum(arrays.values())
+
+
+def _backsolve_graph_bytes(name, steps):
+    record = solvers.info(name)
+    matrix = torch.tensor([[-1.0, 0.3], [0.2, -2.0]], dtype=F64)
+    if not record.adaptive:
+        controls = dict(step_size=1.0 / steps) if record.backend == "torchdiffeq" else dict(options={"steps": steps})
+    else:  # max_step forces the step count up
+        controls = dict(rtol=1e-3, atol=1e-6, options={"max_step": 1.0 / steps})
+        if name == "torchdiffeq:scipy_solver":
+            controls["options"]["solver"] = "RK45"
+    ys = node_rl.solve(lambda t, y: y @ matrix.T, torch.ones(4, 2, dtype=F64, requires_grad=True),
+                       torch.tensor([0.0, 1.0], dtype=F64), name, adjoint="backsolve", adjoint_params=(), **controls)
+    return _bytes_held_for_backward(ys.grad_fn)
+
+
+def test_the_guide_lists_exactly_the_methods_whose_backsolve_memory_grows_with_the_steps():
+    grows, constant = set(), set()
+    for name in solvers.available():
+        if "backsolve" not in solvers.info(name).adjoint_modes:
+            continue
+        few, many = _backsolve_graph_bytes(name, 20), _backsolve_graph_bytes(name, 160)
+        if many == few:
+            constant.add(name)
+        else:
+            assert many > 4 * few, f"{name}: {few} -> {many} bytes for 8x the steps"
+            grows.add(name)
+    assert grows and constant
+    guide = " ".join(_guide().split())
+    # It used to say of backsolve, for every method, "Memory does not grow with the number of steps".
+    listed = re.search(r'per-step memory with `adjoint="backsolve"`: (.*?); every other method: memory '
+                       r'independent of the number of steps', guide)
+    assert listed, "the guide's list of per-step-memory methods is missing"
+    assert set(re.findall(r"`([^`]+)`", listed.group(1))) == grows
