@@ -284,3 +284,27 @@ def test_solver_settings_of_the_second_model_are_checked_before_the_first_trains
         run_grid(["CartPole-v1"], ["node-dopri5", "node-rk4"], [1], tmp_path, BATCH, progress=False,
                  overrides={**TINY_OVERRIDES, "rtol": 1e-4}, log=lambda line: None)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--seeds", "1", "2"], "--seeds"),
+    (["--env-id", "CartPole-v1", "--total-timesteps", "64"], "--env-id, --total-timesteps"),
+    (["--models", "ppo"], "--models"),
+    (["--no-progress"], "--no-progress"),
+])
+def test_compare_runs_refuses_grid_flags_it_would_ignore(tmp_path, capsys, flags, named):
+    """Issue 10, item 5: --runs trains nothing, so a grid flag with it would be silently ignored."""
+    fake_run(tmp_path / "runs" / "a")
+    assert main(["--runs", str(tmp_path / "runs"), "--no-eval", "--out", str(tmp_path / "out"), *flags]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and f"{named} set up a grid to train, but --runs only tabulates finished runs" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_out_folder_that_cannot_be_written_is_one_line(tmp_path, capsys):
+    fake_run(tmp_path / "runs" / "a")
+    blocker = tmp_path / "out"
+    blocker.write_text("a file, not a folder")
+    assert main(["--runs", str(tmp_path / "runs"), "--no-eval", "--out", str(blocker)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and f"cannot write the table and curves into {blocker}" in err[0], err

@@ -26,10 +26,11 @@ PROG = "python -m node_rl.compare"
 def parser() -> OneLineErrorParser:
     p = OneLineErrorParser(prog=PROG, description="Compare PPO and NODE-PPO models over seeds (the paper's Table 1).",
                            allow_abbrev=False)
-    p.add_argument("--env-id", nargs="+", default=["Acrobot-v1"], help="environments [default: Acrobot-v1]")
-    p.add_argument("--models", nargs="+", default=["ppo", "node-rk4"],
+    # The grid's flags default to None here, so that --runs can tell they were given (see GRID_DEFAULTS).
+    p.add_argument("--env-id", nargs="+", default=None, help="environments [default: Acrobot-v1]")
+    p.add_argument("--models", nargs="+", default=None,
                    help="'ppo' and any 'node-<solver>' (node-euler, node-rk4, node-dopri5...) [default: ppo node-rk4]")
-    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3], help="seeds [default: 1 2 3]")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds [default: 1 2 3]")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="steps per run [default: the paper's budget for each environment]")
     p.add_argument("--out", default="runs/compare", help="folder of the runs and the outputs [default: runs/compare]")
@@ -38,6 +39,30 @@ def parser() -> OneLineErrorParser:
     p.add_argument("--no-eval", action="store_true", help="skip the 10-episode deterministic evaluation of each run")
     p.add_argument("--no-progress", action="store_true", help="no progress line while training")
     return p
+
+
+GRID_DEFAULTS = {"env_id": ["Acrobot-v1"], "models": ["ppo", "node-rk4"], "seeds": [1, 2, 3],
+                 "total_timesteps": None, "no_progress": False}
+
+
+def grid_settings(args) -> None:
+    """Fills in the grid's defaults; with --runs, which trains nothing, a grid flag given is refused."""
+    given = [name for name in GRID_DEFAULTS if getattr(args, name) not in (None, False)]
+    if args.runs and given:
+        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        raise BadRequest(f"{flags} set up a grid to train, but --runs only tabulates finished runs: drop "
+                         f"{'them' if len(given) > 1 else 'it'}, or drop --runs")
+    for name, default in GRID_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+
+
+def _write_outputs(records: list[RunRecord], out: Path):
+    try:
+        md_path, csv_path = table.write(table.rows(records), out)
+        return md_path, csv_path, curves.write(records, out)
+    except OSError as error:
+        raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 
 
 def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
@@ -58,6 +83,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     out = Path(args.out)
     try:
+        grid_settings(args)
         if args.runs:
             records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
         else:
@@ -65,9 +91,7 @@ def main(argv=None) -> int:
                                progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
             records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
         records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
-        table_rows = table.rows(records)
-        md_path, csv_path = table.write(table_rows, out)
-        curve_paths = curves.write(records, out)
+        md_path, csv_path, curve_paths = _write_outputs(records, out)
     except BadRequest as error:
         write_error(PROG, error)
         return 2
