@@ -37,7 +37,9 @@ GENERATED_FORM_EXAMPLES = {"--some-field", "--flag", "--no-flag"}  # how docs/pp
 
 
 def _flags_in(text: str) -> set:
-    """Flags on our three commands' lines, and in inline code spans."""
+    """Flags on our three commands' lines, and in inline code spans (not in the bad-input table, whose
+    wrong flags are the point)."""
+    text = text.split("## Bad input")[0]
     flags = set()
     for line in text.splitlines():
         if OUR_COMMANDS.search(line):
