@@ -16,6 +16,13 @@ TINY = ["--num-envs", "2", "--num-steps", "16", "--num-minibatches", "2", "--upd
 TINY_CONFIG = dict(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, progress=False)
 
 
+def train_tiny_run(run_dir, steps: int = 64, env_id: str = "CartPole-v1", policy: str = "mlp"):
+    """A finished run of ``steps`` steps in ``run_dir`` (32-step updates), made through the command line."""
+    assert run_cli(["--env-id", env_id, "--policy", policy, *TINY, "--total-timesteps", steps,
+                    "--run-dir", run_dir]) == 0
+    return run_dir
+
+
 def run_cli(argv) -> int:
     """``main(argv)``'s exit status, whether it returns it or raises SystemExit."""
     try:

@@ -11,7 +11,7 @@ from node_rl.compare.__main__ import main as compare_main
 from node_rl.evaluate import main as evaluate_main
 from node_rl.ppo.checkpoint import REQUIRED_KEYS, load_checkpoint
 
-from ppo_helpers import TINY, run_cli, stderr_lines
+from ppo_helpers import run_cli, stderr_lines, train_tiny_run
 
 
 class RunsCode:
@@ -26,10 +26,7 @@ class RunsCode:
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("safety") / "run"
-    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", 32,
-                    "--run-dir", run_dir]) == 0
-    return run_dir
+    return train_tiny_run(tmp_path_factory.mktemp("safety") / "run", steps=32)
 
 
 def crafted_copy(finished_run, tmp_path):

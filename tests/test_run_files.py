@@ -9,15 +9,12 @@ import pytest
 from node_rl.evaluate import main as evaluate_main
 from node_rl.ppo.checkpoint import load_checkpoint
 
-from ppo_helpers import TINY, read_summary, run_cli, stderr_lines
+from ppo_helpers import read_summary, run_cli, stderr_lines, train_tiny_run
 
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("files") / "run"
-    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", 64,
-                    "--run-dir", run_dir]) == 0
-    return run_dir
+    return train_tiny_run(tmp_path_factory.mktemp("files") / "run", steps=64)
 
 
 def _edited(config: dict, **changes) -> dict:
@@ -37,7 +34,8 @@ BAD_CONFIGS = {
     "a-list": (lambda c: [1, 2], "must hold a JSON object of settings, not a list"),
     "binary": (lambda c: b"\x80\x81\xfe\xff\x00", "cannot read"),
     "not-json": (lambda c: "{'env_id': ", "cannot read"),
-    "learning-rate-a-string": (lambda c: _edited(c, learning_rate="abc"), 'learning_rate must be a float or null, got "abc"'),
+    "learning-rate-a-string": (lambda c: _edited(c, learning_rate="abc"),
+                               'learning_rate must be a float or null, got "abc"'),
     "seed-a-float": (lambda c: _edited(c, seed=1.5), "seed must be an int, got 1.5"),
     "missing-env-id": (lambda c: _edited(c, env_id=_DROP), "lacks env_id"),
     "edited-env-id": (lambda c: _edited(c, env_id="Acrobot-v1"), "was trained with env_id='CartPole-v1'"),
