@@ -50,6 +50,21 @@ def load_policy(run_dir: str, device: str = "cpu"):
     return config, agent, normalizer
 
 
+# What moviepy writes with its default codec for the extension (``.avi`` would need a codec named).
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".webm", ".ogv")
+
+
+def check_video_path(video: str) -> None:
+    """Before any episode runs: a file moviepy can write, in a folder that exists."""
+    folder = Path(video).resolve().parent
+    if Path(video).suffix.lower() not in VIDEO_SUFFIXES:
+        raise ValueError(f"--video {video}: the file must end in one of {', '.join(VIDEO_SUFFIXES)}")
+    if not folder.exists():
+        raise ValueError(f"--video {video}: the folder {folder} does not exist")
+    if not folder.is_dir():
+        raise ValueError(f"--video {video}: {folder} is a file, not a folder")
+
+
 def _render_check(env) -> np.ndarray:
     try:
         env.reset(seed=0)
@@ -73,8 +88,8 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
         raise ValueError(f"--episodes must be a positive integer; got {episodes}")
     if seed is not None and seed < 0:
         raise ValueError(f"--seed must be a non-negative integer; got {seed}")
-    if video is not None and not Path(video).resolve().parent.is_dir():
-        raise ValueError(f"--video {video}: the folder {Path(video).resolve().parent} does not exist")
+    if video is not None:
+        check_video_path(video)
     device = resolve_device(device)
     config, agent, normalizer = load_policy(run_dir, device)
     if video is not None:

@@ -84,7 +84,7 @@ def test_compare_runs_does_not_run_a_crafted_checkpoint(finished_run, tmp_path, 
     (b"not a checkpoint", "cannot read the checkpoint"),
     (b"", "cannot read the checkpoint"),
     (pickle.dumps([1, 2]), "cannot read the checkpoint"),  # a bare pickle, not torch's zip format
-    (pickle.dumps(RunsCode("/nonexistent/marker")), "refused because loading them could run code"),
+    (pickle.dumps(RunsCode("/nonexistent/marker")), "it is not a node-rl checkpoint"),  # refused at its first opcode
 ], ids=["text", "empty", "bare-pickle", "bare-pickle-with-code"])
 def test_files_that_are_not_checkpoints_are_bad_requests(tmp_path, content, phrase):
     path = tmp_path / "checkpoint.pt"

@@ -307,4 +307,13 @@ def test_an_out_folder_that_cannot_be_written_is_one_line(tmp_path, capsys):
     blocker.write_text("a file, not a folder")
     assert main(["--runs", str(tmp_path / "runs"), "--no-eval", "--out", str(blocker)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(err) == 1 and f"cannot write the table and curves into {blocker}" in err[0], err
+    assert len(err) == 1 and f"--out {blocker}: {blocker} is a file, not a folder" in err[0], err
+
+
+def test_the_grid_refuses_an_out_under_a_file_before_training(tmp_path, capsys):
+    blocker = tmp_path / "taken"
+    blocker.write_text("a file, not a folder")
+    assert main(["--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "--total-timesteps", "64",
+                 "--out", str(blocker / "grid")]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and f"{blocker} is a file, not a folder" in err[0], err  # nothing started training

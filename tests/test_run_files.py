@@ -31,9 +31,9 @@ _DROP = object()
 
 # (what config.json holds, given the real one) -> a phrase of the one-line message
 BAD_CONFIGS = {
-    "a-list": (lambda c: [1, 2], "must hold a JSON object of settings, not a list"),
-    "binary": (lambda c: b"\x80\x81\xfe\xff\x00", "cannot read"),
-    "not-json": (lambda c: "{'env_id': ", "cannot read"),
+    "a-list": (lambda c: [1, 2], "holds a JSON array, not an object"),
+    "binary": (lambda c: b"\x80\x81\xfe\xff\x00", "is not JSON text (an undecodable byte at offset 0)"),
+    "not-json": (lambda c: "{'env_id': ", "is not valid JSON (Expecting property name"),
     "learning-rate-a-string": (lambda c: _edited(c, learning_rate="abc"),
                                'learning_rate must be a float or null, got "abc"'),
     "seed-a-float": (lambda c: _edited(c, seed=1.5), "seed must be an int, got 1.5"),

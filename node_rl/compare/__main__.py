@@ -11,6 +11,7 @@ when none is left, the command fails (status 2).
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -57,6 +58,17 @@ def grid_settings(args) -> None:
             setattr(args, name, default)
 
 
+def check_out_folder(out: Path) -> None:
+    """Before anything is read or trained: ``--out`` must be a folder that can be made and written."""
+    existing = out.resolve()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise BadRequest(f"--out {out}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise BadRequest(f"--out {out}: {existing} is not writable")
+
+
 def _write_outputs(records: list[RunRecord], out: Path):
     try:
         md_path, csv_path = table.write(table.rows(records), out)
@@ -84,6 +96,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     try:
         grid_settings(args)
+        check_out_folder(out)
         if args.runs:
             records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
         else:

@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..ppo.checkpoint import read_json_object
 from ..ppo.errors import BadRequest
 from .models import model_of
 
@@ -33,8 +34,6 @@ KINDS = {"a string": lambda v: isinstance(v, str), "an integer": _is_int, "a num
 SUMMARY_FIELDS = {"status": "a string", "env_id": "a string", "seed": "an integer", "total_timesteps": "an integer",
                   "final_return": "a number or null", "final_ep_len": "a number or null", "elapsed_s": "a number"}
 OPTIONAL_SUMMARY_FIELDS = {"planned_timesteps": "an integer or null"}
-JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean",
-              type(None): "null"}
 
 
 def _shown(value) -> str:
@@ -54,26 +53,6 @@ class RunRecord:
     final_ep_len: float
     elapsed_s: float
     eval_return: float  # deterministic, 10 episodes, with the run's saved normalization
-
-
-def read_json_object(path: Path) -> dict:
-    """The JSON object in ``path``; BadRequest naming the file for anything else."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise BadRequest(f"{path} is missing") from None
-    except OSError as error:
-        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
-    try:
-        value = json.loads(data)
-    except UnicodeDecodeError as error:
-        raise BadRequest(f"{path} is not JSON text (an undecodable byte at offset {error.start})") from None
-    except json.JSONDecodeError as error:
-        raise BadRequest(f"{path} is not valid JSON ({error.msg}, line {error.lineno} column {error.colno})") from None
-    if not isinstance(value, dict):
-        raise BadRequest(f"{path} holds a JSON {JSON_TYPES[type(value)]}, not an object")
-    return value
 
 
 def read_summary(folder: Path) -> dict:

@@ -1,7 +1,8 @@
-"""Checkpoints written atomically: a temporary file in the same folder, then a rename.
+"""A run's files: written atomically (a temporary file in the same folder, then a rename), read strictly.
 
 A crash or a second Ctrl-C while writing leaves the previous checkpoint intact,
-never a truncated one.
+never a truncated one. Reading a file that is not what it should be is a one-line
+``BadRequest`` naming the file, never a traceback, and never code run.
 """
 
 from __future__ import annotations
@@ -96,6 +97,30 @@ def write_json(path: Path, data: dict) -> None:
     _write_atomically(Path(path), lambda stream: stream.write(text), "w")
 
 
+JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean",
+              type(None): "null"}
+
+
+def read_json_object(path: Path) -> dict:
+    """The JSON object in ``path``; BadRequest naming the file for anything else."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BadRequest(f"{path} is missing") from None
+    except OSError as error:
+        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
+    try:
+        value = json.loads(data)
+    except UnicodeDecodeError as error:
+        raise BadRequest(f"{path} is not JSON text (an undecodable byte at offset {error.start})") from None
+    except json.JSONDecodeError as error:
+        raise BadRequest(f"{path} is not valid JSON ({error.msg}, line {error.lineno} column {error.colno})") from None
+    if not isinstance(value, dict):
+        raise BadRequest(f"{path} holds a JSON {JSON_TYPES[type(value)]}, not an object")
+    return value
+
+
 def load_checkpoint(path: Path) -> dict:
     """The checkpoint's state; BadRequest for a missing file or one that is not a node-rl checkpoint.
 
@@ -106,13 +131,18 @@ def load_checkpoint(path: Path) -> dict:
         raise BadRequest(f"no checkpoint at {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:  # torch's own text here advises loading unsafely: not ours to repeat
-        raise BadRequest(f"cannot read the checkpoint {path}: it holds objects other than tensors and plain "
-                         "values, which are refused because loading them could run code") from None
-    except Exception as error:  # truncated, foreign or damaged: unpickling fails in many ways
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
-        raise BadRequest(f"cannot read the checkpoint {path}: {type(error).__name__}: {first_line} "
-                         "(not a checkpoint of this node-rl, or damaged)") from None
+    except Exception as error:  # truncated, foreign, damaged or crafted: unpickling fails in many ways
+        if isinstance(error, pickle.UnpicklingError) and "not an allowed global" in str(error):
+            # an object the file would build by calling code; torch's own text goes on to advise loading
+            # unsafely, which is not ours to repeat
+            raise BadRequest(f"cannot read the checkpoint {path}: it holds objects other than tensors and plain "
+                             "values, which are refused because loading them could run code") from None
+        cause = " ".join(str(error).split())
+        if "WeightsUnpickler error: " in cause:  # torch's advice before it is of no use here
+            cause = cause.split("WeightsUnpickler error: ")[1].split(" Check the documentation")[0]
+        cause = cause if len(cause) <= 80 else cause[:77] + "..."
+        raise BadRequest(f"cannot read the checkpoint {path}: it is not a node-rl checkpoint, or it is truncated "
+                         f"or damaged ({type(error).__name__}: {cause})") from None
     if not isinstance(state, dict):
         raise BadRequest(f"{path} is not a node-rl checkpoint (it holds a {type(state).__name__}, not a dict)")
     if state.get("format") != FORMAT:

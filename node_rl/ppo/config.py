@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 from ..dataclass_cli import base_type
+from .checkpoint import JSON_TYPES
 from .errors import BadRequest
 
 POLICIES = ("mlp", "node")
@@ -162,7 +163,8 @@ class PPOConfig:
         Every field must be there with its type (a missing ``env_id`` must not fall back to the default);
         keys this version does not know are ignored. Ranges are checked where the config is used."""
         if not isinstance(values, dict):
-            raise BadRequest(f"{source} must hold a JSON object of settings, not a {_json_kind(values)}")
+            raise BadRequest(f"{source} holds a JSON {JSON_TYPES.get(type(values), type(values).__name__)}, "
+                             "not an object of settings")
         fields = dataclasses.fields(cls)
         missing = [field.name for field in fields if field.name not in values]
         if missing:
@@ -183,11 +185,6 @@ class PPOConfig:
     @property
     def num_iterations(self) -> int:
         return self.total_timesteps // self.batch_size
-
-
-def _json_kind(value) -> str:
-    return {dict: "object", list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
-        type(value), "number")
 
 
 def _check_saved_type(name: str, value, annotation, source: str) -> None:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import socket
 import time
 from pathlib import Path
 from typing import Optional
 
-from .checkpoint import CHECKPOINT, load_checkpoint, write_json
+from .checkpoint import CHECKPOINT, load_checkpoint, read_json_object, write_json
 from .config import PPOConfig
 from .errors import BadRequest
 
@@ -122,13 +121,13 @@ class RunFolder:
         return dataclasses.asdict(self.saved_run_config())
 
     def saved_run_config(self) -> PPOConfig:
+        if not self.path.exists():
+            raise BadRequest(f"{self.path} does not exist")
+        if not self.path.is_dir():
+            raise BadRequest(f"{self.path} is a file, not a run folder")
         if not self.config_file.is_file():
             raise BadRequest(f"{self.path} is not a run folder (no config.json)")
-        try:
-            values = json.loads(self.config_file.read_text())
-        except (OSError, ValueError) as error:  # ValueError: not JSON, or not UTF-8 text at all
-            raise BadRequest(f"cannot read {self.config_file}: {type(error).__name__}: {error}") from None
-        return PPOConfig.from_saved(values, str(self.config_file))
+        return PPOConfig.from_saved(read_json_object(self.config_file), str(self.config_file))
 
     def load_checkpoint(self) -> dict:
         return load_checkpoint(self.checkpoint)

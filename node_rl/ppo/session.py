@@ -202,8 +202,8 @@ class TrainingSession:
             self.status = "diverged"
             kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
                     if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
-            raise TrainingStopped(f"training stopped at update {self.iteration + 1} (step {self.global_step:,}): "
-                                  f"{error}; {kept}") from error
+            raise TrainingStopped(f"training stopped at update {self.iteration + 1} (which began after step "
+                                  f"{self.global_step:,}): {error}; {kept}") from error
         except BaseException:
             self.status = "failed"
             raise
