@@ -9,7 +9,8 @@ import torch
 
 from node_rl.compare.__main__ import main as compare_main
 from node_rl.evaluate import main as evaluate_main
-from node_rl.ppo.checkpoint import REQUIRED_KEYS, load_checkpoint
+from node_rl.ppo import checkpoint
+from node_rl.ppo.checkpoint import load_checkpoint
 
 from ppo_helpers import run_cli, stderr_lines, train_tiny_run
 
@@ -51,7 +52,7 @@ def test_the_crafted_file_would_run_code_if_unpickled_unsafely(finished_run, tmp
 
 def test_checkpoints_we_write_load_with_weights_only(finished_run):
     state = torch.load(finished_run / "checkpoint.pt", weights_only=True)
-    assert set(REQUIRED_KEYS) <= set(state)
+    assert set(checkpoint.REQUIRED_KEYS) <= set(state)
     assert isinstance(state["raw_obs"], torch.Tensor) and state["raw_obs"].dtype == torch.float32
     assert isinstance(state["obs_normalizer"]["mean"], torch.Tensor)
 
