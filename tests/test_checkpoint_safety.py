@@ -37,7 +37,7 @@ def crafted_copy(finished_run, tmp_path):
     for name in ("config.json", "summary.json"):
         (run_dir / name).write_text((finished_run / name).read_text())
     marker = tmp_path / "code-ran"
-    state = torch.load(finished_run / "checkpoint.pt", weights_only=True)
+    state = torch.load(finished_run / "checkpoint.pt", weights_only=False)  # our own file, just written
     state["payload"] = RunsCode(marker)
     torch.save(state, run_dir / "checkpoint.pt")
     return run_dir, marker

@@ -71,7 +71,7 @@ def test_kill_9_then_resume_ends_where_an_uninterrupted_run_does(tmp_path):
     for key, value in a["optimizer"]["state"].items():
         for name, tensor in value.items():
             assert torch.equal(tensor, b["optimizer"]["state"][key][name]), (key, name)
-    assert torch.equal(a["obs_normalizer"]["mean"], b["obs_normalizer"]["mean"])
+    assert torch.equal(torch.as_tensor(a["obs_normalizer"]["mean"]), torch.as_tensor(b["obs_normalizer"]["mean"]))
     assert a["episodes"]["recent_returns"] == b["episodes"]["recent_returns"]
 
 
