@@ -22,6 +22,7 @@ from torch.utils.checkpoint import checkpoint
 
 from .registry import Method, SolveConfig
 from .stats import SolveStats
+from .validation import check_adjoint_tolerance
 
 
 class _AdjointDynamics:
@@ -83,13 +84,17 @@ class _Backsolve(torch.autograd.Function):
             for k, p in enumerate(params):
                 adj_params[k] = z_end[offset:offset + p.numel()]
                 offset += p.numel()
-        grad_params = [g.view_as(p).to(p.dtype) for g, p in zip(adj_params, params)]
+        # A real parameter of a complex state: its gradient is the real part (the imaginary one is zero).
+        grad_params = [(g.real if g.is_complex() and not p.is_complex() else g).view_as(p).to(p.dtype)
+                       for g, p in zip(adj_params, params)]
         return (None, None, None, None, None, adj_y.view(state_shape), *grad_params)
 
 
 def backsolve(method: Method, func, y0, t, config: SolveConfig, params: tuple):
     if method.backsolve is not None:
         return method.backsolve(func, y0, t, config, params)
+    if method.info.adaptive:
+        check_adjoint_tolerance(config)
     stats_out: list = []
     ys = _Backsolve.apply(method, func, t, config, stats_out, y0, *params)
     return ys, stats_out[0]

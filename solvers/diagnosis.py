@@ -5,8 +5,10 @@ A non-finite derivative shows up in each backend as something else: a nan step s
 infinite error norm (torchode). Checking every evaluation would put a device sync in
 every method's hot loop, so instead a solve that failed is run once more, without a
 graph, with each evaluation of ``func`` checked; the first one that returns nan or inf
-for a finite state is named. Budget failures are not re-run (they took the whole
-budget, and have nothing to do with nan).
+for a finite state is named. Failures the solver knows to be finite
+(``SolverError.finite``: an exhausted budget, an underflow of a finite step size,
+Newton iterations that did not converge) are not re-run: they can be long, and have
+nothing to do with nan.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ def _time_of_first_bad_row(t, dy: torch.Tensor) -> float:
 
 def explained(error: SolverError, integrate, func, y0: torch.Tensor, t: torch.Tensor, config) -> SolverError:
     """``error``, or a SolverError naming the evaluation of ``func`` that returned nan or inf."""
-    if error.budget:
+    if error.finite:
         return error
     try:
         with torch.no_grad():

@@ -67,11 +67,12 @@ class FixedStepImplicit(ImplicitIntegrator):
                         if bool(result.converged.all()):
                             jacobian = None
                             break
-                        cause = ("the stage values became non-finite" if not bool(result.finite.all())
-                                 else "Newton's method did not converge, simplified or full")
+                        finite = bool(result.finite.all())
+                        cause = ("Newton's method did not converge, simplified or full" if finite
+                                 else "the stage values became non-finite")
                         raise SolverError(config.method, float(t_step[0]),
                                           f"{cause} at the fixed step h={h:.4g}; use more steps or an adaptive "
-                                          "implicit method")
+                                          "implicit method", finite=finite)
                     jacobian = None
                 z = result.z
                 # Slow contraction means the Jacobian has drifted: refresh it for the next step.

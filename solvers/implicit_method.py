@@ -12,7 +12,7 @@ from .implicit_tableaux import ImplicitTableau
 from .jacobian import JacobianSource
 from .registry import SolveConfig
 from .rowwise import RowwiseField, as_rows, from_rows
-from .validation import gradient_needed
+from .validation import gradient_needed, refuse_dtypes
 
 IMPLICIT_OPTIONS = ("jac", "max_steps")
 
@@ -41,6 +41,8 @@ class ImplicitIntegrator:
         self.tableau = tableau
 
     def setup(self, func, y0, t, config: SolveConfig) -> ImplicitSetup:
+        refuse_dtypes(config.method, y0, ("complex", torch.float16, torch.bfloat16),
+                      "its Newton solves need torch.linalg, which has no float16/bfloat16 LU, and real arithmetic")
         rows, state_shape, batched = as_rows(y0)
         field = RowwiseField(func, state_shape, batched, config.method, per_row_time=self.per_row_time,
                              time_dtype=t.dtype)

@@ -44,6 +44,11 @@ _FAILURES = {
     _ERROR_TEST: "the error test kept failing",
 }
 DEFAULT_MAX_STEPS = 100_000
+# A step whose stages come out nan/inf is halved and retried, since a field may be
+# undefined beyond some domain; but a field that overflows ahead of the state (y' = 60 y
+# in float32 near 1e37) makes every longer step fail and the solve crawl until the step
+# budget. This many such failures in one row end it instead.
+MAX_NON_FINITE_FAILURES = 1000
 MIN_FACTOR, MAX_FACTOR = 0.2, 10.0
 
 
@@ -105,6 +110,7 @@ class _RadauRun:
         self.previous_h = torch.zeros(rows, dtype=torch.float64, device=self.device)
         # Why each row's last attempt failed, for the message if the step size underflows.
         self.last_failure = torch.zeros(rows, dtype=torch.long, device=self.device)
+        self.non_finite_failures = torch.zeros(rows, dtype=torch.long, device=self.device)
         self.next_output = torch.ones(rows, dtype=torch.long, device=self.device)
         self.outputs = [y] + [torch.zeros_like(y) for _ in range(len(self.times) - 1)]
         self.steps = torch.zeros(rows, dtype=torch.long, device=self.device)
@@ -141,8 +147,10 @@ class _RadauRun:
             row = int(too_small.nonzero()[0])
             if bool(torch.isnan(self.h_abs[row])):
                 self.fail(too_small, "the step size became nan: func returned non-finite values near this time")
-            self.fail(too_small, "step size underflow: " + _FAILURES[int(self.last_failure[row])]
-                      + " down to the smallest step this time resolution allows")
+            reason = int(self.last_failure[row])
+            self.fail(too_small, "step size underflow: " + _FAILURES[reason]
+                      + " down to the smallest step this time resolution allows",
+                      finite=reason in (_NEWTON, _ERROR_TEST))
         if self.max_step < math.inf:
             # Limits on the step reset the controller's memory, as in RADAU5.
             limited = self.h_abs > self.max_step
@@ -212,6 +220,11 @@ class _RadauRun:
         self.rejected += halve
         cause = torch.where(info != 0, _SINGULAR, torch.where(newton.finite, _NEWTON, _NON_FINITE))
         self.last_failure = torch.where(failed, cause, self.last_failure)
+        self.non_finite_failures += failed & (cause == _NON_FINITE)
+        too_many = self.non_finite_failures > MAX_NON_FINITE_FAILURES
+        if bool(too_many.any()):
+            self.fail(too_many, f"the stage values came out non-finite (nan or inf) in {MAX_NON_FINITE_FAILURES} "
+                                "attempted steps: func returns nan or inf just ahead of the solution")
 
     def accept(self, accept, h, h_abs, y_new, z, newton, error_norm, factor, lands):
         recompute = accept & (newton.iterations > 2) & (newton.rate > 1e-3)
@@ -289,7 +302,7 @@ class _RadauRun:
                          (0.01 / torch.maximum(d1, d2)) ** (1 / 4))
         return torch.minimum(torch.minimum(100 * h0, h1), torch.full_like(h0, min(interval, self.max_step)))
 
-    def fail(self, rows_failed, cause, budget=False):
+    def fail(self, rows_failed, cause, budget=False, finite=False):
         row = int(rows_failed.nonzero()[0])
         where = f" (batch row {row}, {int(rows_failed.sum())} of {self.rows} rows failed)" if self.setup.batched else ""
-        raise SolverError(self.config.method, float(self.t[row]), cause + where, budget=budget)
+        raise SolverError(self.config.method, float(self.t[row]), cause + where, budget=budget, finite=finite)

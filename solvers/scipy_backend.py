@@ -24,10 +24,11 @@ import torch
 
 from .errors import SolverError
 from .jacobian import JacobianSource
+from .newton import effective_rtol
 from .registry import Method, MethodInfo, SolveConfig
 from .rowwise import RowwiseField, as_rows
 from .stats import SolveStats
-from .validation import check_numeric_options, check_outputs_finite, gradient_needed
+from .validation import check_numeric_options, check_outputs_finite, gradient_needed, refuse_dtypes
 
 _METHODS = {  # name: (order, options scipy takes, sparse Jacobians)
     "BDF": (0, ("first_step", "max_step", "jac", "max_nfe"), True),
@@ -36,9 +37,17 @@ _METHODS = {  # name: (order, options scipy takes, sparse Jacobians)
 }
 # solve_ivp has no step budget; this bound on evaluations of func stands in for one.
 DEFAULT_MAX_NFE = 200_000
+# solve_ivp shrinks its step when func returns nan/inf and tries again (LSODA even carries
+# on with a non-finite state); a field that keeps doing so makes it crawl until the budget.
+# This many non-finite evaluations end the solve instead.
+MAX_NON_FINITE_EVALUATIONS = 1000
 
 
 class _BudgetExhausted(Exception):
+    pass
+
+
+class _KeepsReturningNonFinite(Exception):
     pass
 _GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(5)
 
@@ -56,7 +65,13 @@ class _TorchProblem:
         self.sparse = sparse
         self.method = config.method
         self.max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE)
+        # func is evaluated in y0's dtype: an rtol below 100 eps of it asks for more than its
+        # values can give, and the error control crawls until the budget (scipy itself raises
+        # rtol to 100 eps of float64, its own dtype; radau5 does the same).
+        self.rtol = effective_rtol(config.rtol, y0.dtype) if not isinstance(config.rtol, torch.Tensor) else config.rtol
         self.evaluations = 0
+        self.non_finite = 0
+        self.user_error = None
         self.last_time = float(t.detach()[0])
 
     def tensor(self, flat: np.ndarray) -> torch.Tensor:
@@ -72,10 +87,24 @@ class _TorchProblem:
         if self.evaluations > self.max_nfe:
             raise _BudgetExhausted()
         with torch.no_grad():
-            return self.field(self.times(s), self.tensor(flat)).double().cpu().numpy().ravel()
+            out = self.users(self.field, self.times(s), self.tensor(flat)).double().cpu().numpy().ravel()
+        if not np.isfinite(out).all():
+            self.non_finite += 1
+            if self.non_finite > MAX_NON_FINITE_EVALUATIONS:
+                raise _KeepsReturningNonFinite()
+        return out
+
+    def users(self, call, *args):
+        """``call(*args)``, remembering an exception raised by the user's func or jac (which must
+        reach the caller unchanged, not as a scipy failure)."""
+        try:
+            return call(*args)
+        except Exception as error:
+            self.user_error = error
+            raise
 
     def jac(self, s, flat):
-        blocks = self.jacobian(self.times(s), self.tensor(flat)).double().cpu().numpy()
+        blocks = self.users(self.jacobian, self.times(s), self.tensor(flat)).double().cpu().numpy()
         if self.sparse:
             return scipy.sparse.block_diag(list(blocks), format="csc")
         return scipy.linalg.block_diag(*blocks)
@@ -84,7 +113,7 @@ class _TorchProblem:
         """``(a^T df/dy, a^T df/dparams)`` at ``(s, y)``."""
         with torch.enable_grad():
             y = self.tensor(flat_y).requires_grad_(True)
-            f = self.field(self.times(s), y)
+            f = self.users(self.field, self.times(s), y)
             cotangent = self.tensor(flat_a)
             grads = torch.autograd.grad(f, (y, *params), cotangent, allow_unused=True)
         return [torch.zeros_like(x) if g is None else g for g, x in zip(grads, (y, *params))]
@@ -96,14 +125,22 @@ def _solve(problem: _TorchProblem, fun, jac, y_start, t_span, config: SolveConfi
     # whole forward interval may not fit in them.
     skip = ("jac", "max_nfe", "first_step") if adjoint else ("jac", "max_nfe")
     options = {k: v for k, v in config.options.items() if k not in skip}
+    if "first_step" in options:  # solve_ivp refuses a first step longer than the interval
+        options["first_step"] = min(options["first_step"], abs(t_span[1] - t_span[0]))
     try:
-        solution = scipy.integrate.solve_ivp(fun, t_span, y_start, method=scipy_method, rtol=config.rtol,
+        solution = scipy.integrate.solve_ivp(fun, t_span, y_start, method=scipy_method, rtol=problem.rtol,
                                              atol=config.atol, jac=jac, dense_output=True, **options)
     except _BudgetExhausted:
         raise SolverError(problem.method, problem.last_time,
                           f"evaluation budget exhausted ({problem.max_nfe} evaluations of func); "
                           "raise options['max_nfe']", budget=True) from None
+    except _KeepsReturningNonFinite:
+        raise SolverError(problem.method, problem.last_time,
+                          f"func returned nan or inf {MAX_NON_FINITE_EVALUATIONS} times, and scipy {scipy_method} "
+                          "cannot get past") from None
     except (RuntimeError, np.linalg.LinAlgError) as error:
+        if error is problem.user_error:
+            raise
         raise SolverError(problem.method, problem.last_time, f"scipy {scipy_method} failed: {error}") from error
     if solution.status != 0:
         raise SolverError(problem.method, float(solution.t[-1]), f"scipy {scipy_method}: {solution.message}")
@@ -181,6 +218,9 @@ def _make(name: str) -> Method:
     def setup(func, y0, t, config):
         check_numeric_options(method_name, config.options, positive=("first_step", "max_step", "max_nfe"),
                               non_negative=("min_step",))
+        refuse_dtypes(method_name, y0, ("complex", torch.float16, torch.bfloat16),
+                      "the state goes through scipy as float64, which would drop an imaginary part, and func "
+                      "evaluated in half precision is too coarse for solve_ivp's error control")
         problem = _TorchProblem(func, y0, t, config, sparse)
         problem.y0_rows = as_rows(y0)[0]
         return problem

@@ -18,6 +18,7 @@ import math
 import os
 from dataclasses import replace
 
+import torch
 import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
 from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
@@ -25,13 +26,16 @@ from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
 from .stats import SolveStats
-from .validation import check_derivative, check_numeric_options, check_outputs_finite, gradient_needed
+from .validation import (all_finite, check_adjoint_tolerance, check_derivative, check_numeric_options,
+                         check_outputs_finite, gradient_needed, refuse_dtypes)
 
 # Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
 _ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
                      "safety", "ifactor", "dfactor", "max_num_steps", "dtype")
 _FIXED_OPTIONS = ("grid_constructor", "interp", "perturb")
 _ADAMS_OPTIONS = _FIXED_OPTIONS + ("implicit", "max_iters", "max_order")
+# explicit_adams fixes implicit=False itself (passing it again is a TypeError in torchdiffeq).
+_EXPLICIT_ADAMS_OPTIONS = _FIXED_OPTIONS + ("max_iters", "max_order")
 _SCIPY_OPTIONS = ("min_step", "max_step", "solver", "max_nfe")
 
 # torchdiffeq's max_num_steps defaults to 2**31 - 1, which lets a stiff problem run for
@@ -53,6 +57,16 @@ class _BudgetExhausted(Exception):
     """Raised inside the solve when scipy_solver has used up its evaluations of func."""
 
 
+# scipy_solver: solve_ivp shrinks its step when func returns nan/inf (LSODA even carries on
+# with a non-finite state), so a field that keeps doing so makes it crawl until the
+# evaluation budget; this many non-finite evaluations end the solve instead.
+MAX_NON_FINITE_EVALUATIONS = 1000
+
+
+class _NonFiniteAgain(Exception):
+    """Raised inside the solve when scipy_solver's func has returned nan/inf too often."""
+
+
 class _ObservedFunc:
     """Wraps ``func`` for torchdiffeq: counts calls, tracks time, checks the first output.
 
@@ -60,13 +74,15 @@ class _ObservedFunc:
     Python call; parameters reach the adjoint through ``adjoint_params``.
     """
 
-    def __init__(self, func, method: str, direction: float, start: float, max_nfe=None):
+    def __init__(self, func, method: str, direction: float, start: float, max_nfe=None, attach=False):
         self.func = func
         self.method = method
+        self.attach = attach
         self.direction = direction
         self.start = start
         self.max_nfe = max_nfe
         self.accepted_t = None
+        self.non_finite = 0
         self.nfe = 0
         self.steps = 0
         self.rejected = 0
@@ -82,6 +98,14 @@ class _ObservedFunc:
         if not self._checked:
             check_derivative(dy, y, self.method)
             self._checked = True
+        if self.max_nfe is not None and not all_finite(dy):
+            self.non_finite += 1
+            if self.non_finite > MAX_NON_FINITE_EVALUATIONS:
+                raise _NonFiniteAgain()
+        if self.attach and not dy.requires_grad and y.requires_grad:
+            # odeint_adjoint differentiates dy by y: a field that depends on neither y nor
+            # a parameter (a function of t, a constant) would have no graph to go through.
+            dy = dy + 0 * y
         return dy
 
     def time_reached(self):
@@ -125,6 +149,25 @@ def _check_options(config: SolveConfig) -> None:
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value < 2 ** 31:
                 raise ValueError(f"{config.method}: options[{key!r}] must be a positive int below 2**31, "
                                  f"got {value!r}")
+    # Values torchdiffeq accepts but cannot work with: a step that never shrinks after a
+    # rejection (dfactor >= 1) or never grows (ifactor <= 1), or a safety factor of 1 or
+    # more (rejected steps shrink ever less, approaching an error ratio of 1 from above),
+    # retries or crawls until the budget; max_order 1 leaves the Adams history empty (an
+    # IndexError inside).
+    limits = {"safety": (lambda v: v < 1, "below 1"), "ifactor": (lambda v: v > 1, "above 1"),
+              "dfactor": (lambda v: v < 1, "below 1")}
+    for key, (within, allowed) in limits.items():
+        if key in options and not within(options[key]):
+            raise ValueError(f"{config.method}: options[{key!r}] must be {allowed}, got {options[key]!r}")
+    for key, low, high in (("max_order", 2, 12), ("max_iters", 1, None)):
+        value = options.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low
+                                  or (high is not None and value > high)):
+            allowed = f"an int from {low} to {high}" if high is not None else f"an int >= {low}"
+            raise ValueError(f"{config.method}: options[{key!r}] must be {allowed}, got {value!r}")
+    for key in ("norm", "grid_constructor"):
+        if key in options and not callable(options[key]):
+            raise TypeError(f"{config.method}: options[{key!r}] must be callable, got {type(options[key]).__name__}")
 
 
 def _kind(solver_class) -> str:
@@ -135,9 +178,22 @@ def _kind(solver_class) -> str:
     return "fixed"
 
 
+def _checked_norm(norm, method: str):
+    """A user norm, held to returning a real number (torchdiffeq fails obscurely otherwise)."""
+    def checked(tensor):
+        value = norm(tensor)
+        if not isinstance(value, torch.Tensor) or value.numel() != 1 or value.is_complex():
+            raise TypeError(f"{method}: options['norm'] must return a real 0-d tensor, got "
+                            f"{type(value).__name__ if not isinstance(value, torch.Tensor) else tuple(value.shape)}")
+        return value.reshape(())
+    return checked
+
+
 def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
     options = dict(config.options)
     options.pop("max_nfe", None)  # ours (scipy_solver), not torchdiffeq's
+    if "norm" in options:
+        options["norm"] = _checked_norm(options["norm"], config.method)
     if kind == "adaptive":
         options.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
     if config.step_size is not None:
@@ -149,19 +205,40 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     observer_class = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)
     start, end = float(t.detach()[0]), float(t.detach()[-1])
     max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE) if kind == "scipy" else None
-    observer = observer_class(func, config.method, 1.0 if end > start else -1.0, start, max_nfe)
+    observer = observer_class(func, config.method, 1.0 if end > start else -1.0, start, max_nfe,
+                              attach=odeint is torchdiffeq.odeint_adjoint)
     try:
         ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config, kind), **extra)
+    except _NonFiniteAgain:
+        raise SolverError(config.method, observer.time_reached(),
+                          f"func returned nan or inf {MAX_NON_FINITE_EVALUATIONS} times, and "
+                          "scipy.integrate.solve_ivp cannot get past") from None
     except _BudgetExhausted:
         raise SolverError(config.method, observer.time_reached(),
                           f"evaluation budget exhausted ({max_nfe} evaluations of func); raise options['max_nfe'], "
                           f"or {STIFF_HINT}", budget=True) from None
+    except (ValueError, TypeError, IndexError, RuntimeError) as error:
+        if kind == "scipy" and _raised_inside(error, ("scipy", "numpy")):
+            # solve_ivp giving up, e.g. on nan values (func's, which the diagnosis then names).
+            raise SolverError(config.method, observer.time_reached(),
+                              f"scipy.integrate.solve_ivp failed: {error}") from error
+        if not _raised_inside(error, ("torchdiffeq",)):
+            raise  # the user's own error inside func, or ours
+        if isinstance(error, RuntimeError) and y0.is_complex():
+            # torchdiffeq 0.2.5's first-step selection makes a complex tensor where it needs a
+            # real one when the state and derivative are tiny against atol.
+            raise TypeError(f"{config.method}: torchdiffeq failed on the complex state ({error}); "
+                            "give options={'first_step': h} to skip its first-step selection") from error
+        if isinstance(error, RuntimeError):
+            raise
+        raise ValueError(f"{config.method}: torchdiffeq rejected the request: {error}") from error
     except AssertionError as error:
         if not _raised_by_torchdiffeq(error):
             raise  # the user's own assertion inside func
         message = str(error)
         if "underflow" in message:
-            raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})") from error
+            raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})",
+                              finite=_finite_step(message)) from error
         if "max_num_steps" in message:
             raise SolverError(config.method, observer.time_reached(),
                               f"step budget exhausted ({message}: torchdiffeq counts attempted steps per output "
@@ -175,6 +252,9 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
         # torchdiffeq's scipy wrapper returns only the times solve_ivp reached.
         raise SolverError(config.method, float(t.detach()[ys.shape[0] - 1]) if ys.shape[0] else None,
                           f"scipy.integrate.solve_ivp stopped early (reached {ys.shape[0]} of {len(t)} times)")
+    if kind == "scipy":
+        # solve_ivp returns y(t[0]) from its interpolant, off by rounding: ys[0] is y0 itself.
+        ys = torch.cat([y0.unsqueeze(0).to(ys.dtype), ys[1:]])
     # Fixed-grid torchdiffeq solvers do not check the state.
     check_outputs_finite(ys, t, config.method)
     steps = None if kind == "scipy" else observer.steps
@@ -182,28 +262,64 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     return ys, SolveStats(nfe=observer.nfe, steps=steps, rejected=rejected)
 
 
-def _raised_by_torchdiffeq(error: AssertionError) -> bool:
+def _finite_step(message: str) -> bool:
+    """Whether torchdiffeq's 'underflow in dt X' is about a positive step X.
+
+    A nan derivative makes the step size nan, which torchdiffeq replaces by min_step
+    (0 by default) before it asserts: that underflow is not a finite one.
+    """
+    try:
+        dt = float(message.rsplit(" ", 1)[-1])
+    except ValueError:
+        return False
+    return math.isfinite(dt) and dt > 0
+
+
+def _raised_inside(error: BaseException, packages: tuple) -> bool:
+    """Whether the innermost frame of ``error``'s traceback is in one of these installed packages."""
     frame = error.__traceback__
     while frame.tb_next is not None:
         frame = frame.tb_next
-    return f"{os.sep}torchdiffeq{os.sep}" in frame.tb_frame.f_code.co_filename
+    return any(f"{os.sep}{package}{os.sep}" in frame.tb_frame.f_code.co_filename for package in packages)
+
+
+def _raised_by_torchdiffeq(error: BaseException) -> bool:
+    return _raised_inside(error, ("torchdiffeq",))
 
 
 def _make_method(name: str, solver_class) -> Method:
     kind = _kind(solver_class)
     options = {"adaptive": _ADAPTIVE_OPTIONS, "fixed": _FIXED_OPTIONS, "scipy": _SCIPY_OPTIONS}[kind]
-    if name in ("implicit_adams", "explicit_adams", "fixed_adams"):
+    if name in ("implicit_adams", "fixed_adams"):
         options = _ADAMS_OPTIONS
+    if name == "explicit_adams":
+        options = _EXPLICIT_ADAMS_OPTIONS
+
+    def check(func, y0, config):
+        _check_options(config)
+        if kind == "scipy":
+            refuse_dtypes(config.method, y0, ("complex", torch.float16, torch.bfloat16),
+                          "its scipy solvers run on numpy, which has no bfloat16, most have no complex support, "
+                          "and func in half precision is too coarse for their error control")
+        if kind == "adaptive":
+            refuse_dtypes(config.method, y0, (torch.float16, torch.bfloat16),
+                          "torchdiffeq's step-size control underflows in float16 and crawls in bfloat16, whose "
+                          "values cannot meet its tolerances")
 
     def integrate(func, y0, t, config):
-        _check_options(config)
-        if kind == "scipy" and gradient_needed(func, t[0], y0):
+        check(func, y0, config)
+        if kind == "scipy" and gradient_needed(func, t[0], y0, config.method):
             raise ValueError(f"{config.method} solves through numpy, so adjoint=None would return no gradient; "
                              "use adjoint='backsolve'")
         return _run(torchdiffeq.odeint, func, y0, t, config, kind)
 
     def backsolve(func, y0, t, config, adjoint_params):
-        _check_options(config)
+        check(func, y0, config)
+        if kind != "fixed":
+            check_adjoint_tolerance(config)
+        if y0.is_complex() and any(not p.is_complex() for p in adjoint_params):
+            raise TypeError(f"{config.method}: torchdiffeq's odeint_adjoint cannot differentiate real parameters "
+                            "of a complex state; use adjoint=None or adjoint='checkpoint'")
         return _run(torchdiffeq.odeint_adjoint, func, y0, t, config, kind, adjoint_params=adjoint_params)
 
     # torchdiffeq's scipy wrapper goes through numpy: only its adjoint gives gradients, and a

@@ -36,16 +36,24 @@ def check_outputs_finite(ys: torch.Tensor, t: torch.Tensor, method: str) -> None
                       f"the state became non-finite (nan or inf) by t={float(t.detach()[first_bad]):.10g}")
 
 
-def gradient_needed(func, t0: torch.Tensor, y0: torch.Tensor) -> bool:
+def gradient_needed(func, t0: torch.Tensor, y0: torch.Tensor, method: str = "solve") -> bool:
     """Whether a solve must carry a gradient: grad mode is on and ``y0`` needs one, or
     ``func``'s output does (a module's parameters or tensors a closure captured),
-    probed with one evaluation."""
+    probed with one evaluation (whose output is checked like a first evaluation)."""
     if not torch.is_grad_enabled():
         return False
     if y0.requires_grad:
         return True
     with torch.enable_grad():
-        return bool(func(t0, y0).requires_grad)
+        dy = func(t0, y0)
+    check_derivative(dy, y0, method)
+    return bool(dy.requires_grad)
+
+
+def refuse_dtypes(method: str, y0: torch.Tensor, refused: tuple, reason: str) -> None:
+    """TypeError when ``y0``'s dtype is one ``method`` cannot integrate (``refused``: dtypes, or "complex")."""
+    if y0.dtype in refused or ("complex" in refused and y0.is_complex()):
+        raise TypeError(f"{method} cannot integrate a {y0.dtype} state ({reason}); use float32 or float64")
 
 
 def check_func(func) -> None:
@@ -180,6 +188,18 @@ def check_time_gradient(info: MethodInfo, adjoint, t: torch.Tensor) -> None:
         where = f"only with adjoint in {supported}" if supported else "in no adjoint mode"
         raise ValueError(f"t requires grad, but {info.name} gives gradients with respect to t {where}; "
                          "pass t.detach() or choose another method")
+
+
+def check_adjoint_tolerance(config) -> None:
+    """An adjoint ODE integrated with error control needs ``atol > 0``.
+
+    Its state starts at zero (the parameter gradients, and the adjoint of any output
+    that does not enter the loss), where a purely relative tolerance cannot be met:
+    the backward solve would fail with a step-size underflow.
+    """
+    if float(torch.as_tensor(config.atol).min()) == 0:
+        raise ValueError(f"{config.method}: adjoint='backsolve' needs atol > 0 (the adjoint state starts at zero, "
+                         "where a purely relative tolerance cannot be met); give a small positive atol")
 
 
 def check_numeric_options(method: str, options: dict, positive=(), non_negative=()) -> None:
