@@ -378,9 +378,11 @@ def _check_result(ys, stats, y0, t, return_stats) -> str | None:
     return None
 
 
-# torchdiffeq 0.2.5's explicit_adams is inaccurate, and its fehlberg2 runs errors of about 100 x rtol
-# (docs/solvers.md, Methods).
-NOT_CHECKED_FOR_ACCURACY = {"torchdiffeq:explicit_adams", "fehlberg2", "torchdiffeq:fehlberg2"}
+# torchdiffeq 0.2.5's explicit_adams is inaccurate, its fehlberg2 runs errors of about 100 x rtol, and
+# its dopri8 interpolates outputs with a low-order polynomial (18% off after a large first step): see
+# docs/solvers.md (Methods, Which one).
+NOT_CHECKED_FOR_ACCURACY = {"torchdiffeq:explicit_adams", "fehlberg2", "torchdiffeq:fehlberg2", "dopri8",
+                            "torchdiffeq:dopri8"}
 
 
 def _check_accuracy(case, ys) -> str | None:
