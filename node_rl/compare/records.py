@@ -12,24 +12,16 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..ppo.checkpoint import read_json_object
+from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
 from ..ppo.errors import BadRequest
 from .models import model_of
 
 EVALUATION_EPISODES = 10
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)  # JSON true/false are not counts
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-KINDS = {"a string": lambda v: isinstance(v, str), "an integer": _is_int, "a number": _is_number,
-         "a number or null": lambda v: v is None or _is_number(v),  # null: no episode had finished
-         "an integer or null": lambda v: v is None or _is_int(v)}
+KINDS = {"a string": lambda v: isinstance(v, str), "an integer": is_json_int, "a number": is_json_number,
+         "a number or null": lambda v: v is None or is_json_number(v),  # null: no episode had finished
+         "an integer or null": lambda v: v is None or is_json_int(v)}
 # The summary.json fields a comparison reads, and what each must hold.
 SUMMARY_FIELDS = {"status": "a string", "env_id": "a string", "seed": "an integer", "total_timesteps": "an integer",
                   "final_return": "a number or null", "final_ep_len": "a number or null", "elapsed_s": "a number"}
@@ -97,7 +89,7 @@ def _evaluation(folder: Path, steps: int) -> dict:
     except BadRequest:  # none yet, or unreadable: evaluate again
         cached = {}
     if (cached.get("checkpoint_sha256") == sha256 and cached.get("steps") == steps
-            and _is_number(cached.get("mean_return"))):
+            and is_json_number(cached.get("mean_return"))):
         return cached
     try:
         result = evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True)

@@ -97,6 +97,14 @@ def write_json(path: Path, data: dict) -> None:
     _write_atomically(Path(path), lambda stream: stream.write(text), "w")
 
 
+def is_json_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)  # JSON true/false are not counts
+
+
+def is_json_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean",
               type(None): "null"}
 

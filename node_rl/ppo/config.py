@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 from ..dataclass_cli import base_type
-from .checkpoint import JSON_TYPES
+from .checkpoint import JSON_TYPES, is_json_int, is_json_number
 from .errors import BadRequest
 
 POLICIES = ("mlp", "node")
@@ -191,12 +191,7 @@ def _check_saved_type(name: str, value, annotation, source: str) -> None:
     kind, optional = base_type(annotation)
     if value is None and optional:
         return
-    if kind is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    elif kind is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    else:
-        ok = isinstance(value, kind)
+    ok = {float: is_json_number, int: is_json_int}.get(kind, lambda v: isinstance(v, kind))(value)
     if not ok:
         expected = f"{'an' if kind is int else 'a'} {kind.__name__}{' or null' if optional else ''}"
         raise BadRequest(f"{source}: {name} must be {expected}, got {json.dumps(value)}")
