@@ -1,9 +1,13 @@
 """``python -m node_rl.compare``: train (or read) a grid of runs and write the table and the curves.
 
     python -m node_rl.compare --env-id Acrobot-v1 --models ppo node-euler node-rk4 --seeds 1 2 3 --out runs/acrobot
+    python -m node_rl.compare ... --jobs 8                       # 8 runs at once on this machine
+    python -m node_rl.compare ... --ray auto --out /shared/grid  # a run per Ray task on this machine's cluster
     python -m node_rl.compare --runs runs/acrobot runs/lunar --out results
 
 Writes ``table.md``, ``table.csv``, ``curves.png`` and ``ep_len.png`` into ``--out``.
+A run that fails for its own reason (it diverged, it cannot be trained) is listed in table.md with
+its reason while the rest of the grid goes on, and the command then exits with status 1.
 With ``--runs``, a folder that cannot be tabulated (unreadable summary.json or config.json,
 an unfinished run, a policy that cannot be evaluated) is skipped with a one-line warning;
 when none is left, the command fails (status 2).
@@ -11,6 +15,7 @@ when none is left, the command fails (status 2).
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
@@ -18,8 +23,11 @@ from pathlib import Path
 from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo.errors import BadRequest, TrainingStopped
 from . import curves, table
-from .grid import run_grid
+from .grid import folder_state, plan_grid
+from .pools import InlinePool, ProcessPool
+from .ray_pool import check_ray_address, check_ray_installed
 from .records import RunRecord, find_runs, read_run
+from .scheduler import Scheduler
 
 PROG = "python -m node_rl.compare"
 
@@ -38,12 +46,33 @@ def parser() -> OneLineErrorParser:
     p.add_argument("--runs", nargs="+", default=None,
                    help="tabulate the finished runs under these folders instead of training a grid")
     p.add_argument("--no-eval", action="store_true", help="skip the 10-episode deterministic evaluation of each run")
-    p.add_argument("--no-progress", action="store_true", help="no progress line while training")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar of the run training in this process (--jobs 1); run events still print")
+    where = p.add_argument_group("where the runs train (see docs/scale-out.md)")
+    where.add_argument("--jobs", type=int, default=None,
+                       help="runs trained at once on this machine, each in a process of its own [default: 1, "
+                            "one after another in this process]")
+    where.add_argument("--ray", default=None, metavar="ADDRESS",
+                       help="train each run as a Ray task: 'auto' (the cluster this machine is part of), HOST:PORT of "
+                            "a cluster's head, or 'local' (start one here). Needs pip install 'node-rl[ray]', and an "
+                            "absolute --out on a filesystem that every node sees (NFS, a cluster filesystem)")
+    where.add_argument("--cpus-per-run", type=float, default=None, help="CPUs each Ray task asks for [default: 1]")
+    where.add_argument("--gpus-per-run", type=float, default=None,
+                       help="GPUs each Ray task asks for, fractions allowed; above 0, runs train on cuda [default: 0]")
+    where.add_argument("--retries", type=int, default=None,
+                       help="times a run is retried, from its last checkpoint, when its worker process dies (kill -9, "
+                            "out of memory, a node lost); a run that fails for its own reason is never retried "
+                            "[default: 2]")
+    where.add_argument("--torch-threads", type=int, default=None, help="torch threads of each run [default: 1]")
+    where.add_argument("--checkpoint-every", type=int, default=None,
+                       help="updates between a run's checkpoints, the most a retry repeats [default: 10]")
     return p
 
 
 GRID_DEFAULTS = {"env_id": ["Acrobot-v1"], "models": ["ppo", "node-rk4"], "seeds": [1, 2, 3],
-                 "total_timesteps": None, "no_progress": False}
+                 "total_timesteps": None, "no_progress": False, "jobs": 1, "ray": None, "cpus_per_run": None,
+                 "gpus_per_run": None, "retries": 2, "torch_threads": 1, "checkpoint_every": None}
+RAY_ONLY = ("cpus_per_run", "gpus_per_run")
 
 
 def grid_settings(args) -> None:
@@ -58,6 +87,53 @@ def grid_settings(args) -> None:
             setattr(args, name, default)
 
 
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def check_launch(args) -> None:
+    """Where the runs train: flags that fit together, values in range; Ray installed when asked for."""
+    for name, least in (("jobs", 1), ("retries", 0), ("torch_threads", 1), ("checkpoint_every", 1)):
+        value = getattr(args, name)
+        if value is not None and value < least:
+            raise BadRequest(f"{_flag(name)} must be at least {least}, got {value}")
+    if args.ray is None:
+        given = [_flag(name) for name in RAY_ONLY if getattr(args, name) is not None]
+        if given:
+            raise BadRequest(f"{', '.join(given)} only apply to Ray tasks: add --ray ADDRESS, or drop them")
+        return
+    if args.jobs != 1:
+        raise BadRequest("--jobs is for this machine; with --ray, the cluster trains as many runs at once as it "
+                         "has CPUs (and GPUs) for: set --cpus-per-run instead")
+    for name, ok, allowed in (("cpus_per_run", lambda v: v > 0, "above 0"),
+                              ("gpus_per_run", lambda v: v >= 0, "0 or more")):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and ok(value)):
+            raise BadRequest(f"{_flag(name)} must be a number {allowed}, got {value}")
+    check_ray_address(args.ray)
+    check_ray_installed()
+    if not Path(args.out).is_absolute():
+        raise BadRequest(f"--out {args.out} is relative: with --ray every node writes its runs there, so it must be "
+                         "an absolute path on a filesystem that every node sees (NFS, a cluster filesystem)")
+
+
+def make_pool(args, log):
+    if args.ray is not None:
+        from .ray_pool import RayPool
+        return RayPool(args.ray, args.cpus_per_run or 1.0, args.gpus_per_run or 0.0, log)
+    return ProcessPool(args.jobs, args.torch_threads) if args.jobs > 1 else InlinePool()
+
+
+def run_overrides(args) -> dict:
+    """The settings of every run that the launch flags give."""
+    overrides = {"torch_threads": args.torch_threads}
+    if args.checkpoint_every is not None:
+        overrides["checkpoint_every"] = args.checkpoint_every
+    if args.gpus_per_run:
+        overrides["device"] = "cuda"
+    return overrides
+
+
 def check_out_folder(out: Path) -> None:
     """Before anything is read or trained: ``--out`` must be a folder that can be made and written."""
     existing = out.resolve()
@@ -69,10 +145,10 @@ def check_out_folder(out: Path) -> None:
         raise BadRequest(f"--out {out}: {existing} is not writable")
 
 
-def _write_outputs(records: list[RunRecord], out: Path):
+def _write_outputs(records: list[RunRecord], out: Path, failures=()):
     try:
-        md_path, csv_path = table.write(table.rows(records), out)
-        return md_path, csv_path, curves.write(records, out)
+        md_path, csv_path = table.write(table.rows(records), out, failures)
+        return md_path, csv_path, curves.write(records, out) if records else ()
     except OSError as error:
         raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 
@@ -91,28 +167,53 @@ def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
     return records
 
 
+def train_and_read(args, out: Path, log):
+    """Trains the grid's missing runs; the records of the finished ones and the (env, model, seed, reason) of
+    the failed ones. None when a stop request ended the grid."""
+    runs = plan_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps, not args.no_progress,
+                     run_overrides(args))
+    pool = make_pool(args, log)
+    result = Scheduler(runs, pool, args.retries, log).run(folder_state)
+    if result.interrupted:
+        return None
+    records = [read_run(run.folder, evaluate=not args.no_eval) for run in result.finished]
+    return records, [(run.env_id, run.model, run.seed, reason) for run, reason in result.failed.items()]
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     out = Path(args.out)
+    log = lambda line: print(line, file=sys.stderr, flush=True)
+    failures = []
     try:
         grid_settings(args)
+        check_launch(args)
         check_out_folder(out)
         if args.runs:
             records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
         else:
-            folders = run_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps,
-                               progress=not args.no_progress, log=lambda line: print(line, file=sys.stderr))
-            records = [read_run(folder, evaluate=not args.no_eval) for folder in folders]
+            trained = train_and_read(args, out, log)
+            if trained is None:
+                write_error(PROG, "the grid was stopped; each stopped run kept its last checkpoint, and the same "
+                                  "command resumes them")
+                return 130
+            records, failures = trained
         records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
-        md_path, csv_path, curve_paths = _write_outputs(records, out)
+        md_path, csv_path, curve_paths = _write_outputs(records, out, failures)
     except BadRequest as error:
         write_error(PROG, error)
         return 2
     except TrainingStopped as error:
         write_error(PROG, error)
         return 1
+    except KeyboardInterrupt:
+        write_error(PROG, "stopped at once (a second Ctrl-C); each run kept its last checkpoint")
+        return 130
     print(md_path.read_text())
-    print(f"wrote {md_path}, {csv_path}, {', '.join(map(str, curve_paths))}")
+    print(f"wrote {md_path}, {csv_path}{''.join(', ' + str(path) for path in curve_paths)}")
+    if failures:
+        write_error(PROG, f"{len(failures)} of the grid's runs failed (listed in {md_path})")
+        return 1
     return 0
 
 

@@ -69,7 +69,15 @@ def _cell(estimate: Estimate, show=lambda v: f"{v:.2f}") -> str:
     return f"{show(estimate.mean)} [{show(estimate.low)}, {show(estimate.high)}]"
 
 
-def markdown(table_rows: list[dict]) -> str:
+def failures_markdown(failures) -> str:
+    """The runs that failed, a row each with the reason: ``failures`` holds (env, model, seed, reason)."""
+    lines = ["Failed runs (not in the rows above):", "", "| Environment | Model | Seed | Reason |", "|---|---|---|---|"]
+    for env_id, model, seed, reason in failures:
+        lines.append(f"| {env_id} | {model} | {seed} | {' '.join(reason.split()).replace('|', '/')} |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown(table_rows: list[dict], failures=()) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for row in table_rows:
         steps = "/".join(f"{s:,}" for s in row["steps"])
@@ -81,14 +89,16 @@ def markdown(table_rows: list[dict]) -> str:
     note = ("Mean over seeds [95% bootstrap interval]; (n=1) where there is a single seed. Final return and "
             "ep_len: the last 100 training episodes. Eval return: 10 deterministic episodes with the saved "
             "normalization. delta_time = (T - T_ppo) / T_ppo and delta_norm = (R - R_ppo) / |R_ppo| on seed means.")
-    return "\n".join(lines) + "\n\n" + note + "\n"
+    text = "\n".join(lines) + "\n\n" + note + "\n"
+    return text + "\n" + failures_markdown(failures) if failures else text
 
 
-def write(table_rows: list[dict], out: Path) -> tuple[Path, Path]:
+def write(table_rows: list[dict], out: Path, failures=()) -> tuple[Path, Path]:
+    """table.md (with the failed runs, if any, below the table) and table.csv (the rows' numbers)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out / "table.md", out / "table.csv"
-    md_path.write_text(markdown(table_rows))
+    md_path.write_text(markdown(table_rows, failures))
     with csv_path.open("w", newline="") as stream:
         writer = csv.writer(stream)
         header = ["environment", "model", "seeds", "steps"]

@@ -11,7 +11,7 @@ import sys
 import time
 
 
-def _duration(seconds: float) -> str:
+def clock_time(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
     seconds = int(seconds)
@@ -32,7 +32,7 @@ class Progress:
         eta = (self.total_steps - steps) / sps if sps > 0 else math.inf
         shown_return = "-" if math.isnan(mean_return) else f"{mean_return:.1f}"
         return (f"[{'#' * filled}{'.' * (20 - filled)}] {steps:,}/{self.total_steps:,} steps "
-                f"| return {shown_return} | {sps:,.0f} SPS | ETA {_duration(eta)}")
+                f"| return {shown_return} | {sps:,.0f} SPS | ETA {clock_time(eta)}")
 
     def update(self, steps: int, mean_return: float, sps: float, final: bool = False) -> None:
         if not self.enabled:

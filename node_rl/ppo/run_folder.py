@@ -29,6 +29,10 @@ def default_run_dir(config: PPOConfig) -> Path:
     return Path("runs") / name.replace(":", "-")  # module:EnvId and torchode:tsit5 make valid names everywhere
 
 
+class FolderInUse(BadRequest):
+    """Another process holds the run folder's lock (it is training there)."""
+
+
 class RunFolder:
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -68,7 +72,7 @@ class RunFolder:
                 except BlockingIOError:
                     handle.seek(0)
                     holder = handle.read().strip() or "another process"
-                    raise BadRequest(f"{self.path} is in use by another training process ({holder}); wait for it "
+                    raise FolderInUse(f"{self.path} is in use by another training process ({holder}); wait for it "
                                      "to end, or stop it, before training in this folder") from None
             handle.seek(0)
             handle.truncate()

@@ -62,6 +62,8 @@ class TrainingSession:
         self.elapsed_before = 0.0  # training seconds of earlier sessions of this run
         self.ode_nfe = float("nan")
         self.status = "running"
+        self.stop_reason: Optional[str] = None  # why a diverged or failed run stopped (summary.json's "reason")
+        self.resumes: list[int] = []  # the step each later session of this run resumed from (summary.json)
         self.checkpointed_iteration: Optional[int] = None
 
     # -- starting --------------------------------------------------------------------------
@@ -80,7 +82,7 @@ class TrainingSession:
             "obs_normalizer": self.normalize_obs.state_dict(), "reward_scaler": self.scale_reward.state_dict(),
             "episodes": self.episodes.state_dict(), "rng": rng_state(self.device),
             "env_replay": list(self.envs.call("replay_state")), "raw_obs": np.array(self.collector.raw_obs),
-            "obs": self.collector.obs.cpu(),
+            "obs": self.collector.obs.cpu(), "resumes": list(self.resumes),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -100,6 +102,7 @@ class TrainingSession:
         restore_rng_state(state["rng"], self.device)
         self.iteration = state["iteration"]
         self.global_step, self.elapsed_before = state["global_step"], state["elapsed_s"]
+        self.resumes = [*state.get("resumes", []), self.global_step]  # checkpoints before the record have none
         self._open_log(purge_after=self.global_step)
         self.checkpointed_iteration, self._saved_summary = self.iteration, self.summary()  # what the file holds
 
@@ -126,7 +129,8 @@ class TrainingSession:
             "final_return": self.episodes.mean_return, "final_ep_len": self.episodes.mean_length,
             "episodes": self.episodes.finished, "elapsed_s": total,
             "sps": self.global_step / total if total > 0 else 0.0, "iterations": self.iteration,
-            "status": self.status, "preset": config.preset, "device": str(self.device), "ode_nfe": self.ode_nfe,
+            "status": self.status, "reason": self.stop_reason, "resumes": list(self.resumes),
+            "preset": config.preset, "device": str(self.device), "ode_nfe": self.ode_nfe,
             "run_dir": str(self.folder.path),
         }
 
@@ -143,7 +147,7 @@ class TrainingSession:
         saved = self._saved_summary  # of the last checkpoint, or of the start when none has been written
         if self.iteration == saved["iterations"] and self.global_step == saved["total_timesteps"]:
             return self.summary()
-        return {**saved, "status": self.status}
+        return {**saved, "status": self.status, "reason": self.stop_reason}
 
     def _log_episode(self, episode_return: float, length: int, step: int) -> None:
         self.writer.add_scalar("charts/episodic_return", episode_return, step)
@@ -202,10 +206,12 @@ class TrainingSession:
             self.status = "diverged"
             kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
                     if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
-            raise TrainingStopped(f"training stopped at update {self.iteration + 1} (which began after step "
-                                  f"{self.global_step:,}): {error}; {kept}") from error
-        except BaseException:
+            self.stop_reason = (f"training stopped at update {self.iteration + 1} (which began after step "
+                                f"{self.global_step:,}): {error}")
+            raise TrainingStopped(f"{self.stop_reason}; {kept}") from error
+        except BaseException as error:
             self.status = "failed"
+            self.stop_reason = f"{type(error).__name__}: {error}"
             raise
         finally:
             self.folder.write_summary(self.final_summary())

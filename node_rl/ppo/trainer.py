@@ -69,9 +69,9 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
                 session.load_state_dict(state)
                 folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
         except NonFiniteData as error:  # the very first observation: nothing has been trained
-            session.status = "diverged"
+            session.status, session.stop_reason = "diverged", f"training could not start: {error}"
             folder.write_summary(session.summary())
-            raise TrainingStopped(f"training could not start: {error}") from error
+            raise TrainingStopped(session.stop_reason) from error
         return session.run(stop_after_iterations)
     finally:
         session.close()

@@ -1,0 +1,112 @@
+"""The driver's loop over a grid: hands the runs to a pool as it has room, retries a run whose worker
+died (it resumes from its last checkpoint), records the runs that failed for their own reason, and
+reports every event (``grid_progress.GridProgress``).
+
+The first Ctrl-C or SIGTERM stops handing out runs and asks the running ones to checkpoint and stop;
+the same command run again resumes them. A second Ctrl-C stops at once.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from ..ppo.checkpoint import read_json_object
+from ..ppo.errors import BadRequest
+from ..ppo.interrupt import StopRequests
+from .grid import GridResult
+from .grid_progress import GridProgress
+from .pools import WorkerDied
+from .worker import WORKER_FILE, RunOutcome
+
+POLL_S = 1.0  # how long the loop waits for a run to end before it looks at the running runs' files
+
+
+class Scheduler:
+    def __init__(self, runs, pool, retries: int, log, grid_progress=None):
+        self.runs, self.pool, self.retries, self.log = list(runs), pool, retries, log
+        self.progress = grid_progress or GridProgress(self.runs, pool.slots, _LogStream(log))
+        self.outcomes: dict = {}  # run -> RunOutcome, for the runs that ended
+        self.running: dict = {}  # run -> its attempt
+        self.announced: set = set()  # running runs whose start was reported
+
+    def run(self, folder_state) -> GridResult:
+        pending = deque()
+        for run in self.runs:
+            state, reason = folder_state(run, self.log)
+            if state == "to train":
+                pending.append((run, 1))
+                continue
+            self.outcomes[run] = RunOutcome(state, reason)
+            self.progress.already_done(run, reason)
+        if pending:
+            self.progress.overall()
+        stopping = False
+        try:
+            with StopRequests() as stop:
+                while self.running or (pending and not stopping):
+                    while pending and not stopping and (self.pool.slots is None or len(self.running) < self.pool.slots):
+                        self._submit(*pending.popleft())
+                    for run, result in self.pool.completed(POLL_S):
+                        self._ended(run, result, pending, stopping)
+                    self._announce_starts()
+                    self.progress.poll()
+                    interrupted = any(outcome.status == "interrupted" for outcome in self.outcomes.values())
+                    if (stop.requested or interrupted) and not stopping:
+                        stopping = True
+                        self.pool.stop()
+        finally:
+            self.pool.close()
+        finished = [run for run in self.runs if self.outcomes.get(run, RunOutcome("")).status == "finished"]
+        failed = {run: o.reason for run, o in self.outcomes.items() if o.status == "failed"}
+        return GridResult(finished, failed, interrupted=stopping)
+
+    def _submit(self, run, attempt: int) -> None:
+        self.running[run] = attempt
+        if self.pool.starts_at_submit:
+            self.announced.add(run)
+            self.progress.started(run, (run.folder / "checkpoint.pt").is_file())
+        self.pool.submit(run, run.task(attempt))
+
+    def _announce_starts(self) -> None:
+        """A cluster queues tasks: a run has started when its worker wrote worker.json for this attempt."""
+        for run, attempt in self.running.items():
+            if run in self.announced:
+                continue
+            try:
+                worker = read_json_object(run.folder / WORKER_FILE)
+            except BadRequest:
+                continue
+            if worker.get("attempt") == attempt:
+                self.announced.add(run)
+                self.progress.started(run, worker.get("resumed") is True,
+                                      f" on {worker.get('host')} (pid {worker.get('pid')})")
+
+    def _ended(self, run, result, pending: deque, stopping: bool) -> None:
+        attempt = self.running.pop(run)
+        self.announced.discard(run)
+        if isinstance(result, WorkerDied):
+            if stopping:  # killed while stopping (before it could checkpoint): the rerun resumes it
+                result = RunOutcome("interrupted")
+            elif attempt <= self.retries:
+                self.progress.retried(run, attempt, self.retries, result.reason)
+                pending.appendleft((run, attempt + 1))
+                return
+            else:
+                result = RunOutcome("failed", f"{result.reason} ({attempt} times: --retries {self.retries} "
+                                              "used up)")
+        self.outcomes[run] = result
+        self.progress.ended(run, result)
+
+
+class _LogStream:
+    """A stream whose lines go to ``log`` (the caller's print or list.append)."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def write(self, text: str) -> None:
+        for line in text.splitlines():
+            self.log(line)
+
+    def flush(self) -> None:
+        pass

@@ -1,0 +1,86 @@
+"""One run of a grid, as a worker process trains it: here, in a ``--jobs`` child, or as a Ray task.
+
+``train_run`` looks at the run folder when it starts, not when the run was planned: a retry after a
+worker died finds the checkpoint that the dead worker wrote and resumes from it. A failure of the
+run's own (a ``BadRequest``, a diverged run) comes back as an outcome, not an exception, so that the
+driver reports it and never retries it; only a worker that dies without an outcome is retried.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+from ..ppo import BadRequest, PPOConfig, TrainingStopped, resumed_config, train
+from ..ppo.checkpoint import CHECKPOINT, write_json
+from ..ppo.run_folder import FolderInUse
+
+WORKER_FILE = "worker.json"  # who trains the run now: attempt, host and pid (the driver's "started" event)
+# A worker that died on a node that left keeps the folder's lock until its filesystem lease ends
+# (NFS: about 90 s); a retry waits that long for it rather than failing the run.
+LOCK_WAIT_S = 180.0
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """What a worker needs to train one run: the config of a new run, and what a resume may change."""
+    config: PPOConfig  # a new run's config; a resume takes the folder's own and these settings below
+    attempt: int = 1  # 1, then 2, 3... for each retry after a worker died
+    budget_given: bool = False  # --total-timesteps was given: a resume trains to it (else to its own budget)
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.config.run_dir)
+
+    def resume_overrides(self) -> dict:
+        config = self.config
+        overrides = {"progress": config.progress, "torch_threads": config.torch_threads,
+                     "checkpoint_every": config.checkpoint_every, "device": config.device}
+        return {**overrides, "total_timesteps": config.total_timesteps} if self.budget_given else overrides
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    status: str  # "finished", "failed" (its own reason: not retried) or "interrupted" (a stop request)
+    reason: Optional[str] = None  # why it failed
+    final_return: Optional[float] = None
+    resumed: bool = False  # this attempt continued from a checkpoint
+
+
+def train_run(task: RunTask) -> RunOutcome:
+    """Trains (or resumes) the task's run to its budget; returns how it ended. A worker killed meanwhile
+    returns nothing: that is the driver's sign to retry."""
+    resumed = (task.folder / CHECKPOINT).is_file()
+    try:
+        _announce(task, resumed)
+        deadline = time.monotonic() + LOCK_WAIT_S
+        while True:
+            resumed = (task.folder / CHECKPOINT).is_file()  # again: the lock's holder may have written one
+            try:
+                summary = train(resumed_config(str(task.folder), task.resume_overrides()) if resumed
+                                else task.config)
+                break
+            except FolderInUse:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(1.0)
+    except (BadRequest, TrainingStopped) as error:
+        return RunOutcome("failed", " ".join(str(error).split()), resumed=resumed)
+    except KeyboardInterrupt:  # a second Ctrl-C, or a cancelled Ray task: the last checkpoint stays
+        return RunOutcome("interrupted", resumed=resumed)
+    if summary["status"] != "finished":
+        return RunOutcome("interrupted", resumed=resumed)
+    return RunOutcome("finished", final_return=summary["final_return"], resumed=resumed)
+
+
+def _announce(task: RunTask, resumed: bool) -> None:
+    try:
+        task.folder.mkdir(parents=True, exist_ok=True)
+        write_json(task.folder / WORKER_FILE, {"attempt": task.attempt, "host": socket.gethostname(),
+                                               "pid": os.getpid(), "resumed": resumed, "started": time.time()})
+    except OSError as error:
+        raise BadRequest(f"cannot write the run folder {task.folder}: {error.strerror or error}") from None
