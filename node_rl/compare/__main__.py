@@ -100,7 +100,8 @@ def check_launch(args) -> None:
     if args.ray is None:
         given = [_flag(name) for name in RAY_ONLY if getattr(args, name) is not None]
         if given:
-            raise BadRequest(f"{', '.join(given)} only apply to Ray tasks: add --ray ADDRESS, or drop them")
+            raise BadRequest(f"{', '.join(given)} only {'applies' if len(given) == 1 else 'apply'} to Ray tasks: "
+                             f"add --ray ADDRESS, or drop {'it' if len(given) == 1 else 'them'}")
         return
     if args.jobs != 1:
         raise BadRequest("--jobs is for this machine; with --ray, the cluster trains as many runs at once as it "

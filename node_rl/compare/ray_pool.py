@@ -13,6 +13,7 @@ import dataclasses
 import importlib.util
 import logging
 import re
+import socket
 
 from ..ppo.errors import BadRequest
 from .pools import WorkerDied
@@ -28,6 +29,17 @@ def check_ray_address(address: str) -> None:
     match = re.fullmatch(r"(\[[0-9A-Fa-f:]+\]|[A-Za-z0-9.\-]+):(\d+)", address)
     if match is None or not 0 < int(match.group(2)) < 65536:
         raise BadRequest(f"--ray {address!r}: the address is {ADDRESS_FORMS}")
+
+
+def check_head_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A HOST:PORT with nothing listening is refused at once: Ray itself retries its connection for minutes."""
+    host, port = address.rsplit(":", 1)
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as error:
+        raise BadRequest(f"--ray {address}: cannot connect to a Ray cluster ({error.strerror or error}); start "
+                         "one with `ray start --head`, or use --ray local") from None
 
 
 def check_ray_installed() -> None:
@@ -49,6 +61,8 @@ class RayPool:
         check_ray_installed()
         import ray
         self._ray = ray
+        if address not in ("auto", "local"):
+            check_head_reachable(address)
         try:
             if address == "local":
                 ray.init(address="local", include_dashboard=False, logging_level=logging.WARNING)
