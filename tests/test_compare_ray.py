@@ -17,13 +17,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'node-rl[ray]')")
 
-from grid_helpers import (GRID_ARGS, STEPS, final_returns, finish, kill9, run_folder, start_driver,  # noqa: E402
+from grid_helpers import (GRID_ARGS, MODELS, SEEDS, STEPS, final_returns, finish, kill9, run_folder, start_driver,  # noqa: E402
                           summary, wait_for, worker_after_first_checkpoint)
 from test_compare_parallel import table_returns  # noqa: E402
 
@@ -74,9 +75,18 @@ def stop_session(session: int) -> None:
             time.sleep(0.2)
 
 
+@dataclass
+class Cluster:
+    address: str
+    env: dict  # what a driver needs in its environment: the token
+    head_session: int
+    node_session: int  # the second node's processes (its raylet and the workers it started)
+
+
 @pytest.fixture(scope="module")
 def cluster():
-    """(address, environment) of a two-node cluster: a head and a second node, one CPU each."""
+    """A two-node cluster: a head and a second node, one CPU each. The test that kills the second node
+    comes last in this module."""
     temp = tempfile.mkdtemp(prefix="nrl-ray-", dir="/tmp")  # Ray's socket paths must stay short
     env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY_USAGE_STATS_ENABLED": "0"}
     port = free_port()
@@ -89,7 +99,7 @@ def cluster():
                                   env, log))
         sessions.append(ray_start(["--address", address, "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
                                    "--disable-usage-stats"], env, log))
-        yield address, {"RAY_AUTH_TOKEN": env["RAY_AUTH_TOKEN"], "RAY_USAGE_STATS_ENABLED": "0"}
+        yield Cluster(address, {"RAY_AUTH_TOKEN": env["RAY_AUTH_TOKEN"], "RAY_USAGE_STATS_ENABLED": "0"}, *sessions)
     finally:
         for session in reversed(sessions):
             stop_session(session)
@@ -97,9 +107,8 @@ def cluster():
 
 
 def test_a_grid_on_two_ray_nodes_matches_the_serial_grid_and_survives_a_killed_worker(cluster, serial_grid, tmp_path):
-    address, env = cluster
     out, log = tmp_path / "grid", tmp_path / "driver.log"
-    driver = start_driver([*GRID_ARGS, "--ray", address, "--out", out], log, env)
+    driver = start_driver([*GRID_ARGS, "--ray", cluster.address, "--out", out], log, cluster.env)
     victim = run_folder(out, "ppo", 1)
     kill9(wait_for(lambda: worker_after_first_checkpoint(victim), 180, "the first checkpoint of ppo seed 1"))
     output = finish(driver, log)
@@ -111,15 +120,41 @@ def test_a_grid_on_two_ray_nodes_matches_the_serial_grid_and_survives_a_killed_w
     assert "Acrobot-v1 ppo seed 1: its Ray worker died" in output and "retry 1 of 2" in output, output
     resumed = summary(out, "ppo", 1)
     assert len(resumed["resumes"]) == 1 and 0 < resumed["resumes"][0] < STEPS, resumed
-    assert "Acrobot-v1 ppo seed 1: resumed from step" in output, output
-    # The two nodes both trained: runs started on two different worker processes at once.
-    assert output.count(" started in ") + output.count(" resumed from step ") >= 5, output
+    assert f"Acrobot-v1 ppo seed 1: resumed from step {resumed['resumes'][0]:,}" in output, output
+    assert output.count(" started in ") == 4 and output.count(" resumed from step ") == 1, output
 
 
-def test_an_address_with_no_cluster_is_a_one_line_error_at_once(tmp_path, capsys):
+def test_an_address_with_no_cluster_is_a_one_line_error_at_once(tmp_path, capsys):  # no cluster needed
     from node_rl.compare.__main__ import main
     base = ["--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "--total-timesteps", "1024"]
     assert main([*base, "--ray", "127.0.0.1:1", "--out", str(tmp_path / "grid")]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("python -m node_rl.compare")]
     assert len(err) == 1 and "--ray 127.0.0.1:1: cannot connect to a Ray cluster" in err[0], err
     assert not (tmp_path / "grid").exists()
+
+
+def worker_on(folder: Path, session: int):
+    """The pid of the worker training ``folder`` once it has a checkpoint, if that worker is in ``session``."""
+    pid = worker_after_first_checkpoint(folder)
+    try:
+        return pid if pid is not None and os.getsid(pid) == session else None
+    except ProcessLookupError:
+        return None
+
+
+def test_a_run_on_a_node_that_leaves_the_cluster_is_retried_on_the_others(cluster, serial_grid, tmp_path):
+    """Last in the module: the second node does not come back."""
+    out, log = tmp_path / "grid", tmp_path / "driver.log"
+    driver = start_driver([*GRID_ARGS, "--ray", cluster.address, "--out", out], log, cluster.env)
+    folders = {(model, seed): run_folder(out, model, seed) for model in MODELS for seed in SEEDS}
+    victim = wait_for(lambda: next((key for key, folder in folders.items()
+                                    if worker_on(folder, cluster.node_session)), None),
+                      180, "a checkpoint of a run on the second node")
+    os.killpg(cluster.node_session, signal.SIGKILL)  # the node's raylet and its workers, at once
+    output = finish(driver, log)
+    assert driver.returncode == 0, output
+    model, seed = victim
+    assert f"Acrobot-v1 {model} seed {seed}: its Ray worker died (NodeDiedError" in output, output
+    resumed = summary(out, model, seed)
+    assert len(resumed["resumes"]) == 1 and 0 < resumed["resumes"][0] < STEPS, resumed
+    assert final_returns(out) == final_returns(serial_grid)

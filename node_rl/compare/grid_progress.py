@@ -61,11 +61,13 @@ class GridProgress:
             self.failed.add(run)
             self.event(run, f"failed earlier: {failed_reason}")
 
-    def started(self, run, resumed: bool, where: str = "") -> None:
+    def started(self, run, resumed: bool, where: str = "", from_step: Optional[int] = None) -> None:
+        """``from_step``: the step a resumed run continues from, when its worker said (else summary.json's)."""
         self.running.add(run)
         self.steps[run], self.sps[run] = _summary_numbers(run.folder)
         if resumed:
-            self.event(run, f"resumed from step {self.steps[run]:,} in {run.folder}{where}")
+            shown = f"step {self.steps[run] if from_step is None else from_step:,}"
+            self.event(run, f"resumed from {shown} in {run.folder}{where}")
         else:
             self.event(run, f"started in {run.folder}{where}")
 

@@ -76,10 +76,14 @@ def _worker(connection) -> None:
         # Between runs a Ctrl-C or SIGTERM has nothing to save; during one, the run's own handlers take them.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        task = connection.recv()
-        if task is None:
+        try:
+            task = connection.recv()
+            if task is None:
+                return
+            outcome = train_run(task)
+            connection.send(outcome)
+        except (EOFError, OSError):  # the driver is gone: the run has stopped with its checkpoint
             return
-        connection.send(train_run(task))
 
 
 # Each worker trains one run after another. Written here rather than with concurrent.futures'
@@ -87,7 +91,7 @@ def _worker(connection) -> None:
 # must cost only its own run (retried), not the others running beside it.
 class ProcessPool:
     """Up to ``jobs`` runs at once, each in a worker process of its own: ``--jobs N``."""
-    starts_at_submit = True
+    starts_at_submit = False  # the worker's worker.json says when, with its pid
 
     def __init__(self, jobs: int, torch_threads: int = 1):
         self.slots = jobs

@@ -14,6 +14,7 @@ import importlib.util
 import logging
 import re
 import socket
+import threading
 
 from ..ppo.errors import BadRequest
 from .pools import WorkerDied
@@ -113,4 +114,7 @@ class RayPool:
         for ref in self._refs:
             self._ray.cancel(ref, force=True)
         self._refs.clear()
-        self._ray.shutdown()
+        # Ray's shutdown waits for each of its processes to exit in turn (a second or more for a local
+        # instance). It runs beside the reading of the runs and the writing of the table and curves; the
+        # interpreter waits for the thread before it exits.
+        threading.Thread(target=self._ray.shutdown, name="ray shutdown").start()

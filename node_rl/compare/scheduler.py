@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from collections import deque
 
-from ..ppo.checkpoint import read_json_object
+from ..ppo.checkpoint import is_json_int, read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.interrupt import StopRequests
 from .grid import GridResult
 from .grid_progress import GridProgress
 from .pools import WorkerDied
-from .worker import WORKER_FILE, RunOutcome
+from .worker import WORKER_FILE, RunOutcome, checkpoint_step
 
 POLL_S = 1.0  # how long the loop waits for a run to end before it looks at the running runs' files
 
@@ -27,6 +27,7 @@ class Scheduler:
         self.progress = grid_progress or GridProgress(self.runs, pool.slots, _LogStream(log))
         self.outcomes: dict = {}  # run -> RunOutcome, for the runs that ended
         self.running: dict = {}  # run -> its attempt
+        self.task_ids: dict = {}  # run -> the id of the task it was last submitted as
         self.announced: set = set()  # running runs whose start was reported
 
     def run(self, folder_state) -> GridResult:
@@ -64,22 +65,26 @@ class Scheduler:
         self.running[run] = attempt
         if self.pool.starts_at_submit:
             self.announced.add(run)
-            self.progress.started(run, (run.folder / "checkpoint.pt").is_file())
-        self.pool.submit(run, run.task(attempt))
+            step = checkpoint_step(run.folder)
+            self.progress.started(run, step is not None, from_step=step)
+        task = run.task(attempt)
+        self.task_ids[run] = task.task_id
+        self.pool.submit(run, task)
 
     def _announce_starts(self) -> None:
-        """A cluster queues tasks: a run has started when its worker wrote worker.json for this attempt."""
-        for run, attempt in self.running.items():
+        """A cluster queues tasks: a run has started when its worker wrote worker.json for this task."""
+        for run in self.running:
             if run in self.announced:
                 continue
             try:
                 worker = read_json_object(run.folder / WORKER_FILE)
             except BadRequest:
                 continue
-            if worker.get("attempt") == attempt:
+            if worker.get("task_id") == self.task_ids[run]:
                 self.announced.add(run)
                 self.progress.started(run, worker.get("resumed") is True,
-                                      f" on {worker.get('host')} (pid {worker.get('pid')})")
+                                      f" on {worker.get('host')} (pid {worker.get('pid')})",
+                                      step if is_json_int(step := worker.get("resumed_from_step")) else None)
 
     def _ended(self, run, result, pending: deque, stopping: bool) -> None:
         attempt = self.running.pop(run)

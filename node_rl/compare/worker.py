@@ -8,18 +8,20 @@ driver reports it and never retries it; only a worker that dies without an outco
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import socket
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 from ..ppo import BadRequest, PPOConfig, TrainingStopped, resumed_config, train
-from ..ppo.checkpoint import CHECKPOINT, write_json
+from ..ppo.checkpoint import CHECKPOINT, is_json_int, load_checkpoint, write_json
 from ..ppo.run_folder import FolderInUse
 
-WORKER_FILE = "worker.json"  # who trains the run now: attempt, host and pid (the driver's "started" event)
+WORKER_FILE = "worker.json"  # who trains the run now: task, attempt, host and pid (the driver's "started" event)
 # A worker that died on a node that left keeps the folder's lock until its filesystem lease ends
 # (NFS: about 90 s); a retry waits that long for it rather than failing the run.
 LOCK_WAIT_S = 180.0
@@ -31,6 +33,8 @@ class RunTask:
     config: PPOConfig  # a new run's config; a resume takes the folder's own and these settings below
     attempt: int = 1  # 1, then 2, 3... for each retry after a worker died
     budget_given: bool = False  # --total-timesteps was given: a resume trains to it (else to its own budget)
+    # Tells this task's worker.json from one that an earlier driver's task left in the folder.
+    task_id: str = dataclasses.field(default_factory=lambda: uuid.uuid4().hex)
 
     @property
     def folder(self) -> Path:
@@ -77,10 +81,27 @@ def train_run(task: RunTask) -> RunOutcome:
     return RunOutcome("finished", final_return=summary["final_return"], resumed=resumed)
 
 
+def checkpoint_step(folder: Path) -> Optional[int]:
+    """The step a resume of the run continues from: its checkpoint's own (summary.json can be one checkpoint
+    behind, after a kill between the two writes); None when there is no readable checkpoint."""
+    try:
+        step = load_checkpoint(folder / CHECKPOINT).get("global_step")
+    except BadRequest:  # training refuses it in its own words
+        return None
+    return step if is_json_int(step) else None
+
+
 def _announce(task: RunTask, resumed: bool) -> None:
+    """worker.json: the driver's "started" (or "resumed from step N") event for this attempt, whenever it
+    looks: summary.json's step moves on once training does."""
+    steps = checkpoint_step(task.folder) if resumed else None
     try:
         task.folder.mkdir(parents=True, exist_ok=True)
-        write_json(task.folder / WORKER_FILE, {"attempt": task.attempt, "host": socket.gethostname(),
-                                               "pid": os.getpid(), "resumed": resumed, "started": time.time()})
+        write_json(task.folder / WORKER_FILE, {"task_id": task.task_id, "attempt": task.attempt,
+                                               "host": socket.gethostname(),
+                                               "pid": os.getpid(), "resumed": resumed,
+                                               "resumed_from_step": steps,
+                                               "started": time.time()})
     except OSError as error:
         raise BadRequest(f"cannot write the run folder {task.folder}: {error.strerror or error}") from None
+
