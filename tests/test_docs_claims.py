@@ -49,7 +49,13 @@ def _flags_in(text: str) -> set:
     return flags - GENERATED_FORM_EXAMPLES
 
 
-@pytest.mark.parametrize("guide", ["README.md", "docs/ppo.md", "docs/rl.md", "docs/adapters.md"])
+# docs/scale-out.md starts Ray clusters and Slurm jobs: their commands' flags.
+CLUSTER_FLAGS = {"--head", "--port", "--num-cpus", "--address", "--node-ip-address", "--block", "--generate",
+                 "--job-name", "--nodes", "--ntasks-per-node", "--cpus-per-task", "--time", "--ntasks",
+                 "--ip-address"}
+
+
+@pytest.mark.parametrize("guide", ["README.md", "docs/ppo.md", "docs/rl.md", "docs/adapters.md", "docs/scale-out.md"])
 def test_every_training_flag_a_guide_names_exists(guide):
     """A flag in a guide is one of the three commands' flags (or pip's/pytest's, listed here)."""
     from node_rl.compare.__main__ import parser as compare_parser
@@ -58,5 +64,6 @@ def test_every_training_flag_a_guide_names_exists(guide):
     known |= {"--episodes", "--deterministic", "--video", "--seed", "--device"}  # python -m node_rl.evaluate
     known |= {"--help", "--index-url", "--extra-index-url", "--upgrade", "--quiet", "--no-deps"}  # pip
     known |= {"--logdir"}  # tensorboard
+    known |= CLUSTER_FLAGS if guide == "docs/scale-out.md" else set()
     unknown = _flags_in((REPO / guide).read_text()) - known
     assert not unknown, f"{guide} names flags no command has: {sorted(unknown)}"
