@@ -46,6 +46,7 @@ class GridRun:
     config: PPOConfig  # run_dir is the run's folder
     budget: int  # the steps it trains to (resolved: --total-timesteps, else the paper's or the preset's)
     budget_given: bool  # --total-timesteps was given
+    overrides: dict  # the grid's settings beyond env, model and seed
 
     @property
     def folder(self) -> Path:
@@ -56,7 +57,7 @@ class GridRun:
         return f"{self.env_id} {self.model} seed {self.seed}"
 
     def task(self, attempt: int = 1) -> RunTask:
-        return RunTask(self.config, attempt, self.budget_given)
+        return RunTask(self.config, attempt, self.budget_given, dict(self.overrides))
 
 
 @dataclass
@@ -114,7 +115,7 @@ def plan_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] 
     return [GridRun(env_id, model, seed,
                     _new_run(env_id, model, seed, run_dir(out, env_id, model, seed), total_timesteps, progress,
                              overrides),
-                    budgets[env_id, model], total_timesteps is not None)
+                    budgets[env_id, model], total_timesteps is not None, dict(overrides or {}))
             for env_id in env_ids for model in models for seed in seeds]
 
 

@@ -30,9 +30,12 @@ LOCK_WAIT_S = 180.0
 @dataclass(frozen=True)
 class RunTask:
     """What a worker needs to train one run: the config of a new run, and what a resume may change."""
-    config: PPOConfig  # a new run's config; a resume takes the folder's own and these settings below
+    config: PPOConfig  # a new run's config; a resume takes the folder's own, with the grid's overrides
     attempt: int = 1  # 1, then 2, 3... for each retry after a worker died
     budget_given: bool = False  # --total-timesteps was given: a resume trains to it (else to its own budget)
+    # The grid's settings beyond env, model and seed (--torch-threads...): a resume takes those it may change,
+    # and refuses the others where they differ from the run's own (resumed_config).
+    overrides: dict = dataclasses.field(default_factory=dict)
     # Tells this task's worker.json from one that an earlier driver's task left in the folder.
     task_id: str = dataclasses.field(default_factory=lambda: uuid.uuid4().hex)
 
@@ -41,10 +44,8 @@ class RunTask:
         return Path(self.config.run_dir)
 
     def resume_overrides(self) -> dict:
-        config = self.config
-        overrides = {"progress": config.progress, "torch_threads": config.torch_threads,
-                     "checkpoint_every": config.checkpoint_every, "device": config.device}
-        return {**overrides, "total_timesteps": config.total_timesteps} if self.budget_given else overrides
+        overrides = {**self.overrides, "progress": self.config.progress}
+        return {**overrides, "total_timesteps": self.config.total_timesteps} if self.budget_given else overrides
 
 
 @dataclass(frozen=True)
