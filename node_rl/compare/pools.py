@@ -14,6 +14,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -66,7 +67,9 @@ def _watch_parent() -> None:
     parent = os.getppid()
     while os.getppid() == parent:
         time.sleep(1.0)
-    os.kill(os.getpid(), signal.SIGTERM)
+    while True:  # the first stops the run; one more ends the worker, idle between runs, whose pipe never closes
+        os.kill(os.getpid(), signal.SIGTERM)  # (a forked worker holds copies of the driver's pipe ends)
+        time.sleep(1.0)
 
 
 def _worker(connection) -> None:
@@ -86,6 +89,16 @@ def _worker(connection) -> None:
             return
 
 
+def start_method(torch_threads: int) -> str:
+    """fork on Linux for one-thread runs: a worker starts at once, with torch and the trainer already
+    imported, where a fresh interpreter (spawn) spends two or three seconds on imports. A forked child
+    hangs in its first multi-threaded torch operation when the parent had started OpenMP's thread pool
+    (measured here: a child that sets 2 threads hangs, one that sets 1 does not); ``train_run`` sets the
+    run's thread count before any torch operation, so one thread is safe whatever the driver did.
+    Otherwise, and off Linux, spawn."""
+    return "fork" if sys.platform.startswith("linux") and torch_threads == 1 else "spawn"
+
+
 # Each worker trains one run after another. Written here rather than with concurrent.futures'
 # ProcessPoolExecutor: that marks the whole pool broken when one worker dies, and a dead worker here
 # must cost only its own run (retried), not the others running beside it.
@@ -95,11 +108,9 @@ class ProcessPool:
 
     def __init__(self, jobs: int, torch_threads: int = 1):
         self.slots = jobs
-        # spawn, not fork or forkserver: a child forked from a process that has loaded torch can hang in its
-        # first BLAS call (the BLAS thread pool does not survive the fork). A fresh interpreter costs its
-        # imports, two or three seconds, once per worker: workers are reused from run to run.
-        self._context = multiprocessing.get_context("spawn")
-        # The BLAS and OpenMP pools of each worker as small as its torch: N workers on N cores, not N x N threads.
+        self._context = multiprocessing.get_context(start_method(torch_threads))
+        # The BLAS and OpenMP pools of each worker as small as its torch: N workers on N cores, not N x N threads
+        # (read when a spawned worker loads the libraries; a forked one has torch's set by train_run).
         self._environment = {name: str(torch_threads) for name in THREAD_VARIABLES}
         self._idle: list = []  # (process, connection)
         self._busy: dict = {}  # run -> (process, connection)

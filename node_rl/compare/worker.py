@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+import torch
+
 from ..ppo import BadRequest, PPOConfig, TrainingStopped, resumed_config, train
 from ..ppo.checkpoint import CHECKPOINT, is_json_int, load_checkpoint, write_json
 from ..ppo.run_folder import FolderInUse
@@ -59,6 +61,9 @@ class RunOutcome:
 def train_run(task: RunTask) -> RunOutcome:
     """Trains (or resumes) the task's run to its budget; returns how it ended. A worker killed meanwhile
     returns nothing: that is the driver's sign to retry."""
+    # Before the first torch operation (checking the config builds the networks): a forked worker must not
+    # enter an OpenMP region with a thread count it inherited (see pools.start_method).
+    torch.set_num_threads(task.config.torch_threads)
     resumed = (task.folder / CHECKPOINT).is_file()
     try:
         _announce(task, resumed)
