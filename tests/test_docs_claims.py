@@ -49,10 +49,10 @@ def _flags_in(text: str) -> set:
     return flags - GENERATED_FORM_EXAMPLES
 
 
-# docs/scale-out.md starts Ray clusters and Slurm jobs: their commands' flags.
+# docs/scale-out.md starts Ray clusters and Slurm jobs: their commands' flags (and compare_bench's --rounds).
 CLUSTER_FLAGS = {"--head", "--port", "--num-cpus", "--address", "--node-ip-address", "--block", "--generate",
                  "--job-name", "--nodes", "--ntasks-per-node", "--cpus-per-task", "--time", "--ntasks",
-                 "--ip-address"}
+                 "--ip-address", "--rounds"}
 
 
 @pytest.mark.parametrize("guide", ["README.md", "docs/ppo.md", "docs/rl.md", "docs/adapters.md", "docs/scale-out.md"])
