@@ -23,11 +23,10 @@ from pathlib import Path
 from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo.errors import BadRequest, TrainingStopped
 from . import curves, table
-from .grid import folder_state, plan_grid
+from .grid import train_grid
 from .pools import InlinePool, ProcessPool
 from .ray_pool import check_ray_address, check_ray_installed
 from .records import RunRecord, find_runs, read_run
-from .scheduler import Scheduler
 
 PROG = "python -m node_rl.compare"
 
@@ -171,10 +170,8 @@ def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
 def train_and_read(args, out: Path, log):
     """Trains the grid's missing runs; the records of the finished ones and the (env, model, seed, reason) of
     the failed ones. None when a stop request ended the grid."""
-    runs = plan_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps, not args.no_progress,
-                     run_overrides(args))
-    pool = make_pool(args, log)
-    result = Scheduler(runs, pool, args.retries, log).run(folder_state)
+    result = train_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps, not args.no_progress,
+                        run_overrides(args), log, lambda: make_pool(args, log), args.retries)
     if result.interrupted:
         return None
     records = [read_run(run.folder, evaluate=not args.no_eval) for run in result.finished]

@@ -141,24 +141,23 @@ def folder_state(run: GridRun, log) -> tuple[str, Optional[str]]:
 
 
 def train_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
-               overrides: Optional[dict] = None, log=print, pool=None, retries: int = 2,
-               grid_progress=None) -> GridResult:
-    """Trains every missing run of the grid in ``pool`` (default: one after another, here), retrying up to
-    ``retries`` times a run whose worker died. A run that fails for its own reason is reported in the
-    result and the rest go on. BadRequest, before anything trains, for a grid with a run that could not
-    be trained."""
+               overrides: Optional[dict] = None, log=print, make_pool=None, retries: int = 2) -> GridResult:
+    """Trains every missing run of the grid in the pool that ``make_pool()`` gives (called once the grid
+    is checked, so that a typo is refused before a cluster is joined; default: one run after another,
+    here), retrying up to ``retries`` times a run whose worker died. A run that fails for its own reason
+    is reported in the result and the rest go on. BadRequest, before anything trains, for a grid with a
+    run that could not be trained."""
     from .pools import InlinePool
     from .scheduler import Scheduler
     runs = plan_grid(env_ids, models, seeds, out, total_timesteps, progress, overrides)
-    pool = InlinePool() if pool is None else pool
-    return Scheduler(runs, pool, retries, log, grid_progress).run(folder_state)
+    return Scheduler(runs, InlinePool() if make_pool is None else make_pool(), retries, log).run()
 
 
 def run_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
-             overrides: Optional[dict] = None, log=print, pool=None, retries: int = 2) -> list[Path]:
+             overrides: Optional[dict] = None, log=print, make_pool=None, retries: int = 2) -> list[Path]:
     """``train_grid`` for a caller that wants the run folders, in grid order: TrainingStopped, once the
     rest of the grid is done, when a run failed or a stop request ended the grid."""
-    result = train_grid(env_ids, models, seeds, out, total_timesteps, progress, overrides, log, pool, retries)
+    result = train_grid(env_ids, models, seeds, out, total_timesteps, progress, overrides, log, make_pool, retries)
     if result.failed:
         raise TrainingStopped("; ".join(f"{run.cell} failed: {reason}" for run, reason in result.failed.items()))
     if result.interrupted:

@@ -13,7 +13,7 @@ from collections import deque
 from ..ppo.checkpoint import is_json_int, read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.interrupt import StopRequests
-from .grid import GridResult
+from .grid import GridResult, folder_state
 from .grid_progress import GridProgress
 from .pools import WorkerDied
 from .worker import WORKER_FILE, RunOutcome, checkpoint_step
@@ -22,15 +22,15 @@ POLL_S = 1.0  # how long the loop waits for a run to end before it looks at the 
 
 
 class Scheduler:
-    def __init__(self, runs, pool, retries: int, log, grid_progress=None):
+    def __init__(self, runs, pool, retries: int, log):
         self.runs, self.pool, self.retries, self.log = list(runs), pool, retries, log
-        self.progress = grid_progress or GridProgress(self.runs, pool.slots, _LogStream(log))
+        self.progress = GridProgress(self.runs, pool.slots, _LogStream(log))
         self.outcomes: dict = {}  # run -> RunOutcome, for the runs that ended
         self.running: dict = {}  # run -> its attempt
         self.task_ids: dict = {}  # run -> the id of the task it was last submitted as
         self.announced: set = set()  # running runs whose start was reported
 
-    def run(self, folder_state) -> GridResult:
+    def run(self) -> GridResult:
         pending = deque()
         for run in self.runs:
             state, reason = folder_state(run, self.log)
