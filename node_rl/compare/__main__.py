@@ -5,7 +5,11 @@
     python -m node_rl.compare ... --ray auto --out /shared/grid  # a run per Ray task on this machine's cluster
     python -m node_rl.compare --runs runs/acrobot runs/lunar --out results
 
-Writes ``table.md``, ``table.csv``, ``curves.png`` and ``ep_len.png`` into ``--out``.
+Writes into ``--out``: ``table.md`` and ``table.csv`` (the paper's columns with spread over seeds, and
+rliable's IQM and probability of improvement per environment), ``curves.png`` and ``ep_len.png``
+(and ``nfe.png`` when a NODE model is there), and the aggregates over environments of min-max
+normalized scores (``aggregates.md``, ``aggregates.csv``, ``performance_profile.png``,
+``sample_efficiency.png``; the random policy's returns are cached in ``random_policy.json``).
 A run that fails for its own reason (it diverged, it cannot be trained) is listed in table.md with
 its reason while the rest of the grid goes on, and the command then exits with status 1.
 With ``--runs``, a folder that cannot be tabulated (unreadable summary.json or config.json,
@@ -22,7 +26,7 @@ from pathlib import Path
 
 from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo.errors import BadRequest, TrainingStopped
-from . import curves, table
+from . import aggregates, curves, table
 from .grid import train_grid
 from .pools import InlinePool, ProcessPool
 from .ray_pool import check_ray_address, check_ray_installed
@@ -148,7 +152,9 @@ def check_out_folder(out: Path) -> None:
 def _write_outputs(records: list[RunRecord], out: Path, failures=()):
     try:
         md_path, csv_path = table.write(table.rows(records), out, failures)
-        return md_path, csv_path, curves.write(records, out) if records else ()
+        if not records:
+            return md_path, csv_path, ()
+        return md_path, csv_path, (*curves.write(records, out), *aggregates.write(records, out))
     except OSError as error:
         raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 

@@ -20,6 +20,7 @@ from typing import Optional
 
 import numpy as np
 
+from .models import BASELINE
 from .records import RunRecord
 
 WINDOW = 25
@@ -106,8 +107,15 @@ def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
     return path
 
 
-def write(records: list[RunRecord], out: Path) -> tuple[Path, Path]:
+def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
+    """curves.png and ep_len.png; nfe.png too (field evaluations per forward pass through training) when a NODE
+    model is among the runs."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    return (plot(records, "charts/episodic_return", f"episodic return (rolling mean of {WINDOW})", out / "curves.png"),
-            plot(records, "charts/episodic_length", f"episode length (rolling mean of {WINDOW})", out / "ep_len.png"))
+    paths = (plot(records, "charts/episodic_return", f"episodic return (rolling mean of {WINDOW})", out / "curves.png"),
+             plot(records, "charts/episodic_length", f"episode length (rolling mean of {WINDOW})", out / "ep_len.png"))
+    node_runs = [r for r in records if r.model != BASELINE]
+    if not node_runs:
+        return paths
+    return (*paths, plot(node_runs, "ode/nfe", f"NFE per forward pass (rolling mean of {WINDOW} updates)",
+                         out / "nfe.png"))

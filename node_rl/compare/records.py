@@ -11,6 +11,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
 from ..ppo.errors import BadRequest
@@ -45,6 +46,8 @@ class RunRecord:
     final_ep_len: float
     elapsed_s: float
     eval_return: float  # deterministic, 10 episodes, with the run's saved normalization
+    max_episode_steps: Optional[int] = None  # config.json's episode limit (None: the environment's own)
+    mean_nfe: float = float("nan")  # field evaluations per forward pass, averaged over training (node only)
 
 
 def read_summary(folder: Path) -> dict:
@@ -107,16 +110,27 @@ def _evaluation(folder: Path, steps: int) -> dict:
     return result
 
 
-def _model(folder: Path) -> str:
-    """The model name a run's config.json records."""
+def _config(folder: Path) -> dict:
+    """A run's config.json, checked to name a model and to hold a valid episode limit."""
     path = folder / "config.json"
     config = read_json_object(path)
+    limit = config.get("max_episode_steps")
+    if limit is not None and not (is_json_int(limit) and limit > 0):
+        raise BadRequest(f"{path}: 'max_episode_steps' should be a positive integer or null, not {_shown(limit)}")
     policy = config.get("policy")
     if policy not in ("mlp", "node"):
         raise BadRequest(f"{path}: 'policy' should be \"mlp\" or \"node\", not {_shown(policy)}")
     if policy == "node" and not isinstance(config.get("solver"), str):
         raise BadRequest(f"{path}: 'solver' should be a solver name, not {_shown(config.get('solver'))}")
-    return model_of(config)
+    return config
+
+
+def mean_nfe(folder: Path) -> float:
+    """The mean over training of the ``ode/nfe`` the trainer logs each update (field evaluations per forward
+    pass); nan when the run logged none."""
+    from .curves import episode_series
+    _, values = episode_series(folder, "ode/nfe")
+    return float(values.mean()) if len(values) else float("nan")
 
 
 def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
@@ -124,14 +138,17 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
     cannot be read (or whose policy cannot be evaluated)."""
     folder = Path(folder)
     summary = read_summary(folder)
-    model = _model(folder)
+    config = _config(folder)
+    model = model_of(config)
     if summary["status"] != "finished":
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
     steps = summary["total_timesteps"]
     eval_return = _evaluation(folder, steps)["mean_return"] if evaluate else float("nan")
     return RunRecord(path=folder, env_id=summary["env_id"], model=model, seed=summary["seed"], steps=steps,
                      final_return=_number(summary["final_return"]), final_ep_len=_number(summary["final_ep_len"]),
-                     elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return)
+                     elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return,
+                     max_episode_steps=config.get("max_episode_steps"),
+                     mean_nfe=mean_nfe(folder) if config["policy"] == "node" else float("nan"))
 
 
 def _number(value) -> float:

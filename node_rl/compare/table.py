@@ -15,13 +15,16 @@ from collections import OrderedDict
 from pathlib import Path
 
 from .models import BASELINE
+from . import reliable
 from .records import RunRecord
 from .stats import Estimate, bootstrap_mean, delta_norm, delta_time
 
-COLUMNS = ["Environment", "Model", "Seeds", "Steps", "Final return", "Final ep_len", "Elapsed time", "delta_time",
-           "delta_norm", "Eval return"]
+COLUMNS = ["Environment", "Model", "Seeds", "Steps", "Final return", "By seed", "Final ep_len", "Elapsed time",
+           "delta_time", "delta_norm", "Eval return", "NFE"]
+RELIABLE_COLUMNS = ["Environment", "Model", "Seeds", "Steps", "IQM final return", "P(model > ppo)"]
 MEASURES = {"final_return": "Final return", "final_ep_len": "Final ep_len", "elapsed_s": "Elapsed time",
-            "delta_time": "delta_time", "delta_norm": "delta_norm", "eval_return": "Eval return"}
+            "delta_time": "delta_time", "delta_norm": "delta_norm", "eval_return": "Eval return",
+            "mean_nfe": "NFE", "iqm_final_return": "IQM final return", "p_improvement": "P(model > ppo)"}
 
 
 def group(records: list[RunRecord]) -> "OrderedDict[tuple[str, str, int], list[RunRecord]]":
@@ -42,12 +45,16 @@ def rows(records: list[RunRecord]) -> list[dict]:
     result = []
     for (env_id, model, steps), runs in groups.items():
         baseline = groups.get((env_id, BASELINE, steps))
-        row = {"env_id": env_id, "model": model, "seeds": sorted(r.seed for r in runs), "steps": [steps]}
-        for field in ("final_return", "final_ep_len", "elapsed_s", "eval_return"):
+        returns = [r.final_return for r in runs]
+        row = {"env_id": env_id, "model": model, "seeds": [r.seed for r in runs], "steps": [steps],
+               "by_seed": returns, "iqm_final_return": reliable.iqm(returns)}
+        for field in ("final_return", "final_ep_len", "elapsed_s", "eval_return", "mean_nfe"):
             row[field] = bootstrap_mean([getattr(r, field) for r in runs])
         if baseline is not None and model != BASELINE:
+            baseline_returns = [r.final_return for r in baseline]
             row["delta_time"] = delta_time([r.elapsed_s for r in runs], [r.elapsed_s for r in baseline])
-            row["delta_norm"] = delta_norm([r.final_return for r in runs], [r.final_return for r in baseline])
+            row["delta_norm"] = delta_norm(returns, baseline_returns)
+            row["p_improvement"] = reliable.probability_of_improvement(returns, baseline_returns)
         result.append(row)
     return result
 
@@ -77,19 +84,35 @@ def failures_markdown(failures) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _header(columns) -> list[str]:
+    return ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
+def _by_seed(row: dict) -> str:
+    values = ("—" if math.isnan(v) else f"{v:.1f}" for v in row["by_seed"])
+    return "; ".join(f"{seed}: {value}" for seed, value in zip(row["seeds"], values))
+
+
 def markdown(table_rows: list[dict], failures=()) -> str:
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines, reliable_lines = _header(COLUMNS), _header(RELIABLE_COLUMNS)
     for row in table_rows:
-        steps = "/".join(f"{s:,}" for s in row["steps"])
-        cells = [row["env_id"], row["model"], str(len(row["seeds"])), steps, _cell(row["final_return"]),
-                 _cell(row["final_ep_len"], lambda v: f"{v:.1f}"), _cell(row["elapsed_s"], duration),
-                 _cell(row.get("delta_time"), lambda v: f"{v:.3f}"), _cell(row.get("delta_norm"), lambda v: f"{v:.3f}"),
-                 _cell(row["eval_return"])]
-        lines.append("| " + " | ".join(cells) + " |")
-    note = ("Mean over seeds [95% bootstrap interval]; (n=1) where there is a single seed. Final return and "
-            "ep_len: the last 100 training episodes. Eval return: 10 deterministic episodes with the saved "
-            "normalization. delta_time = (T - T_ppo) / T_ppo and delta_norm = (R - R_ppo) / |R_ppo| on seed means.")
-    text = "\n".join(lines) + "\n\n" + note + "\n"
+        first = [row["env_id"], row["model"], str(len(row["seeds"])), "/".join(f"{s:,}" for s in row["steps"])]
+        cells = [_cell(row["final_return"]), _by_seed(row), _cell(row["final_ep_len"], lambda v: f"{v:.1f}"),
+                 _cell(row["elapsed_s"], duration), _cell(row.get("delta_time"), lambda v: f"{v:.3f}"),
+                 _cell(row.get("delta_norm"), lambda v: f"{v:.3f}"), _cell(row["eval_return"]),
+                 _cell(row["mean_nfe"], lambda v: f"{v:.1f}")]
+        lines.append("| " + " | ".join(first + cells) + " |")
+        reliable_cells = [_cell(row["iqm_final_return"]), _cell(row.get("p_improvement"), lambda v: f"{v:.2f}")]
+        reliable_lines.append("| " + " | ".join(first + reliable_cells) + " |")
+    note = ("Mean over seeds [95% bootstrap interval]; (n=1) where there is a single seed. By seed: each "
+            "seed's final return (seed: return). Final return and ep_len: the last 100 training episodes. Eval "
+            "return: 10 deterministic episodes with the saved normalization. delta_time = (T - T_ppo) / T_ppo and "
+            "delta_norm = (R - R_ppo) / |R_ppo| on seed means. NFE: field evaluations per forward pass of the "
+            "ODE block, the mean over training of each run's ode/nfe, then over seeds.")
+    reliable_note = ("rliable (Agarwal et al., 2021) on the final returns: the interquartile mean over seeds, and "
+                     "the probability that a run of the model has a higher final return than a run of ppo, each "
+                     "with a 95% stratified bootstrap interval. With 3 seeds the IQM trims nothing and is the mean.")
+    text = "\n".join(lines + ["", note, "", *reliable_lines, "", reliable_note]) + "\n"
     return text + "\n" + failures_markdown(failures) if failures else text
 
 
@@ -101,12 +124,13 @@ def write(table_rows: list[dict], out: Path, failures=()) -> tuple[Path, Path]:
     md_path.write_text(markdown(table_rows, failures))
     with csv_path.open("w", newline="") as stream:
         writer = csv.writer(stream)
-        header = ["environment", "model", "seeds", "steps"]
+        header = ["environment", "model", "seeds", "steps", "final_return_by_seed"]
         for field in MEASURES:
             header += [f"{field}_mean", f"{field}_low", f"{field}_high"]
         writer.writerow(header)
         for row in table_rows:
-            line = [row["env_id"], row["model"], " ".join(map(str, row["seeds"])), " ".join(map(str, row["steps"]))]
+            line = [row["env_id"], row["model"], " ".join(map(str, row["seeds"])), " ".join(map(str, row["steps"])),
+                    " ".join(map(repr, row["by_seed"]))]
             for field in MEASURES:
                 estimate = row.get(field)
                 line += ["", "", ""] if estimate is None else [repr(estimate.mean), repr(estimate.low),
