@@ -18,10 +18,15 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from .stats import CONFIDENCE, RESAMPLES, Estimate
+from .stats import CONFIDENCE, Estimate
 
 SEED = 0
-PROFILE_RESAMPLES = 2_000  # rliable's own default for performance profiles and curves: one bootstrap per point
+# rliable's bootstrap calls the metric once per resample, in Python (a probability of improvement runs a
+# Mann-Whitney test per task: about 1 ms). 2,000 resamples is rliable's own default for performance
+# profiles, and ample for one task's 3 seeds (which have 10 distinct resamples); the headline aggregates
+# over all tasks get 10,000.
+RESAMPLES = 2_000
+AGGREGATE_RESAMPLES = 10_000
 
 
 @contextmanager
@@ -87,7 +92,7 @@ def aggregates(scores) -> dict[str, Estimate]:
     scores = _matrix(scores)
     func = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s),
                                metrics.aggregate_optimality_gap(s)])
-    points, intervals = _estimates(scores, func)
+    points, intervals = _estimates(scores, func, reps=AGGREGATE_RESAMPLES)
     return dict(zip(AGGREGATES, _as_estimates(points, intervals, scores.shape[0])))
 
 
@@ -97,14 +102,17 @@ def performance_profile(scores, thresholds) -> tuple[np.ndarray, np.ndarray]:
     from rliable import library
     with _seeded_numpy():
         profiles, intervals = library.create_performance_profile({"scores": _matrix(scores)}, thresholds,
-                                                                 reps=PROFILE_RESAMPLES,
+                                                                 reps=RESAMPLES,
                                                                  confidence_interval_size=CONFIDENCE)
     return np.asarray(profiles["scores"]), np.asarray(intervals["scores"])
 
 
 def iqm_curve(score_points) -> tuple[np.ndarray, np.ndarray]:
-    """The IQM at each point of training, and its (2 x k) interval: ``score_points`` is runs x tasks x points."""
-    from rliable import metrics
+    """The IQM at each point of training, and its (2 x k) interval: ``score_points`` is runs x tasks x points.
+
+    Each point's IQM is rliable's ``aggregate_iqm`` (a 25% trimmed mean over all runs and tasks), computed for
+    every point in one call: rliable's example loops over the points, 20 calls per resample here."""
+    from scipy.stats import trim_mean
     score_points = np.asarray(score_points, np.float64)
-    func = lambda s: np.array([metrics.aggregate_iqm(s[..., point]) for point in range(s.shape[-1])])
-    return _estimates(score_points, func, reps=PROFILE_RESAMPLES)
+    func = lambda s: trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
+    return _estimates(score_points, func)

@@ -1,0 +1,143 @@
+"""compare's rliable statistics on a tiny Acrobot grid (ppo and node-rk4, 3 seeds each), checked against
+rliable called directly on the runs' own final returns, and against normalizations computed here from
+the runs' summaries and the cached random-policy return."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+from rliable import library, metrics
+
+from node_rl.compare.__main__ import main
+from node_rl.compare.aggregate_plots import returns_through_training
+from node_rl.compare.random_policy import CACHE, cache_key, measure
+from node_rl.compare.reliable import AGGREGATE_RESAMPLES, RESAMPLES, SEED
+
+MODELS, SEEDS, STEPS = ("ppo", "node-rk4"), (1, 2, 3), 16384  # 16 updates of 1024 steps: Acrobot starts to learn
+ENV = "Acrobot-v1"
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reliable-grid")
+    assert main(["--env-id", ENV, "--models", *MODELS, "--seeds", *map(str, SEEDS), "--total-timesteps", str(STEPS),
+                 "--no-progress", "--out", str(out)]) == 0
+    return out
+
+
+def final_returns(out, model) -> np.ndarray:
+    """The model's final returns in seed order, read from the runs' summary.json files."""
+    return np.array([json.loads((out / ENV / model / f"seed-{s}" / "summary.json").read_text())["final_return"]
+                     for s in SEEDS])
+
+
+def csv_rows(path, key) -> dict:
+    with open(path, newline="") as stream:
+        return {row[key]: row for row in csv.DictReader(stream)}
+
+
+def estimate(row, name) -> tuple[float, float, float]:
+    return float(row[f"{name}_mean"]), float(row[f"{name}_low"]), float(row[f"{name}_high"])
+
+
+def direct(scores, func, reps=RESAMPLES) -> tuple[float, float, float]:
+    """rliable itself, seeded as compare documents: (point, low, high) of a one-value ``func``."""
+    np.random.seed(SEED)
+    points, intervals = library.get_interval_estimates({"x": scores}, func, reps=reps)
+    return float(np.ravel(points["x"])[0]), *map(float, np.ravel(intervals["x"]))
+
+
+IQM = lambda s: np.array([metrics.aggregate_iqm(s)])
+IMPROVEMENT = lambda x, y: np.array([metrics.probability_of_improvement(x, y)])
+
+
+def test_each_rows_iqm_and_probability_of_improvement_are_rliables_on_the_runs_returns(grid):
+    table = csv_rows(grid / "table.csv", "model")
+    for model in MODELS:
+        returns = final_returns(grid, model)
+        assert not np.isnan(returns).any() and len(set(returns)) > 1  # seeds that differ: intervals with width
+        assert estimate(table[model], "iqm_final_return") == direct(returns[:, None], IQM)
+        assert [float(v) for v in table[model]["final_return_by_seed"].split()] == list(returns)
+    assert table["ppo"]["p_improvement_mean"] == ""  # no baseline against itself
+    model, baseline = final_returns(grid, "node-rk4")[:, None], final_returns(grid, "ppo")[:, None]
+    assert estimate(table["node-rk4"], "p_improvement") == direct((model, baseline), IMPROVEMENT)
+    wins = np.mean([(m > b) + 0.5 * (m == b) for m in model[:, 0] for b in baseline[:, 0]])
+    assert float(table["node-rk4"]["p_improvement_mean"]) == pytest.approx(wins)  # its definition, by hand
+
+
+def test_the_markdown_table_shows_each_seeds_return_and_the_rliable_columns(grid):
+    text = (grid / "table.md").read_text()
+    returns = final_returns(grid, "ppo")
+    assert "; ".join(f"{s}: {r:.1f}" for s, r in zip(SEEDS, returns)) in text
+    assert "| IQM final return | P(model > ppo) |" in text
+
+
+def test_the_aggregates_normalize_by_the_cached_random_return_and_the_best_run(grid):
+    cached = json.loads((grid / CACHE).read_text())["measurements"]
+    assert [{k: e[k] for k in cache_key(ENV, None)} for e in cached] == [cache_key(ENV, None)]
+    random_return = cached[0]["mean_return"]
+    assert random_return == pytest.approx(np.mean(measure(ENV, None)))  # the cache holds what was measured
+    assert -500 <= random_return < -400  # a random policy rarely swings Acrobot up within its 500 steps
+    returns = {model: final_returns(grid, model) for model in MODELS}
+    best = max(r.max() for r in returns.values())
+    normalized = {model: ((r - random_return) / (best - random_return))[:, None] for model, r in returns.items()}
+    aggregates = csv_rows(grid / "aggregates.csv", "model")
+    for model in MODELS:
+        for name, metric in (("IQM", metrics.aggregate_iqm), ("Mean", metrics.aggregate_mean),
+                             ("Optimality gap", metrics.aggregate_optimality_gap)):
+            one_metric = lambda s, metric=metric: np.array([metric(s)])
+            assert estimate(aggregates[model], name) == direct(normalized[model], one_metric, AGGREGATE_RESAMPLES)
+    assert estimate(aggregates["node-rk4"], "P(model > ppo)") == direct(
+        (normalized["node-rk4"], normalized["ppo"]), IMPROVEMENT)
+    assert f"| {ENV} ({STEPS:,} steps) | {random_return:.2f} | {best:.2f} |" in (grid / "aggregates.md").read_text()
+    for plot in ("performance_profile.png", "sample_efficiency.png", "nfe.png", "curves.png"):
+        assert (grid / plot).stat().st_size > 10_000, plot
+
+
+def test_the_random_return_is_taken_from_the_cache_while_its_key_matches(grid, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    key = cache_key(ENV, None)
+    planted = {"measurements": [{**key, "mean_return": -1000.0, "returns": [-1000.0]}]}
+    (out / CACHE).write_text(json.dumps(planted))
+    assert main(["--runs", str(grid / ENV), "--out", str(out), "--no-eval"]) == 0
+    assert "| -1000.00 |" in (out / "aggregates.md").read_text()
+    # Another key (here, a different Gymnasium) is another measurement: the planted value is not used.
+    (out / CACHE).write_text(json.dumps({"measurements": [{**key, "gymnasium": "0.0.1", "mean_return": -1000.0}]}))
+    assert main(["--runs", str(grid / ENV), "--out", str(out), "--no-eval"]) == 0
+    assert "| -1000.00 |" not in (out / "aggregates.md").read_text()
+    assert json.loads((out / CACHE).read_text())["measurements"][-1]["gymnasium"] == key["gymnasium"]
+
+
+def test_nfe_is_the_methods_evaluations_per_forward_pass(grid):
+    table = csv_rows(grid / "table.csv", "model")
+    assert float(table["node-rk4"]["mean_nfe_mean"]) == 4.0  # one rk4 step: four field evaluations
+    assert table["ppo"]["mean_nfe_mean"] == "nan"
+
+
+def test_the_sample_efficiency_curve_ends_at_each_runs_final_return(grid):
+    """The curve is read from the events, the final return from the trainer's episode statistics."""
+    for model in MODELS:
+        for seed, final_return in zip(SEEDS, final_returns(grid, model)):
+            through = returns_through_training(grid / ENV / model / f"seed-{seed}", STEPS)
+            assert through[-1] == pytest.approx(final_return, rel=1e-5)
+
+
+def test_an_extended_run_is_evaluated_again_and_never_pooled_with_the_shorter_runs(grid, tmp_path):
+    out = tmp_path / "grid"
+    shutil.copytree(grid, out)
+    folder = out / ENV / "ppo" / "seed-1"
+    evaluation = json.loads((folder / "evaluation.json").read_text())
+    assert evaluation["steps"] == STEPS
+    assert main(["--env-id", ENV, "--models", "ppo", "--seeds", "1", "--total-timesteps", str(2 * STEPS),
+                 "--no-progress", "--out", str(out)]) == 0
+    assert json.loads((folder / "evaluation.json").read_text())["steps"] == 2 * STEPS
+    assert main(["--runs", str(out / ENV), "--out", str(out)]) == 0
+    with open(out / "table.csv", newline="") as stream:
+        table_rows = [(r["model"], r["steps"], r["seeds"]) for r in csv.DictReader(stream)]
+    assert table_rows == [("ppo", str(STEPS), "2 3"), ("node-rk4", str(STEPS), "1 2 3"), ("ppo", str(2 * STEPS), "1")]
+    text = (out / "aggregates.md").read_text()
+    # Two tasks now; neither model has the same number of runs on both, so neither can be aggregated.
+    assert "Not aggregated: ppo: 2 runs on" in text and "Not aggregated: node-rk4: no runs on" in text
