@@ -15,9 +15,10 @@ from grid_helpers import (GRID_ARGS, MODELS, SEEDS, STEPS, final_returns, finish
 
 
 def table_returns(out) -> list[list[str]]:
-    """The environment, model, seeds, steps and final-return cells of table.md's rows."""
-    rows = [line.split("|")[1:-1] for line in (Path(out) / "table.md").read_text().splitlines()[2:]
-            if line.startswith("| Acrobot")]
+    """The environment, model, seeds, steps and final-return cells of the rows of table.md's first table (the
+    second holds the rliable statistics of the same rows)."""
+    first_table = (Path(out) / "table.md").read_text().split("\n\n")[0]
+    rows = [line.split("|")[1:-1] for line in first_table.splitlines()[2:] if line.startswith("| Acrobot")]
     return [[cell.strip() for cell in row[:5]] for row in rows]
 
 
