@@ -67,3 +67,25 @@ def test_every_training_flag_a_guide_names_exists(guide):
     known |= CLUSTER_FLAGS if guide == "docs/scale-out.md" else set()
     unknown = _flags_in((REPO / guide).read_text()) - known
     assert not unknown, f"{guide} names flags no command has: {sorted(unknown)}"
+
+
+RESULTS_GUIDE = REPO / "docs" / "results.md"
+OUR_ROW = re.compile(r"^\| (Acrobot-v1|LunarLander-v3|HalfCheetah-v5|Ant-v5|Humanoid-v5|HumanoidStandup-v5"
+                     r"|ppo|node-[\w:-]+) \|")  # our tables' rows; the paper's start with "PPO" or "NODE-PPO"
+
+
+def test_every_figure_of_the_results_is_a_row_that_compare_wrote():
+    """docs/results.md's table rows are copied from the table.md and aggregates.md files that
+    docs/results/tabulate.sh writes from the committed runs, not typed: each must be one of their rows."""
+    written = set()
+    for path in (REPO / "docs" / "results").rglob("*.md"):
+        written |= set(path.read_text().splitlines())
+    rows = [line for line in RESULTS_GUIDE.read_text().splitlines() if OUR_ROW.match(line)]
+    assert rows, "docs/results.md has no table rows of our runs"
+    stale = [row for row in rows if row not in written]
+    assert not stale, f"rows of docs/results.md that no tabulated file under docs/results/ holds: {stale}"
+
+
+def test_every_plot_the_results_show_exists():
+    plots = re.findall(r"!\[[^]]*\]\(([^)]+)\)", RESULTS_GUIDE.read_text())
+    assert plots and all((RESULTS_GUIDE.parent / plot).is_file() for plot in plots), plots

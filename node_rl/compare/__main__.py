@@ -154,7 +154,8 @@ def _write_outputs(records: list[RunRecord], out: Path, failures=()):
         md_path, csv_path = table.write(table.rows(records), out, failures)
         if not records:
             return md_path, csv_path, ()
-        return md_path, csv_path, (*curves.write(records, out), *aggregates.write(records, out))
+        plots = (*curves.write(records, out), *curves.write_nfe(records, out))
+        return md_path, csv_path, (*plots, *aggregates.write(records, out))
     except OSError as error:
         raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 

@@ -107,15 +107,19 @@ def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
     return path
 
 
-def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
-    """curves.png and ep_len.png; nfe.png too (field evaluations per forward pass through training) when a NODE
-    model is among the runs."""
+def write(records: list[RunRecord], out: Path) -> tuple[Path, Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = (plot(records, "charts/episodic_return", f"episodic return (rolling mean of {WINDOW})", out / "curves.png"),
-             plot(records, "charts/episodic_length", f"episode length (rolling mean of {WINDOW})", out / "ep_len.png"))
+    return (plot(records, "charts/episodic_return", f"episodic return (rolling mean of {WINDOW})", out / "curves.png"),
+            plot(records, "charts/episodic_length", f"episode length (rolling mean of {WINDOW})", out / "ep_len.png"))
+
+
+def write_nfe(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
+    """nfe.png, the field evaluations per forward pass through training, when a NODE model is among the runs
+    (an adaptive or implicit solver's count changes as the field is learned); () otherwise."""
     node_runs = [r for r in records if r.model != BASELINE]
     if not node_runs:
-        return paths
-    return (*paths, plot(node_runs, "ode/nfe", f"NFE per forward pass (rolling mean of {WINDOW} updates)",
-                         out / "nfe.png"))
+        return ()
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return (plot(node_runs, "ode/nfe", f"NFE per forward pass (rolling mean of {WINDOW} updates)",
+                 Path(out) / "nfe.png"),)

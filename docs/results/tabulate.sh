@@ -1,0 +1,15 @@
+#!/bin/bash
+# Rebuilds every table and plot under docs/results/ from the runs committed in results/table1/.
+# Trains nothing: evaluations are cached in each run's evaluation.json, and the random policy's
+# returns in each output folder's random_policy.json. Run from the repository root.
+set -euo pipefail
+RUNS=results/table1
+for pair in Acrobot-v1:acrobot LunarLander-v3:lunarlander HalfCheetah-v5:halfcheetah Ant-v5:ant \
+            Humanoid-v5:humanoid HumanoidStandup-v5:humanoidstandup; do
+  env_id=${pair%%:*}
+  if [ -d "$RUNS/$env_id" ]; then
+    python -m node_rl.compare --runs "$RUNS/$env_id" --out "docs/results/${pair##*:}" > /dev/null \
+      || echo "$env_id: nothing to tabulate yet (see the warnings above)"
+  fi
+done
+python -m node_rl.compare --runs "$RUNS" --out docs/results/all > /dev/null  # the aggregates over all tasks
