@@ -138,6 +138,8 @@ def test_an_extended_run_is_evaluated_again_and_never_pooled_with_the_shorter_ru
     with open(out / "table.csv", newline="") as stream:
         table_rows = [(r["model"], r["steps"], r["seeds"]) for r in csv.DictReader(stream)]
     assert table_rows == [("ppo", str(STEPS), "2 3"), ("node-rk4", str(STEPS), "1 2 3"), ("ppo", str(2 * STEPS), "1")]
+    assert (f"Split: {ENV} ppo: runs of 2 budgets ({STEPS:,}, {2 * STEPS:,} steps) are a row each"
+            in (out / "table.md").read_text())
     text = (out / "aggregates.md").read_text()
     # Two tasks now; neither model has the same number of runs on both, so neither can be aggregated.
     assert "Not aggregated: ppo: 2 runs on" in text and "Not aggregated: node-rk4: no runs on" in text

@@ -13,3 +13,4 @@ for pair in Acrobot-v1:acrobot LunarLander-v3:lunarlander HalfCheetah-v5:halfche
   fi
 done
 python -m node_rl.compare --runs "$RUNS" --out docs/results/all > /dev/null  # the aggregates over all tasks
+python docs/results/splice_tables.py

@@ -204,6 +204,8 @@ def main(argv=None) -> int:
                 return 130
             records, failures = trained
         records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
+        for line in table.split_budgets(table.group(records)):
+            sys.stderr.write(f"{PROG}: warning: {line}\n")
         md_path, csv_path, curve_paths = _write_outputs(records, out, failures)
     except BadRequest as error:
         write_error(PROG, error)

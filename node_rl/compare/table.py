@@ -76,6 +76,17 @@ def _cell(estimate: Estimate, show=lambda v: f"{v:.2f}") -> str:
     return f"{show(estimate.mean)} [{show(estimate.low)}, {show(estimate.high)}]"
 
 
+def split_budgets(cells) -> list[str]:
+    """A line for each environment and model whose runs have different budgets, and so got a row each:
+    ``cells`` are the (env, model, steps) of the rows."""
+    budgets: OrderedDict = OrderedDict()
+    for env_id, model, steps in cells:
+        budgets.setdefault((env_id, model), []).append(steps)
+    return [f"{env_id} {model}: runs of {len(steps)} budgets ({', '.join(f'{s:,}' for s in sorted(steps))} steps) "
+            "are a row each; rows and aggregates never pool runs of different budgets"
+            for (env_id, model), steps in budgets.items() if len(steps) > 1]
+
+
 def failures_markdown(failures) -> str:
     """The runs that failed, a row each with the reason: ``failures`` holds (env, model, seed, reason)."""
     lines = ["Failed runs (not in the rows above):", "", "| Environment | Model | Seed | Reason |", "|---|---|---|---|"]
@@ -112,7 +123,8 @@ def markdown(table_rows: list[dict], failures=()) -> str:
     reliable_note = ("rliable (Agarwal et al., 2021) on the final returns: the interquartile mean over seeds, and "
                      "the probability that a run of the model has a higher final return than a run of ppo, each "
                      "with a 95% stratified bootstrap interval. With 3 seeds the IQM trims nothing and is the mean.")
-    text = "\n".join(lines + ["", note, "", *reliable_lines, "", reliable_note]) + "\n"
+    splits = [f"Split: {line}." for line in split_budgets((r["env_id"], r["model"], r["steps"][0]) for r in table_rows)]
+    text = "\n".join(lines + ["", note, *splits, "", *reliable_lines, "", reliable_note]) + "\n"
     return text + "\n" + failures_markdown(failures) if failures else text
 
 
