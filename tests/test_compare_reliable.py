@@ -143,3 +143,83 @@ def test_an_extended_run_is_evaluated_again_and_never_pooled_with_the_shorter_ru
     text = (out / "aggregates.md").read_text()
     # Two tasks now; neither model has the same number of runs on both, so neither can be aggregated.
     assert "Not aggregated: ppo: 2 runs on" in text and "Not aggregated: node-rk4: no runs on" in text
+
+
+# -- several tasks, without training: records made here ---------------------------------------------
+
+def record(env_id, model, seed, final_return, steps=1000):
+    from node_rl.compare import RunRecord
+    return RunRecord(path=None, env_id=env_id, model=model, seed=seed, steps=steps, final_return=final_return,
+                     final_ep_len=1.0, elapsed_s=1.0, eval_return=float("nan"))
+
+
+# Five seeds on two tasks, with outliers, so the IQM (which trims 2 of each end of the 10 scores) and the mean
+# differ, and each task's best is its own.
+RETURNS = {("CartPole-v1", "ppo"): [100, 150, 480, 120, 90], ("CartPole-v1", "node-rk4"): [200, 20, 500, 210, 190],
+           ("Acrobot-v1", "ppo"): [-90, -85, -300, -88, -95], ("Acrobot-v1", "node-rk4"): [-80, -500, -84, -86, -79]}
+FLOORS = {"CartPole-v1": 22.0, "Acrobot-v1": -498.0}
+
+
+def planted_floors(out):
+    """random_policy.json holding FLOORS, so that nothing is measured."""
+    out.mkdir(exist_ok=True)
+    entries = [{**cache_key(env_id, None), "mean_return": floor} for env_id, floor in FLOORS.items()]
+    (out / CACHE).write_text(json.dumps({"measurements": entries}))
+
+
+def test_aggregates_over_several_tasks_are_rliables_on_matrices_normalized_here(tmp_path):
+    from node_rl.compare.aggregates import score_matrices, summaries, tasks
+    planted_floors(tmp_path)
+    records = [record(env, model, seed, float(r)) for (env, model), values in RETURNS.items()
+               for seed, r in enumerate(values, start=1)]
+    task_list, problems = tasks(records, tmp_path)
+    assert [t.env_id for t in task_list] == ["CartPole-v1", "Acrobot-v1"] and problems == []
+    matrices, left_out = score_matrices(records, task_list)
+    assert left_out == []
+    expected = {}
+    for model in ("ppo", "node-rk4"):
+        columns = []
+        for env in ("CartPole-v1", "Acrobot-v1"):
+            best = max(max(RETURNS[env, m]) for m in ("ppo", "node-rk4"))
+            columns.append((np.array(RETURNS[env, model]) - FLOORS[env]) / (best - FLOORS[env]))
+        expected[model] = np.stack(columns, axis=1)
+        np.testing.assert_allclose(matrices[model], expected[model], rtol=0, atol=1e-15)
+    result = summaries(matrices)
+    for model in ("ppo", "node-rk4"):
+        assert result[model]["IQM"].mean != pytest.approx(result[model]["Mean"].mean)  # the trim matters here
+        for name, metric in (("IQM", metrics.aggregate_iqm), ("Mean", metrics.aggregate_mean),
+                             ("Optimality gap", metrics.aggregate_optimality_gap)):
+            one_metric = lambda s, metric=metric: np.array([metric(s)])
+            got = result[model][name]
+            assert (got.mean, got.low, got.high) == direct(matrices[model], one_metric, AGGREGATE_RESAMPLES)
+    got = result["node-rk4"]["P(model > ppo)"]
+    assert (got.mean, got.low, got.high) == direct((matrices["node-rk4"], matrices["ppo"]), IMPROVEMENT)
+
+
+def test_a_task_no_run_beats_the_random_policy_on_is_left_out_alone(tmp_path):
+    from node_rl.compare.aggregates import tasks
+    planted_floors(tmp_path)
+    records = [record("CartPole-v1", "ppo", 1, 10.0), record("CartPole-v1", "ppo", 2, 21.0),
+               record("Acrobot-v1", "ppo", 1, -90.0)]
+    task_list, problems = tasks(records, tmp_path)
+    assert [t.env_id for t in task_list] == ["Acrobot-v1"]
+    assert problems == ["CartPole-v1 (1,000 steps): the best final return (21.00) is not above the random "
+                        "policy's (22.00)"]
+
+
+def test_the_statistics_leave_the_callers_numpy_generator_where_it_was():
+    from node_rl.compare import reliable
+    np.random.seed(5)
+    expected = np.random.rand(3)
+    np.random.seed(5)
+    reliable.iqm([1.0, 2.0, 4.0])
+    reliable.probability_of_improvement([1.0, 2.0], [1.5, 0.5])
+    assert np.array_equal(np.random.rand(3), expected)
+
+
+def test_a_cached_floor_that_is_not_a_finite_number_is_measured_again(tmp_path):
+    from node_rl.compare.random_policy import random_return
+    (tmp_path / CACHE).write_text('{"measurements": [%s]}' % json.dumps(
+        {**cache_key("CartPole-v1", None), "mean_return": 0}).replace('"mean_return": 0', '"mean_return": NaN'))
+    value = random_return("CartPole-v1", None, tmp_path)
+    assert value == pytest.approx(np.mean(measure("CartPole-v1", None))) and 15 < value < 30

@@ -4,7 +4,8 @@ A task is one environment at one budget (runs of different budgets are never poo
 table). On each task a run's final return R becomes (R - R_random) / (R_best - R_random):
 R_random is the random policy's return (``random_policy``), R_best the best final return of any
 run of the task. A model enters the aggregates when it has runs on every task, the same number on
-each (rliable's scores are a runs x tasks matrix); the others are named in ``aggregates.md``.
+each (rliable's scores are a runs x tasks matrix); the others are named in ``aggregates.md``, as is
+each task left out because its scores cannot be normalized.
 """
 
 from __future__ import annotations
@@ -17,19 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..ppo.errors import BadRequest
-from . import reliable
+from . import random_policy, reliable
 from .models import BASELINE
-from .random_policy import random_return
 from .records import RunRecord
-from .stats import Estimate
+from .stats import Estimate, csv_fields
+from .table import cell
 
 
 @dataclass(frozen=True)
 class Task:
     env_id: str
     steps: int
-    random_return: float
+    random_policy_return: float
     best_return: float
 
     @property
@@ -37,26 +37,34 @@ class Task:
         return f"{self.env_id} ({self.steps:,} steps)"
 
     def normalize(self, value):
-        return (np.asarray(value, np.float64) - self.random_return) / (self.best_return - self.random_return)
+        floor = self.random_policy_return
+        return (np.asarray(value, np.float64) - floor) / (self.best_return - floor)
 
 
-def tasks(records: list[RunRecord], out: Path) -> "OrderedDict[tuple[str, int], Task]":
-    """The tasks of the records, in table order, with their normalization; BadRequest for a task whose runs
-    cut episodes differently (the random policy's return would not be theirs)."""
+def tasks(records: list[RunRecord], out: Path) -> tuple[list[Task], list[str]]:
+    """``(tasks, problems)``: the tasks of the records that can be normalized, in table order, and a line on
+    each that cannot: its runs cut episodes at different lengths (no one random-policy floor is theirs), or
+    none of them beat the random policy."""
     by_task: OrderedDict = OrderedDict()
     for record in records:
         by_task.setdefault((record.env_id, record.steps), []).append(record)
-    result = OrderedDict()
+    result, problems = [], []
     for (env_id, steps), runs in by_task.items():
+        name = f"{env_id} ({steps:,} steps)"
         limits = sorted({r.max_episode_steps for r in runs}, key=str)
         if len(limits) > 1:
-            raise BadRequest(f"the {env_id} runs of {steps:,} steps cut episodes at different lengths "
-                             f"(max_episode_steps {', '.join(map(str, limits))}): their scores cannot share one "
-                             "random-policy floor; tabulate them separately")
+            problems.append(f"{name}: its runs cut episodes at different lengths (max_episode_steps "
+                            f"{', '.join(map(str, limits))}); tabulate them separately")
+            continue
         returns = [r.final_return for r in runs if not math.isnan(r.final_return)]
-        best = max(returns) if returns else float("nan")
-        result[env_id, steps] = Task(env_id, steps, random_return(env_id, limits[0], out), best)
-    return result
+        task = Task(env_id, steps, random_policy.random_return(env_id, limits[0], out),
+                    max(returns) if returns else float("nan"))
+        if task.best_return > task.random_policy_return:
+            result.append(task)
+        else:
+            problems.append(f"{name}: the best final return ({task.best_return:.2f}) is not above the random "
+                            f"policy's ({task.random_policy_return:.2f})")
+    return result, problems
 
 
 def score_matrices(records: list[RunRecord], task_list: list[Task]):
@@ -81,20 +89,6 @@ def score_matrices(records: list[RunRecord], task_list: list[Task]):
     return matrices, left_out
 
 
-def degenerate(task_list: list[Task]) -> list[str]:
-    """A line on each task whose scores cannot be normalized: no run beat the random policy."""
-    return [f"{t.name}: the best final return ({t.best_return:.2f}) is not above the random policy's "
-            f"({t.random_return:.2f})" for t in task_list if not t.best_return > t.random_return]
-
-
-def _cell(estimate: Estimate) -> str:
-    if math.isnan(estimate.mean):
-        return "—"
-    if math.isnan(estimate.low):
-        return f"{estimate.mean:.3f} (n={estimate.n})"
-    return f"{estimate.mean:.3f} [{estimate.low:.3f}, {estimate.high:.3f}]"
-
-
 def summaries(matrices) -> "OrderedDict[str, dict[str, Estimate]]":
     """Per model: IQM, mean and optimality gap, and P(model > ppo) on the same tasks when ppo is there."""
     result = OrderedDict()
@@ -108,17 +102,24 @@ def summaries(matrices) -> "OrderedDict[str, dict[str, Estimate]]":
 COLUMNS = (*reliable.AGGREGATES, "P(model > ppo)")
 
 
+def runs_per_task(summary: dict) -> int:
+    return summary[reliable.AGGREGATES[0]].n
+
+
 def markdown(task_list: list[Task], model_summaries, left_out, problems) -> str:
     lines = ["| Model | Runs per task | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 2)]
     for model, summary in model_summaries.items():
-        n = next(iter(summary.values())).n
-        lines.append(f"| {model} | {n} | " + " | ".join(_cell(summary[c]) if c in summary else "—" for c in COLUMNS)
-                     + " |")
+        n = runs_per_task(summary)
+        cells = (cell(summary.get(column), lambda v: f"{v:.3f}") for column in COLUMNS)
+        lines.append(f"| {model} | {n} | " + " | ".join(cells) + " |")
     lines += ["", "Normalized score = (R - R_random) / (R_best - R_random) per task, R the final return (the last "
               "100 training episodes). IQM, mean and optimality gap over all runs and tasks; 95% stratified "
               "bootstrap intervals (rliable).", "", "| Task | Random policy | Best run |", "|---|---|---|"]
-    lines += [f"| {t.name} | {t.random_return:.2f} | {t.best_return:.2f} |" for t in task_list]
-    notes = [f"- Not aggregated: {line}" for line in left_out] + [f"- Cannot normalize: {line}" for line in problems]
+    lines += [f"| {t.name} | {t.random_policy_return:.2f} | {t.best_return:.2f} |" for t in task_list]
+    notes = [f"- Not aggregated: {line}" for line in left_out] + [f"- Cannot normalize, so left out: {line}"
+                                                                  for line in problems]
+    if model_summaries and BASELINE not in model_summaries:
+        notes.append(f"- P(model > ppo) needs {BASELINE} among the aggregated models")
     return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
 
 
@@ -128,20 +129,14 @@ def write_csv(path: Path, model_summaries) -> None:
         parts = [f"{column}_{part}" for column in COLUMNS for part in ("mean", "low", "high")]
         writer.writerow(["model", "runs_per_task", *parts])
         for model, summary in model_summaries.items():
-            line = [model, next(iter(summary.values())).n]
-            for column in COLUMNS:
-                estimate = summary.get(column)
-                line += ["", "", ""] if estimate is None else [repr(estimate.mean), repr(estimate.low),
-                                                                repr(estimate.high)]
-            writer.writerow(line)
+            writer.writerow([model, runs_per_task(summary), *csv_fields(summary.get(c) for c in COLUMNS)])
 
 
 def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
     """aggregates.md and aggregates.csv, the performance profiles and the sample-efficiency curves."""
     from . import aggregate_plots
-    task_list = list(tasks(records, out).values())
-    problems = degenerate(task_list)
-    matrices, left_out = score_matrices(records, task_list) if not problems else ({}, [])
+    task_list, problems = tasks(records, out)
+    matrices, left_out = score_matrices(records, task_list) if task_list else ({}, [])
     model_summaries = summaries(matrices)
     out = Path(out)
     md_path, csv_path = out / "aggregates.md", out / "aggregates.csv"

@@ -60,3 +60,11 @@ def _delta(model_values, baseline_values, formula, seed) -> Estimate:
     rng = np.random.default_rng(seed)
     low, high = _interval(formula(_resampled_means(model_values, rng), _resampled_means(baseline_values, rng)))
     return Estimate(point, low, high, n)
+
+
+def csv_fields(estimates) -> list[str]:
+    """The (mean, low, high) of each estimate as CSV cells, exact (repr); three blanks where there is none."""
+    fields = []
+    for estimate in estimates:
+        fields += ["", "", ""] if estimate is None else [repr(estimate.mean), repr(estimate.low), repr(estimate.high)]
+    return fields

@@ -13,11 +13,12 @@ import csv
 import math
 from collections import OrderedDict
 from pathlib import Path
+from typing import Optional
 
 from .models import BASELINE
 from . import reliable
 from .records import RunRecord
-from .stats import Estimate, bootstrap_mean, delta_norm, delta_time
+from .stats import Estimate, bootstrap_mean, csv_fields, delta_norm, delta_time
 
 COLUMNS = ["Environment", "Model", "Seeds", "Steps", "Final return", "By seed", "Final ep_len", "Elapsed time",
            "delta_time", "delta_norm", "Eval return", "NFE"]
@@ -68,7 +69,7 @@ def duration(seconds: float) -> str:
     return f"{seconds / 3600:.3f} hr"
 
 
-def _cell(estimate: Estimate, show=lambda v: f"{v:.2f}") -> str:
+def cell(estimate: Optional[Estimate], show=lambda v: f"{v:.2f}") -> str:
     if estimate is None or math.isnan(estimate.mean):  # no baseline row, or no finished episode
         return "—"
     if math.isnan(estimate.low):
@@ -108,12 +109,12 @@ def markdown(table_rows: list[dict], failures=()) -> str:
     lines, reliable_lines = _header(COLUMNS), _header(RELIABLE_COLUMNS)
     for row in table_rows:
         first = [row["env_id"], row["model"], str(len(row["seeds"])), "/".join(f"{s:,}" for s in row["steps"])]
-        cells = [_cell(row["final_return"]), _by_seed(row), _cell(row["final_ep_len"], lambda v: f"{v:.1f}"),
-                 _cell(row["elapsed_s"], duration), _cell(row.get("delta_time"), lambda v: f"{v:.3f}"),
-                 _cell(row.get("delta_norm"), lambda v: f"{v:.3f}"), _cell(row["eval_return"]),
-                 _cell(row["mean_nfe"], lambda v: f"{v:.1f}")]
+        cells = [cell(row["final_return"]), _by_seed(row), cell(row["final_ep_len"], lambda v: f"{v:.1f}"),
+                 cell(row["elapsed_s"], duration), cell(row.get("delta_time"), lambda v: f"{v:.3f}"),
+                 cell(row.get("delta_norm"), lambda v: f"{v:.3f}"), cell(row["eval_return"]),
+                 cell(row["mean_nfe"], lambda v: f"{v:.1f}")]
         lines.append("| " + " | ".join(first + cells) + " |")
-        reliable_cells = [_cell(row["iqm_final_return"]), _cell(row.get("p_improvement"), lambda v: f"{v:.2f}")]
+        reliable_cells = [cell(row["iqm_final_return"]), cell(row.get("p_improvement"), lambda v: f"{v:.2f}")]
         reliable_lines.append("| " + " | ".join(first + reliable_cells) + " |")
     note = ("Mean over seeds [95% bootstrap interval]; (n=1) where there is a single seed. By seed: each "
             "seed's final return (seed: return). Final return and ep_len: the last 100 training episodes. Eval "
@@ -122,7 +123,8 @@ def markdown(table_rows: list[dict], failures=()) -> str:
             "ODE block, the mean over training of each run's ode/nfe, then over seeds.")
     reliable_note = ("rliable (Agarwal et al., 2021) on the final returns: the interquartile mean over seeds, and "
                      "the probability that a run of the model has a higher final return than a run of ppo, each "
-                     "with a 95% stratified bootstrap interval. With 3 seeds the IQM trims nothing and is the mean.")
+                     "with a 95% stratified bootstrap interval. With fewer than 4 seeds the IQM trims nothing and is "
+                     "the mean.")
     splits = [f"Split: {line}." for line in split_budgets((r["env_id"], r["model"], r["steps"][0]) for r in table_rows)]
     text = "\n".join(lines + ["", note, *splits, "", *reliable_lines, "", reliable_note]) + "\n"
     return text + "\n" + failures_markdown(failures) if failures else text
@@ -143,9 +145,5 @@ def write(table_rows: list[dict], out: Path, failures=()) -> tuple[Path, Path]:
         for row in table_rows:
             line = [row["env_id"], row["model"], " ".join(map(str, row["seeds"])), " ".join(map(str, row["steps"])),
                     " ".join(map(repr, row["by_seed"]))]
-            for field in MEASURES:
-                estimate = row.get(field)
-                line += ["", "", ""] if estimate is None else [repr(estimate.mean), repr(estimate.low),
-                                                                repr(estimate.high)]
-            writer.writerow(line)
+            writer.writerow(line + csv_fields(row.get(field) for field in MEASURES))
     return md_path, csv_path
