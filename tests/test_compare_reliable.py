@@ -223,3 +223,16 @@ def test_a_cached_floor_that_is_not_a_finite_number_is_measured_again(tmp_path):
         {**cache_key("CartPole-v1", None), "mean_return": 0}).replace('"mean_return": 0', '"mean_return": NaN'))
     value = random_return("CartPole-v1", None, tmp_path)
     assert value == pytest.approx(np.mean(measure("CartPole-v1", None))) and 15 < value < 30
+
+
+def test_a_task_whose_runs_cut_episodes_differently_is_left_out_alone(tmp_path):
+    from dataclasses import replace
+
+    from node_rl.compare.aggregates import tasks
+    planted_floors(tmp_path)
+    records = [replace(record("CartPole-v1", "ppo", 1, 100.0), max_episode_steps=200),
+               record("CartPole-v1", "ppo", 2, 120.0), record("Acrobot-v1", "ppo", 1, -90.0)]
+    task_list, problems = tasks(records, tmp_path)
+    assert [t.env_id for t in task_list] == ["Acrobot-v1"]
+    assert problems == ["CartPole-v1 (1,000 steps): its runs cut episodes at different lengths (max_episode_steps "
+                        "200, None); tabulate them separately"]
