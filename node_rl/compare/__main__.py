@@ -203,8 +203,9 @@ def main(argv=None) -> int:
                                   "command resumes them")
                 return 130
             records, failures = trained
-        records = [record for runs in table.group(records).values() for record in runs]  # ppo first, by seed
-        for line in table.split_budgets(table.group(records)):
+        groups = table.group(records)
+        records = [record for runs in groups.values() for record in runs]  # ppo first, by seed
+        for line in table.split_budgets(groups):
             sys.stderr.write(f"{PROG}: warning: {line}\n")
         md_path, csv_path, curve_paths = _write_outputs(records, out, failures)
     except BadRequest as error:
