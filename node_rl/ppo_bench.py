@@ -16,6 +16,10 @@ the per-round ratios, so a slow spell on a shared machine hits all three. It pri
     delta_time NODE vs MLP        (T_node - T_mlp) / T_mlp, target <= 0.3
 
 and exits 1 when a target is missed. Setup (building envs and networks) is not timed.
+
+``--breakdown`` instead prints where one update's time goes and the floor under it, for mlp and
+node-rk4 with 1 and 4 steps (``node_rl/ppo_breakdown.py``), with the target ours / floor <= 1.3
+for mlp.
 """
 
 from __future__ import annotations
@@ -30,10 +34,12 @@ from pathlib import Path
 import torch
 
 from .ppo import PPOConfig, train
+from .ppo_breakdown import floor, print_breakdown, trainer_breakdown
 
 ENV_ID = "HalfCheetah-v5"
 SPS_TARGET = 1.5
 DELTA_TIME_TARGET = 0.3
+FLOOR_TARGET = 1.3
 
 
 def ours(policy: str, steps: int, folder: Path, ode_steps=None) -> float:
@@ -62,13 +68,31 @@ def stable_baselines(steps: int) -> float:
     return seconds
 
 
+def breakdown(updates: int) -> int:
+    """The breakdown and floor of each policy; exits 1 when mlp's ours / floor misses its target."""
+    ratios = {}
+    for label, policy, ode_steps in (("mlp", "mlp", None), ("node-rk4, 1 step", "node", 1),
+                                     ("node-rk4, 4 steps", "node", 4)):
+        config = PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, preset="mujoco",
+                           total_timesteps=2048 * updates, progress=False, torch_threads=1)
+        ratios[label] = print_breakdown(label, trainer_breakdown(config, updates), floor(config, updates))
+    met = ratios["mlp"] <= FLOOR_TARGET
+    print(f"\nours / floor (mlp):            {ratios['mlp']:.3f}   target <= {FLOOR_TARGET}: "
+          f"{'met' if met else 'NOT MET'}")
+    return 0 if met else 1
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m node_rl.ppo_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=3, help="PPO updates (of 2048 steps) per run [default: 3]")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds [default: 3]")
     parser.add_argument("--ode-steps", type=int, default=None,
                         help="rk4 steps of the NODE policy's block [default: the PPO default]")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="print where one update's time goes, for mlp and node (1 and 4 steps), and the floor")
     args = parser.parse_args(argv)
+    if args.breakdown:
+        return breakdown(args.updates)
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:

@@ -1,0 +1,188 @@
+"""``python -m node_rl.ppo_bench --breakdown``: where one PPO update's wall time goes, and the floor under it.
+
+The trainer runs as ``train`` runs it (a real ``TrainingSession`` in a scratch folder). Its
+parts are timed by wrapping, on this one session's objects, the calls that do each kind of
+work: the env's ``step``, the two normalizers, the agent's rollout forwards, GAE, the update
+(less its optimizer steps), the optimizer step, the TensorBoard writer and the checkpoint.
+What no wrapper covers (the rollout buffer, the finite checks, episode bookkeeping, the loop
+itself) is reported as "trainer, the rest".
+
+The floor is the same work with nothing around it, timed the same way:
+
+- the environment stepped alone, plain Gymnasium, with pre-drawn random actions;
+- the same number of rollout forwards of the same network, on a fixed batch;
+- the same number of minibatch gradient steps (forward, the clipped PPO loss, backward, gradient
+  clipping, Adam) on fixed random data.
+
+ours / floor is the trainer's time per update over the sum of the three.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Callable, Iterator
+
+import gymnasium as gym
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+from .ppo import PPOConfig
+from .ppo import session as session_module
+from .ppo.checks import build_agent, checked, resolve_device
+from .ppo.run_folder import RunFolder
+from .ppo.session import TrainingSession, make_optimizer
+
+# The rows of the breakdown, in the order of one iteration.
+PARTS = ("env step", "obs + reward normalization", "rollout forward", "GAE", "minibatch forward/backward",
+         "optimizer step", "logging", "checkpoint", "trainer, the rest")
+
+
+class Stopwatch:
+    """Seconds per named part, summed over the calls that ``timed`` wraps."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def timed(self, part: str, function: Callable) -> Callable:
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.seconds[part] += time.perf_counter() - start
+        return wrapper
+
+
+@contextlib.contextmanager
+def _update_timed(watch: Stopwatch) -> Iterator[None]:
+    """The session calls ``ppo_update`` by its module-level name: swapped for a timed one while the
+    benchmark runs, and put back after (the benchmark's own process only)."""
+    original = session_module.ppo_update
+    session_module.ppo_update = watch.timed("update, whole", original)
+    try:
+        yield
+    finally:
+        session_module.ppo_update = original
+
+
+def _instrument(session: TrainingSession, watch: Stopwatch) -> None:
+    """Wraps this session's calls, as attributes of its own objects (no class is changed)."""
+    collector, agent = session.collector, session.agent
+    session.envs.step = watch.timed("env step", session.envs.step)
+    collector.normalize_obs = watch.timed("obs + reward normalization", collector.normalize_obs)
+    collector.scale_reward = watch.timed("obs + reward normalization", collector.scale_reward)
+    agent.act = watch.timed("rollout forward", agent.act)
+    agent.get_value = watch.timed("rollout forward", agent.get_value)  # bootstraps: truncations, the last obs
+    session.buffer.advantages = watch.timed("GAE", session.buffer.advantages)
+    session.optimizer.step = watch.timed("optimizer step", session.optimizer.step)
+    session.writer.add_scalar = watch.timed("logging", session.writer.add_scalar)
+    session._checkpoint = watch.timed("checkpoint", session._checkpoint)
+
+
+def trainer_breakdown(config: PPOConfig, updates: int) -> dict[str, float]:
+    """Milliseconds per update of each part of ``PARTS``, and ``"total"``, over ``updates`` updates."""
+    config, observation_space, action_space = checked(config)
+    watch = Stopwatch()
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = RunFolder(Path(scratch) / "run")
+        config = dataclasses.replace(config, run_dir=str(folder.path))
+        torch.set_num_threads(config.torch_threads)
+        with folder.locked():
+            folder.create(config)
+            session = TrainingSession(config, resolve_device(config.device), folder, observation_space, action_space)
+            try:
+                session.start()
+                _instrument(session, watch)
+                with _update_timed(watch):
+                    start = time.perf_counter()
+                    session.run(stop_after_iterations=updates)
+                    total = time.perf_counter() - start
+            finally:
+                session.close()
+    seconds = dict(watch.seconds)
+    seconds["minibatch forward/backward"] = seconds.pop("update, whole") - seconds.get("optimizer step", 0.0)
+    seconds["trainer, the rest"] = total - sum(seconds.values())
+    per_update = {part: 1000 * seconds.get(part, 0.0) / updates for part in PARTS}
+    per_update["total"] = 1000 * total / updates
+    return per_update
+
+
+def floor(config: PPOConfig, updates: int) -> dict[str, float]:
+    """Milliseconds per update of the same work in bare loops: env stepping, rollout forwards, gradient steps."""
+    config, observation_space, action_space = checked(config)
+    torch.set_num_threads(config.torch_threads)
+    steps, num_envs = config.num_steps * updates, config.num_envs
+    result = {}
+
+    envs = SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(num_envs)],
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+    envs.action_space.seed(config.seed)
+    actions = [envs.action_space.sample() for _ in range(steps)]  # drawn before the clock starts
+    envs.reset(seed=config.seed)
+    start = time.perf_counter()
+    for action in actions:
+        envs.step(action)
+    result["env step alone"] = time.perf_counter() - start
+    envs.close()
+
+    torch.manual_seed(config.seed)
+    agent = build_agent(config, observation_space, action_space)
+    obs = torch.randn(num_envs, observation_space.shape[0])
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for _ in range(steps):
+            agent.act(obs)
+    result["rollout forwards alone"] = time.perf_counter() - start
+
+    result["gradient steps alone"] = _bare_gradient_steps(agent, config, observation_space, updates)
+    per_update = {part: 1000 * seconds / updates for part, seconds in result.items()}
+    per_update["total"] = sum(per_update.values())
+    return per_update
+
+
+def _bare_gradient_steps(agent, config: PPOConfig, observation_space, updates: int) -> float:
+    """Seconds for the update's minibatch steps with nothing around them: no diagnostics, no finite checks,
+    no host syncs (deliberately its own few lines: update.py's loss carries all three)."""
+    optimizer = make_optimizer(agent, config.learning_rate)
+    batch = config.num_steps * config.num_envs
+    obs = torch.randn(batch, observation_space.shape[0])
+    with torch.no_grad():
+        actions, old_log_probs, _, old_values = agent.get_action_and_value(obs)
+    advantages, returns = torch.randn(batch), torch.randn(batch)
+    parameters = list(agent.parameters())
+    start = time.perf_counter()
+    for _ in range(updates * config.update_epochs):
+        order = torch.randperm(batch)
+        for first in range(0, batch, config.minibatch_size):
+            index = order[first:first + config.minibatch_size]
+            _, log_prob, entropy, value = agent.get_action_and_value(obs[index], actions[index])
+            ratio = (log_prob - old_log_probs[index]).exp()
+            advantage = advantages[index]
+            policy_loss = torch.max(-advantage * ratio,
+                                    -advantage * ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)).mean()
+            value_loss = 0.5 * ((value - returns[index]) ** 2).mean()
+            loss = policy_loss - config.ent_coef * entropy.mean() + config.vf_coef * value_loss
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            optimizer.step()
+    return time.perf_counter() - start
+
+
+def print_breakdown(label: str, ours: dict[str, float], bare: dict[str, float]) -> float:
+    """Prints the two tables for one policy; returns ours / floor."""
+    print(f"\n{label}: one update, milliseconds (share of the update)")
+    for part in PARTS:
+        print(f"  {part:<28} {ours[part]:9.1f}  ({ours[part] / ours['total']:6.1%})")
+    print(f"  {'total':<28} {ours['total']:9.1f}")
+    print(f"{label}: the floor, the same work in bare loops, milliseconds per update")
+    for part, milliseconds in bare.items():
+        print(f"  {part:<28} {milliseconds:9.1f}")
+    ratio = ours["total"] / bare["total"]
+    print(f"  ours / floor                 {ratio:9.3f}")
+    return ratio
