@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 from .ppo import PPOConfig, train
-from .ppo_breakdown import floor, print_breakdown, trainer_breakdown
+from .ppo_breakdown import floor, median_parts, print_breakdown, trainer_breakdown
 
 ENV_ID = "HalfCheetah-v5"
 SPS_TARGET = 1.5
@@ -68,14 +68,21 @@ def stable_baselines(steps: int) -> float:
     return seconds
 
 
-def breakdown(updates: int) -> int:
-    """The breakdown and floor of each policy; exits 1 when mlp's ours / floor misses its target."""
-    ratios = {}
-    for label, policy, ode_steps in (("mlp", "mlp", None), ("node-rk4, 1 step", "node", 1),
-                                     ("node-rk4, 4 steps", "node", 4)):
-        config = PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, preset="mujoco",
-                           total_timesteps=2048 * updates, progress=False, torch_threads=1)
-        ratios[label] = print_breakdown(label, trainer_breakdown(config, updates), floor(config, updates))
+def breakdown(updates: int, rounds: int) -> int:
+    """The breakdown and floor of each policy, interleaved over ``rounds`` rounds (each figure the median over
+    rounds); exits 1 when mlp's ours / floor misses its target."""
+    policies = {"mlp": ("mlp", None), "node-rk4, 1 step": ("node", 1), "node-rk4, 4 steps": ("node", 4)}
+    ours, bare = {label: [] for label in policies}, {label: [] for label in policies}
+    for round_ in range(1, rounds + 1):
+        for label, (policy, ode_steps) in policies.items():
+            config = PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, preset="mujoco",
+                               total_timesteps=2048 * updates, progress=False, torch_threads=1)
+            ours[label].append(trainer_breakdown(config, updates))
+            bare[label].append(floor(config, updates))
+        print(f"round {round_} of {rounds} done", flush=True)
+    ratios = {label: print_breakdown(f"{label} (median of {rounds} rounds)", median_parts(ours[label]),
+                                     median_parts(bare[label]))
+              for label in policies}
     met = ratios["mlp"] <= FLOOR_TARGET
     print(f"\nours / floor (mlp):            {ratios['mlp']:.3f}   target <= {FLOOR_TARGET}: "
           f"{'met' if met else 'NOT MET'}")
@@ -92,7 +99,7 @@ def main(argv=None) -> int:
                         help="print where one update's time goes, for mlp and node (1 and 4 steps), and the floor")
     args = parser.parse_args(argv)
     if args.breakdown:
-        return breakdown(args.updates)
+        return breakdown(args.updates, args.rounds)
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import statistics
 import tempfile
 import time
 from collections import defaultdict
@@ -174,8 +175,13 @@ def _bare_gradient_steps(agent, config: PPOConfig, observation_space, updates: i
     return time.perf_counter() - start
 
 
+def median_parts(rounds: list[dict[str, float]]) -> dict[str, float]:
+    """Each part's median over rounds; the total is the median total (not the sum of the medians)."""
+    return {part: statistics.median(round_[part] for round_ in rounds) for part in rounds[0]}
+
+
 def print_breakdown(label: str, ours: dict[str, float], bare: dict[str, float]) -> float:
-    """Prints the two tables for one policy; returns ours / floor."""
+    """Prints the two tables for one policy; returns ours / floor (of the medians, when given medians)."""
     print(f"\n{label}: one update, milliseconds (share of the update)")
     for part in PARTS:
         print(f"  {part:<28} {ours[part]:9.1f}  ({ours[part] / ours['total']:6.1%})")
