@@ -14,7 +14,9 @@ The floor is the same work with nothing around it, timed the same way:
 - the same number of minibatch gradient steps (forward, the clipped PPO loss, backward, gradient
   clipping, Adam) on fixed random data.
 
-ours / floor is the trainer's time per update over the sum of the three.
+ours / floor is the trainer's time per update over the sum of the three. A fourth figure, outside
+the floor, runs the first two together, as a bare rollout loop would: interleaving the simulator
+and the network slows both (caches), which no trainer can avoid.
 """
 
 from __future__ import annotations
@@ -143,7 +145,26 @@ def floor(config: PPOConfig, updates: int) -> dict[str, float]:
     result["gradient steps alone"] = _bare_gradient_steps(agent, config, observation_space, updates)
     per_update = {part: 1000 * seconds / updates for part, seconds in result.items()}
     per_update["total"] = sum(per_update.values())
+    # Not part of the floor: the env steps and forwards of the first two rows in one loop, as a rollout does
+    # them. Interleaved, each runs slower than alone (measured: about 1.8x the env step, 1.4x the forward),
+    # so this shows how much of ours - floor no trainer could remove.
+    per_update["(env step + forward, interleaved)"] = 1000 * _bare_rollout(agent, config, actions) / updates
     return per_update
+
+
+def _bare_rollout(agent, config: PPOConfig, actions: list) -> float:
+    """Seconds to step plain Gymnasium envs with the network's actions, nothing else in the loop."""
+    envs = SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(config.num_envs)],
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+    raw_obs, _ = envs.reset(seed=config.seed)
+    start = time.perf_counter()
+    with torch.inference_mode():
+        for _ in actions:
+            action, _, _ = agent.act(torch.from_numpy(raw_obs.astype("float32")))
+            raw_obs, *_ = envs.step(agent.to_env(action))
+    seconds = time.perf_counter() - start
+    envs.close()
+    return seconds
 
 
 def _bare_gradient_steps(agent, config: PPOConfig, observation_space, updates: int) -> float:
@@ -184,11 +205,11 @@ def print_breakdown(label: str, ours: dict[str, float], bare: dict[str, float]) 
     """Prints the two tables for one policy; returns ours / floor (of the medians, when given medians)."""
     print(f"\n{label}: one update, milliseconds (share of the update)")
     for part in PARTS:
-        print(f"  {part:<28} {ours[part]:9.1f}  ({ours[part] / ours['total']:6.1%})")
-    print(f"  {'total':<28} {ours['total']:9.1f}")
+        print(f"  {part:<34} {ours[part]:9.1f}  ({ours[part] / ours['total']:6.1%})")
+    print(f"  {'total':<34} {ours['total']:9.1f}")
     print(f"{label}: the floor, the same work in bare loops, milliseconds per update")
     for part, milliseconds in bare.items():
-        print(f"  {part:<28} {milliseconds:9.1f}")
+        print(f"  {part:<34} {milliseconds:9.1f}")
     ratio = ours["total"] / bare["total"]
-    print(f"  ours / floor                 {ratio:9.3f}")
+    print(f"  ours / floor                       {ratio:9.3f}")
     return ratio

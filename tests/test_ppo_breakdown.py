@@ -23,6 +23,7 @@ def test_every_part_of_an_update_is_timed_and_the_parts_add_up(policy):
 
 def test_floor_times_the_same_work_in_bare_loops():
     bare = floor(PPOConfig(policy="mlp", **TINY), updates=2)
-    assert set(bare) == {"env step alone", "rollout forwards alone", "gradient steps alone", "total"}
+    floor_parts = ("env step alone", "rollout forwards alone", "gradient steps alone")
+    assert set(bare) == {*floor_parts, "total", "(env step + forward, interleaved)"}
     assert all(milliseconds > 0 for milliseconds in bare.values())
-    assert bare["total"] == pytest.approx(sum(v for k, v in bare.items() if k != "total"))
+    assert bare["total"] == pytest.approx(sum(bare[part] for part in floor_parts))
