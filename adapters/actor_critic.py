@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from torch import nn
+from torch.nn import functional as F
 
 from ..latent_ode import LatentODEBlock
 from .distributions import ActionHead, action_head
@@ -37,10 +38,23 @@ def layer_init(layer: nn.Linear, gain: float = math.sqrt(2), bias: float = 0.0) 
     return layer
 
 
-def mlp(in_features: int, hidden: int, out_features: int, out_gain: float) -> nn.Sequential:
-    return nn.Sequential(layer_init(nn.Linear(in_features, hidden)), nn.Tanh(),
-                         layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
-                         layer_init(nn.Linear(hidden, out_features), gain=out_gain))
+class TanhMLP(nn.Sequential):
+    """Linear, tanh, linear, tanh, linear: an ``nn.Sequential`` (so its parameters and checkpoint keys are
+    the usual ``0.weight`` ... ``4.bias``) whose forward calls the functional ops directly. At PPO's sizes
+    a forward costs about as much in ``nn.Module`` dispatch (five child calls) as in arithmetic; the ops
+    are the same, so the results are bit-identical. Module hooks on the children are not run."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        first, _, second, _, last = self
+        x = torch.tanh(F.linear(x, first.weight, first.bias))
+        x = torch.tanh(F.linear(x, second.weight, second.bias))
+        return F.linear(x, last.weight, last.bias)
+
+
+def mlp(in_features: int, hidden: int, out_features: int, out_gain: float) -> TanhMLP:
+    return TanhMLP(layer_init(nn.Linear(in_features, hidden)), nn.Tanh(),
+                   layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+                   layer_init(nn.Linear(hidden, out_features), gain=out_gain))
 
 
 class ActorCritic(nn.Module):
