@@ -89,7 +89,7 @@ def breakdown(updates: int, rounds: int) -> int:
     return 0 if met else 1
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m node_rl.ppo_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=3, help="PPO updates (of 2048 steps) per run [default: 3]")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds [default: 3]")
@@ -97,7 +97,11 @@ def main(argv=None) -> int:
                         help="rk4 steps of the NODE policy's block [default: the PPO default]")
     parser.add_argument("--breakdown", action="store_true",
                         help="print where one update's time goes, for mlp and node (1 and 4 steps), and the floor")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     if args.breakdown:
         return breakdown(args.updates, args.rounds)
     try:
