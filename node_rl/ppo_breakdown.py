@@ -122,8 +122,7 @@ def floor(config: PPOConfig, updates: int) -> dict[str, float]:
     steps, num_envs = config.num_steps * updates, config.num_envs
     result = {}
 
-    envs = SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(num_envs)],
-                         autoreset_mode=AutoresetMode.SAME_STEP)
+    envs = _plain_envs(config)
     envs.action_space.seed(config.seed)
     actions = [envs.action_space.sample() for _ in range(steps)]  # drawn before the clock starts
     envs.reset(seed=config.seed)
@@ -152,10 +151,15 @@ def floor(config: PPOConfig, updates: int) -> dict[str, float]:
     return per_update
 
 
+def _plain_envs(config: PPOConfig) -> SyncVectorEnv:
+    """The run's environments as plain Gymnasium makes them: none of the trainer's wrappers."""
+    return SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(config.num_envs)],
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+
+
 def _bare_rollout(agent, config: PPOConfig, actions: list) -> float:
     """Seconds to step plain Gymnasium envs with the network's actions, nothing else in the loop."""
-    envs = SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(config.num_envs)],
-                         autoreset_mode=AutoresetMode.SAME_STEP)
+    envs = _plain_envs(config)
     raw_obs, _ = envs.reset(seed=config.seed)
     start = time.perf_counter()
     with torch.inference_mode():

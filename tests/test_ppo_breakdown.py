@@ -14,9 +14,9 @@ def test_every_part_of_an_update_is_timed_and_the_parts_add_up(policy):
     parts = trainer_breakdown(PPOConfig(policy=policy, solver="rk4", **TINY), updates=2)
     assert set(parts) == {*PARTS, "total"}
     # Each wrapper reached the call it times: a part that was never called would read 0.
-    for part in ("env step", "obs + reward normalization", "rollout forward", "GAE", "minibatch forward/backward",
-                 "optimizer step", "logging", "checkpoint"):
-        assert parts[part] > 0, part
+    for part in PARTS:
+        if part != "trainer, the rest":  # the remainder, checked below
+            assert parts[part] > 0, part
     assert sum(parts[part] for part in PARTS) == pytest.approx(parts["total"])
     assert parts["trainer, the rest"] > -1e-6 * parts["total"]  # the wrapped parts never exceed the whole
 
