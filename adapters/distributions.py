@@ -137,8 +137,10 @@ class DiagGaussianHead(ActionHead):
         return params
 
     def to_env(self, action):
-        values = np.clip(action.detach().cpu().numpy().reshape(action.shape[0], -1).astype(np.float64),
-                         self.low, self.high)
+        values = action.detach().cpu().numpy().reshape(action.shape[0], -1).astype(np.float64)
+        # np.clip's bits, in place, without its Python wrapper (which costs more than the clipping, every step).
+        np.maximum(values, self.low, out=values)
+        np.minimum(values, self.high, out=values)
         if self.integer_actions:
             values = np.rint(values)
         return values.reshape(action.shape[0], *self.shape).astype(self.dtype)

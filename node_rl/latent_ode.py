@@ -46,6 +46,20 @@ class TimeDependentField(nn.Module):
         return F.linear(torch.tanh(hidden), outer["weight"], outer["bias"])
 
 
+class LinearTanh(nn.Sequential):
+    """``tanh(W x + b)``: an ``nn.Sequential`` of ``nn.Linear`` and ``nn.Tanh`` (its parameters and checkpoint
+    keys are ``0.weight``, ``0.bias``) whose forward calls the functional ops itself. Each ``nn.Module`` call
+    costs about 3 us, as much as the linear layer at a rollout's batch of one; the ops, and so the results,
+    are the same. Module hooks on the two children are not run."""
+
+    def __init__(self, in_features: int, out_features: int):
+        super().__init__(nn.Linear(in_features, out_features), nn.Tanh())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        linear = self._modules["0"]._parameters
+        return torch.tanh(F.linear(x, linear["weight"], linear["bias"]))
+
+
 def _has_hooks(module: nn.Module) -> bool:
     """Whether calling ``module`` would run hooks (its own or global ones), as ``Module.__call__`` checks."""
     from torch.nn.modules import module as module_impl
@@ -137,9 +151,9 @@ class LatentODEBlock(nn.Module):
         check_step_controls(info, step_size, options)
         check_adjoint(info, adjoint, nn.Module(), None)
         self._config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
-        self.encoder = nn.Sequential(nn.Linear(in_features, latent_dim), nn.Tanh())
+        self.encoder = LinearTanh(in_features, latent_dim)
         self.field = TimeDependentField(latent_dim, hidden)
-        self.decoder = nn.Sequential(nn.Linear(latent_dim, out_features), nn.Tanh())
+        self.decoder = LinearTanh(latent_dim, out_features)
         self.reconstruction = nn.Linear(latent_dim, in_features) if reconstruction else None
         self._restore_runtime_state()
 

@@ -39,6 +39,7 @@ from .ppo import session as session_module
 from .ppo.checks import build_agent, checked, resolve_device
 from .ppo.run_folder import RunFolder
 from .ppo.session import TrainingSession, make_optimizer
+from .ppo.update import clip_gradients
 
 # The rows of the breakdown, in the order of one iteration.
 PARTS = ("env step", "obs + reward normalization", "rollout forward", "GAE", "minibatch forward/backward",
@@ -173,7 +174,8 @@ def _bare_rollout(agent, config: PPOConfig, actions: list) -> float:
 
 def _bare_gradient_steps(agent, config: PPOConfig, observation_space, updates: int) -> float:
     """Seconds for the update's minibatch steps with nothing around them: no diagnostics, no finite checks,
-    no host syncs (deliberately its own few lines: update.py's loss carries all three)."""
+    no host syncs (deliberately its own few lines: update.py's loss carries all three). The gradient
+    bookkeeping is the trainer's own (``clip_gradients``, gradients set to None): the floor is no slower than we are."""
     optimizer = make_optimizer(agent, config.learning_rate)
     batch = config.num_steps * config.num_envs
     obs = torch.randn(batch, observation_space.shape[0])
@@ -193,9 +195,10 @@ def _bare_gradient_steps(agent, config: PPOConfig, observation_space, updates: i
                                     -advantage * ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)).mean()
             value_loss = 0.5 * ((value - returns[index]) ** 2).mean()
             loss = policy_loss - config.ent_coef * entropy.mean() + config.vf_coef * value_loss
-            optimizer.zero_grad(set_to_none=True)
+            for parameter in parameters:
+                parameter.grad = None
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, config.max_grad_norm)
+            clip_gradients(parameters, config.max_grad_norm)
             optimizer.step()
     return time.perf_counter() - start
 

@@ -12,6 +12,14 @@ from __future__ import annotations
 import numpy as np
 
 
+def clip_to_float32(values: np.ndarray, bound: float) -> np.ndarray:
+    """``np.clip(values, -bound, bound)`` as float32, clipping in place (``values`` is a fresh array). The two
+    ufuncs give np.clip's bits (nan stays nan) without its Python wrapper, which costs more here than the work."""
+    np.maximum(values, -bound, out=values)
+    np.minimum(values, bound, out=values)
+    return values.astype(np.float32)
+
+
 class RunningMeanStd:
     """Mean and variance of everything seen so far, merged batch by batch (Chan et al.'s parallel update)."""
 
@@ -23,12 +31,20 @@ class RunningMeanStd:
     def update(self, batch: np.ndarray) -> None:
         batch = np.asarray(batch, np.float64)
         batch_count = batch.shape[0]
+        total = self.count + batch_count
+        if batch_count == 1:
+            # One env, updated every step: the batch's mean is its row and its variance 0, so the general
+            # formula below reduces to these few ops (the same bits, at half the cost).
+            delta = batch[0] - self.mean
+            self.mean = self.mean + delta / total
+            self.var = (self.var * self.count + delta ** 2 * self.count / total) / total
+            self.count = total
+            return
         # What batch.mean(0) and batch.var(0) compute, without their wrappers' overhead (this runs every step).
         batch_mean = batch.sum(axis=0) / batch_count
         deviation = batch - batch_mean
         batch_var = (deviation * deviation).sum(axis=0) / batch_count
         delta = batch_mean - self.mean
-        total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
         correction = delta ** 2 * self.count * batch_count / total
         self.var = (self.var * self.count + batch_var * batch_count + correction) / total
@@ -55,7 +71,7 @@ class ObservationNormalizer:
         if update:
             self.stats.update(obs)
         normalized = (obs - self.stats.mean) / np.sqrt(self.stats.var + self.epsilon)
-        return np.clip(normalized, -self.clip, self.clip).astype(np.float32)
+        return clip_to_float32(normalized, self.clip)
 
     def state_dict(self) -> dict:
         return self.stats.state_dict()
@@ -83,7 +99,7 @@ class RewardScaler:
         self.stats.update(self.discounted_return)
         self.discounted_return[episode_end] = 0.0
         scaled = reward / np.sqrt(self.stats.var + self.epsilon)
-        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
+        return clip_to_float32(scaled, self.clip)
 
     def state_dict(self) -> dict:
         return {"stats": self.stats.state_dict(), "discounted_return": self.discounted_return.copy()}
