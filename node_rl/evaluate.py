@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser, write_error
-from .ppo.checks import build_agent, check_checkpoint_fits, checkpoint_must_fit, resolve_device
+from .ppo.agent import build_agent
+from .ppo.checks import check_checkpoint_fits, checkpoint_must_fit, resolve_device
 from .ppo.envs import check_env_id, make_env, spaces_of
 from .ppo.normalization import ObservationNormalizer
 from .ppo.run_folder import RunFolder

@@ -34,11 +34,11 @@ import gymnasium as gym
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from .ppo import PPOConfig
-from .ppo import session as session_module
-from .ppo.checks import build_agent, checked, resolve_device
-from .ppo.run_folder import RunFolder
-from .ppo.session import TrainingSession, make_optimizer
+from .ppo import PPOConfig, train
+from .ppo import loop as loop_module
+from .ppo.agent import build_agent, make_optimizer
+from .ppo.checks import checked
+from .ppo.session import TrainingSession
 from .ppo.update import clip_gradients
 
 # The rows of the breakdown, in the order of one iteration.
@@ -64,14 +64,14 @@ class Stopwatch:
 
 @contextlib.contextmanager
 def _update_timed(watch: Stopwatch) -> Iterator[None]:
-    """The session calls ``ppo_update`` by its module-level name: swapped for a timed one while the
+    """The loop calls ``ppo_update`` by its module-level name: swapped for a timed one while the
     benchmark runs, and put back after (the benchmark's own process only)."""
-    original = session_module.ppo_update
-    session_module.ppo_update = watch.timed("update, whole", original)
+    original = loop_module.ppo_update
+    loop_module.ppo_update = watch.timed("update, whole", original)
     try:
         yield
     finally:
-        session_module.ppo_update = original
+        loop_module.ppo_update = original
 
 
 def _instrument(session: TrainingSession, watch: Stopwatch) -> None:
@@ -85,29 +85,27 @@ def _instrument(session: TrainingSession, watch: Stopwatch) -> None:
     session.buffer.advantages = watch.timed("GAE", session.buffer.advantages)
     session.optimizer.step = watch.timed("optimizer step", session.optimizer.step)
     session.writer.add_scalar = watch.timed("logging", session.writer.add_scalar)
-    session._checkpoint = watch.timed("checkpoint", session._checkpoint)
+    session.checkpoint = watch.timed("checkpoint", session.checkpoint)
 
 
 def trainer_breakdown(config: PPOConfig, updates: int) -> dict[str, float]:
     """Milliseconds per update of each part of ``PARTS``, and ``"total"``, over ``updates`` updates."""
-    config, observation_space, action_space = checked(config)
-    watch = Stopwatch()
-    with tempfile.TemporaryDirectory() as scratch:
-        folder = RunFolder(Path(scratch) / "run")
-        config = dataclasses.replace(config, run_dir=str(folder.path))
-        torch.set_num_threads(config.torch_threads)
-        with folder.locked():
-            folder.create(config)
-            session = TrainingSession(config, resolve_device(config.device), folder, observation_space, action_space)
-            try:
-                session.start()
-                _instrument(session, watch)
-                with _update_timed(watch):
-                    start = time.perf_counter()
-                    session.run(stop_after_iterations=updates)
-                    total = time.perf_counter() - start
-            finally:
-                session.close()
+    watch, clock = Stopwatch(), {}
+
+    def instrument(session: TrainingSession) -> None:
+        _instrument(session, watch)
+        closing = session.close  # the loop's end: what follows (closing the envs and the log) is not timed
+
+        def close():
+            clock["end"] = time.perf_counter()
+            closing()
+        session.close = close
+        clock["start"] = time.perf_counter()
+
+    with tempfile.TemporaryDirectory() as scratch, _update_timed(watch):
+        train(dataclasses.replace(config, run_dir=str(Path(scratch) / "run")), stop_after_iterations=updates,
+              on_session=instrument)
+    total = clock["end"] - clock["start"]
     seconds = dict(watch.seconds)
     seconds["minibatch forward/backward"] = seconds.pop("update, whole") - seconds.get("optimizer step", 0.0)
     seconds["trainer, the rest"] = total - sum(seconds.values())

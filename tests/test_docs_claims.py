@@ -15,14 +15,16 @@ ADAPTERS_GUIDE = (REPO / "docs" / "adapters.md").read_text()
 
 
 def test_the_file_named_as_holding_the_ppo_loop_holds_it():
-    named = re.search(r"loop reads top to bottom in `(\w+)\.run`.*?in\s+`([\w/]+\.py)`", PPO_GUIDE, re.S)
+    named = re.search(r"loop reads top to bottom in\s+`([\w/]+\.py)`", PPO_GUIDE)
     assert named, "docs/ppo.md must say where the loop reads top to bottom"
-    class_name, path = named.groups()
-    source = (REPO / path).read_text()
-    assert f"class {class_name}" in source and "def run(" in source
-    # the loop's steps, in this file: rollout, advantages, update, checkpoint
-    for step in ("self.collector.collect(", "self.buffer.advantages(", "ppo_update(", "self._checkpoint()"):
-        assert step in source, step
+    source = (REPO / named.group(1)).read_text()
+    assert "def iteration(" in source and "def run(" in source
+    # an iteration's steps, in this order, one call each: rollout, advantages, update, log; then the checkpoint
+    steps = ("session.collector.collect(", "buffer.advantages(", "ppo_update(", "session.log_update(",
+             "session.checkpoint()")
+    places = [source.find(step) for step in steps]
+    assert -1 not in places and places == sorted(places), dict(zip(steps, places))
+    assert len(source.splitlines()) <= 90  # the whole loop fits on a screen or two, as CleanRL's does
 
 
 def test_ppo_trains_a_reconstruction_term_only_where_the_guide_says_so():

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..adapters import ActorCritic
+from .agent import build_agent
 from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
 from .envs import check_env_id, default_preset, spaces_of
 from .errors import BadRequest
@@ -127,13 +127,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise BadRequest("--device cuda was asked for but torch sees no CUDA device; use --device cpu or auto")
     return torch.device(name)
-
-
-def build_agent(config: PPOConfig, observation_space, action_space) -> ActorCritic:
-    return ActorCritic.from_spaces(
-        observation_space, action_space, torso=config.policy, hidden=config.hidden, latent_dim=config.latent_dim,
-        ode_hidden=config.ode_hidden, method=config.solver, steps=config.ode_steps, t1=config.ode_t1,
-        adjoint=config.adjoint, rtol=config.rtol, atol=config.atol, shared=not config.separate_torsos)
 
 
 def checked(config: PPOConfig, explicit=None):

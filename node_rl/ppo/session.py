@@ -1,9 +1,9 @@
-"""``TrainingSession``: everything one training process holds, and the PPO loop over it.
+"""``TrainingSession``: everything one training process holds (the loop over it is ``loop.py``).
 
-Each iteration collects ``num_steps`` steps from ``num_envs`` environments, computes
-GAE advantages, runs the PPO update and logs to the run folder, as CleanRL's loop
-does. ``state_dict``/``load_state_dict`` are the checkpoint: the two sit side by
-side so that whatever is saved is also restored.
+The networks and optimizer, the environments, the normalization and episode statistics,
+the rollout buffer and collector, the TensorBoard log and the clocks. ``state_dict`` and
+``load_state_dict`` are the checkpoint: the two sit side by side so that whatever is
+saved is also restored.
 """
 
 from __future__ import annotations
@@ -16,29 +16,16 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..solvers import SolverError
+from .agent import build_agent, make_optimizer
 from .checkpoint import restore_rng_state, rng_state, save_checkpoint
-from .checks import build_agent, checkpoint_must_fit
-from .collect import NonFiniteData, RolloutCollector
+from .checks import checkpoint_must_fit
+from .collect import RolloutCollector
 from .config import PPOConfig
 from .envs import make_vector_env
 from .episodes import EpisodeTracker
-from .errors import TrainingStopped
-from .interrupt import StopRequests
 from .normalization import ObservationNormalizer, RewardScaler
-from .progress import Progress
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
-from .update import NonFiniteLoss, ppo_update
-
-
-def make_optimizer(agent: torch.nn.Module, learning_rate: float) -> torch.optim.Optimizer:
-    """Adam with eps 1e-5 (as in the PPO paper's code). The fused kernel updates every parameter in one
-    call: on CPU a step costs about a quarter of the per-parameter loop's, a large share of a minibatch."""
-    try:
-        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5, fused=True)
-    except (RuntimeError, TypeError):  # a device or dtype without the fused kernel
-        return torch.optim.Adam(agent.parameters(), lr=learning_rate, eps=1e-5)
 
 
 class TrainingSession:
@@ -134,7 +121,7 @@ class TrainingSession:
             "run_dir": str(self.folder.path),
         }
 
-    def _checkpoint(self) -> None:
+    def checkpoint(self) -> None:
         save_checkpoint(self.folder.checkpoint, self.state_dict())
         self.checkpointed_iteration = self.iteration
         self._saved_summary = self.summary()
@@ -153,7 +140,7 @@ class TrainingSession:
         self.writer.add_scalar("charts/episodic_return", episode_return, step)
         self.writer.add_scalar("charts/episodic_length", length, step)
 
-    def _log_update(self, losses: dict, rollout_nfe: float) -> None:
+    def log_update(self, losses: dict, rollout_nfe: float) -> None:
         step = self.global_step
         self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
         for tag, value in losses.items():
@@ -164,58 +151,14 @@ class TrainingSession:
             self.ode_nfe = rollout_nfe
             self.writer.add_scalar("ode/nfe", rollout_nfe, step)
 
-    # -- the loop --------------------------------------------------------------------------
-
-    def _one_update(self) -> None:
-        config, agent = self.config, self.agent
-        if config.anneal_lr:  # over the run's current budget (extending a run stretches the schedule)
-            fraction = 1.0 - self.iteration / config.num_iterations
-            self.optimizer.param_groups[0]["lr"] = fraction * config.learning_rate
-        self.global_step, rollout_nfe = self.collector.collect(self.buffer, self.global_step)
-        with torch.no_grad():
-            last_value = agent.get_value(self.collector.obs)
-        advantages, returns = self.buffer.advantages(last_value, config.gamma, config.gae_lambda)
-        obs, actions, log_probs, values = self.buffer.flat()
-        losses = ppo_update(agent, self.optimizer, obs, actions, log_probs, values, advantages.reshape(-1),
-                            returns.reshape(-1), config)
-        self.iteration += 1
-        self._log_update(losses, rollout_nfe)
-
-    def run(self, stop_after_iterations: Optional[int] = None) -> dict:
-        """Trains to the budget, or until a stop request; returns the summary."""
-        config = self.config
-        progress = Progress(config.num_iterations * config.batch_size, config.progress)
-        try:
-            with StopRequests() as stop:
-                while self.iteration < config.num_iterations:
-                    self._one_update()
-                    last = self.iteration == config.num_iterations
-                    progress.update(self.global_step, self.episodes.mean_return, self.sps(), final=last)
-                    stopping = stop.requested or self.iteration == stop_after_iterations
-                    if last or stopping or self.iteration % config.checkpoint_every == 0:
-                        self._checkpoint()
-                    if stopping and not last:
-                        self.status = "interrupted"
-                        break
-                else:
-                    self.status = "finished"
-        except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
-            self.status = "interrupted"
-            raise
-        except (NonFiniteLoss, NonFiniteData, SolverError) as error:
-            self.status = "diverged"
-            kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
-                    if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
-            self.stop_reason = (f"training stopped at update {self.iteration + 1} (which began after step "
-                                f"{self.global_step:,}): {error}")
-            raise TrainingStopped(f"{self.stop_reason}; {kept}") from error
-        except BaseException as error:
-            self.status = "failed"
-            self.stop_reason = f"{type(error).__name__}: {error}"
-            raise
-        finally:
-            self.folder.write_summary(self.final_summary())
-        return self.final_summary()
+    def record_divergence(self, error: Exception) -> str:
+        """Records why training diverged (summary.json's reason); returns the message, which names the last
+        good checkpoint."""
+        kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
+                if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
+        self.stop_reason = (f"training stopped at update {self.iteration + 1} (which began after step "
+                            f"{self.global_step:,}): {error}")
+        return f"{self.stop_reason}; {kept}"
 
     def close(self) -> None:
         if self.writer is not None:

@@ -1,4 +1,5 @@
-"""``train(config)``: checks the request, prepares the run folder, and runs a ``TrainingSession``.
+"""``train(config)``: checks the request, prepares the run folder, and runs the loop (``loop.py``) over a
+``TrainingSession``.
 
 A checkpoint (model, optimizer, normalization statistics, RNG states, environment
 replay state, step count) is written every ``checkpoint_every`` updates and at the
@@ -9,21 +10,24 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
+from . import loop
+from .agent import make_optimizer
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .collect import NonFiniteData
 from .config import PPOConfig
 from .errors import BadRequest, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
-from .session import TrainingSession, make_optimizer
+from .session import TrainingSession
 
 __all__ = ["BadRequest", "TrainingStopped", "make_optimizer", "train"]
 
 
-def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None) -> dict:
+def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None,
+          on_session: Optional[Callable[[TrainingSession], None]] = None) -> dict:
     """Trains as ``config`` says and returns the summary (also written to ``summary.json``).
 
     ``config.resume`` continues the run in that folder; build such a config with
@@ -31,7 +35,8 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
     with a checkpoint, as an interruption would (the run can be resumed to its budget).
     ``explicit`` names the settings the user gave (the command line passes its flags); one that the
     run would ignore (``--solver`` with ``--policy mlp``, say) is refused. By default, the settings that
-    differ from their defaults.
+    differ from their defaults. ``on_session`` is called with the session once it is ready, just before its
+    first update (``node_rl.ppo_breakdown`` times the session's parts this way).
     Raises ``BadRequest`` (a ValueError) before anything starts, and ``TrainingStopped``
     when training diverges.
     """
@@ -46,17 +51,18 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
             check_checkpoint_fits(config, state, folder)
             config, observation_space, action_space = checked(config, explicit)
             check_budget_covers(config, state)
-            return _train_in(folder, config, observation_space, action_space, state, stop_after_iterations)
+            return _train_in(folder, config, observation_space, action_space, state, stop_after_iterations,
+                             on_session)
     config, observation_space, action_space = checked(config, explicit)
     folder = RunFolder.claim_new(default_run_dir(config)) if config.run_dir is None else RunFolder(config.run_dir)
     config = dataclasses.replace(config, run_dir=str(folder.path))
     with folder.locked():
         folder.create(config)
-        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations)
+        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
 
 
 def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, state: Optional[dict],
-              stop_after_iterations: Optional[int]) -> dict:
+              stop_after_iterations: Optional[int], on_session: Optional[Callable]) -> dict:
     """Runs a session in a folder this process holds; ``state`` is the checkpoint a resume continues."""
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
@@ -72,6 +78,8 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
             session.status, session.stop_reason = "diverged", f"training could not start: {error}"
             folder.write_summary(session.summary())
             raise TrainingStopped(session.stop_reason) from error
-        return session.run(stop_after_iterations)
+        if on_session is not None:
+            on_session(session)
+        return loop.run(session, stop_after_iterations)
     finally:
         session.close()

@@ -1,0 +1,76 @@
+"""The PPO loop, top to bottom: collect -> GAE -> update -> log, then a checkpoint now and then.
+
+Each step is one call into the module that holds it, as in CleanRL's single-file loop:
+
+- ``collect.py``: acting, stepping the environments, normalizing, bootstrapping truncations;
+- ``rollout.py``: the rollout buffer and its GAE advantages;
+- ``update.py``: PPO's epochs of shuffled minibatches;
+- ``session.py``: what a run holds (networks, environments, statistics, its log and checkpoint).
+
+``run`` also says how each kind of stop is recorded: a Ctrl-C or ``stop_after_iterations`` ends
+with a checkpoint, a diverged update keeps the last good one, and ``summary.json`` always agrees
+with the checkpoint it sits beside.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from ..solvers import SolverError
+from .collect import NonFiniteData
+from .errors import TrainingStopped
+from .interrupt import StopRequests
+from .progress import Progress
+from .session import TrainingSession
+from .update import NonFiniteLoss, ppo_update
+
+
+def iteration(session: TrainingSession) -> None:
+    """One PPO iteration: a rollout, its advantages, the update, the log."""
+    config, agent, buffer = session.config, session.agent, session.buffer
+    if config.anneal_lr:  # over the run's current budget (extending a run stretches the schedule)
+        fraction = 1.0 - session.iteration / config.num_iterations
+        session.optimizer.param_groups[0]["lr"] = fraction * config.learning_rate
+
+    session.global_step, rollout_nfe = session.collector.collect(buffer, session.global_step)
+    with torch.no_grad():
+        last_value = agent.get_value(session.collector.obs)
+    advantages, returns = buffer.advantages(last_value, config.gamma, config.gae_lambda)
+    losses = ppo_update(agent, session.optimizer, *buffer.flat(), advantages.reshape(-1), returns.reshape(-1), config)
+
+    session.iteration += 1
+    session.log_update(losses, rollout_nfe)
+
+
+def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -> dict:
+    """Trains to the budget, or until a stop request; returns the summary."""
+    config = session.config
+    progress = Progress(config.num_iterations * config.batch_size, config.progress)
+    try:
+        with StopRequests() as stop:
+            while session.iteration < config.num_iterations:
+                iteration(session)
+                last = session.iteration == config.num_iterations
+                progress.update(session.global_step, session.episodes.mean_return, session.sps(), final=last)
+                stopping = stop.requested or session.iteration == stop_after_iterations
+                if last or stopping or session.iteration % config.checkpoint_every == 0:
+                    session.checkpoint()
+                if stopping and not last:
+                    session.status = "interrupted"
+                    break
+            else:
+                session.status = "finished"
+    except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
+        session.status = "interrupted"
+        raise
+    except (NonFiniteLoss, NonFiniteData, SolverError) as error:
+        session.status = "diverged"
+        raise TrainingStopped(session.record_divergence(error)) from error
+    except BaseException as error:
+        session.status, session.stop_reason = "failed", f"{type(error).__name__}: {error}"
+        raise
+    finally:
+        session.folder.write_summary(session.final_summary())
+    return session.final_summary()
