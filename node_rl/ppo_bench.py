@@ -4,18 +4,23 @@ On HalfCheetah-v5 with CleanRL's MuJoCo hyperparameters (1 env, 2048 steps per
 update, 10 epochs of 32 minibatches, observation normalization and reward
 scaling), one CPU thread each, it trains in turn, for the same number of steps:
 
-- our PPO with the MLP policy,
+- our PPO with the MLP policy, as it runs by default and with ``--compile``;
 - Stable-Baselines3's PPO with the same settings and network (VecNormalize for the
-  normalization; needs ``pip install 'node-rl[sb3]'``),
-- our NODE-PPO (rk4, the default block).
+  normalization; needs ``pip install 'node-rl[sb3]'``);
+- our NODE-PPO (rk4, the default block) with 1 and with 4 solver steps.
 
 The runs are interleaved over ``--rounds`` rounds and each ratio is the median of
-the per-round ratios, so a slow spell on a shared machine hits all three. It prints
+the per-round ratios, so a slow spell on a shared machine hits all of them. It prints
 
-    SPS ours / SPS SB3            target >= 1.5
-    delta_time NODE vs MLP        (T_node - T_mlp) / T_mlp, target <= 0.3
+    SPS ours / SPS SB3 (mlp)          target >= 2.0
+    delta_time node-rk4 vs mlp        (T_node - T_mlp) / T_mlp, target <= 0.15
+    delta_time node-rk4, 4 steps      target <= 0.5
 
-and exits 1 when a target is missed. Setup (building envs and networks) is not timed.
+and exits 1 when a target is missed. Setup (building envs and networks) is not timed, nor is
+``--compile``'s compiling: a first, untimed run compiles (its time is printed).
+
+``--scaling`` instead prints SPS with 1 and 8 envs, sync and async, ours and SB3's side by side
+(the batch stays 2048 steps: 8 envs take 256 steps each).
 
 ``--breakdown`` instead prints where one update's time goes and the floor under it, for mlp and
 node-rk4 with 1 and 4 steps (``node_rl/ppo_breakdown.py``), with the target ours / floor <= 1.3
@@ -37,55 +42,125 @@ from .ppo import PPOConfig, train
 from .ppo_breakdown import floor, median_parts, print_breakdown, trainer_breakdown
 
 ENV_ID = "HalfCheetah-v5"
-SPS_TARGET = 1.5
-DELTA_TIME_TARGET = 0.3
+BATCH = 2048  # steps per update, as CleanRL's MuJoCo settings have it
+SPS_TARGET = 2.0
+DELTA_TIME_TARGET = 0.15
+DELTA_TIME_4_STEPS_TARGET = 0.5
 FLOOR_TARGET = 1.3
 
 
-def ours(policy: str, steps: int, folder: Path, ode_steps=None) -> float:
+def _config(policy: str, steps: int, ode_steps=None, num_envs: int = 1, vector: str = "sync",
+            compile: bool = False, run_dir=None) -> PPOConfig:
+    return PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, total_timesteps=steps,
+                     preset="mujoco", num_envs=num_envs, num_steps=BATCH // num_envs, vector=vector,
+                     compile=compile, progress=False, checkpoint_every=10_000, torch_threads=1,
+                     run_dir=None if run_dir is None else str(run_dir))
+
+
+def ours(folder: Path, policy: str, steps: int, **settings) -> float:
     """Seconds our PPO took to train ``steps`` steps (its own elapsed time, setup excluded)."""
-    summary = train(PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, total_timesteps=steps,
-                              preset="mujoco", progress=False, checkpoint_every=10_000,
-                              run_dir=str(folder / f"{policy}-{time.monotonic_ns()}")))
-    return summary["elapsed_s"]
+    run_dir = folder / f"{policy}-{time.monotonic_ns()}"
+    return train(_config(policy, steps, run_dir=run_dir, **settings))["elapsed_s"]
 
 
-def stable_baselines(steps: int) -> float:
+def stable_baselines(steps: int, num_envs: int = 1, vector: str = "sync") -> float:
     import gymnasium as gym
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-    env = VecNormalize(DummyVecEnv([lambda: gym.make(ENV_ID)]), gamma=0.99)
+    vector_env = SubprocVecEnv if vector == "async" else DummyVecEnv
+    env = VecNormalize(vector_env([lambda: gym.make(ENV_ID)] * num_envs), gamma=0.99)
     # The same algorithm as ours: linear learning-rate decay, clipped value loss.
-    model = PPO("MlpPolicy", env, learning_rate=lambda remaining: 3e-4 * remaining, n_steps=2048, batch_size=64,
-                n_epochs=10, gamma=0.99, gae_lambda=0.95, clip_range=0.2, clip_range_vf=0.2, ent_coef=0.0,
-                vf_coef=0.5, max_grad_norm=0.5, device="cpu",
+    model = PPO("MlpPolicy", env, learning_rate=lambda remaining: 3e-4 * remaining, n_steps=BATCH // num_envs,
+                batch_size=64, n_epochs=10, gamma=0.99, gae_lambda=0.95, clip_range=0.2, clip_range_vf=0.2,
+                ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, device="cpu",
                 policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh), seed=1)
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
     seconds = time.perf_counter() - start
     env.close()
+    torch.set_num_threads(1)  # SB3 sets its own thread count; ours runs with one
     return seconds
+
+
+def _verdict(met: bool) -> str:
+    return "met" if met else "NOT MET"
+
+
+def speed(updates: int, rounds: int) -> int:
+    """The SPS ratio against SB3 and NODE-PPO's delta_time, interleaved over ``rounds`` rounds."""
+    steps = BATCH * updates
+    sps_ratios, compiled_ratios, delta_times, delta_times_4 = [], [], [], []
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = Path(scratch)
+        start = time.perf_counter()
+        ours(folder, "mlp", BATCH, compile=True)  # compiles (once per process): not timed below
+        print(f"--compile: the first run (compiling, one update) took {time.perf_counter() - start:.1f} s",
+              flush=True)
+        for round_ in range(1, rounds + 1):
+            mlp_s = ours(folder, "mlp", steps)
+            compiled_s = ours(folder, "mlp", steps, compile=True)
+            sb3_s = stable_baselines(steps)
+            node_s = ours(folder, "node", steps, ode_steps=1)
+            node4_s = ours(folder, "node", steps, ode_steps=4)
+            sps_ratios.append(sb3_s / mlp_s)
+            compiled_ratios.append(sb3_s / compiled_s)
+            delta_times.append((node_s - mlp_s) / mlp_s)
+            delta_times_4.append((node4_s - mlp_s) / mlp_s)
+            print(f"round {round_}: {steps} steps each; SPS ours mlp {steps / mlp_s:,.0f}, "
+                  f"--compile {steps / compiled_s:,.0f}, SB3 {steps / sb3_s:,.0f}, "
+                  f"node-rk4 {steps / node_s:,.0f}, 4 steps {steps / node4_s:,.0f}", flush=True)
+    sps, compiled = statistics.median(sps_ratios), statistics.median(compiled_ratios)
+    delta, delta_4 = statistics.median(delta_times), statistics.median(delta_times_4)
+    print(f"SPS ours / SPS SB3 (mlp):            {sps:.3f}   target >= {SPS_TARGET}: {_verdict(sps >= SPS_TARGET)}")
+    print(f"SPS ours --compile / SPS SB3 (mlp):  {compiled:.3f}   target >= {SPS_TARGET}: "
+          f"{_verdict(compiled >= SPS_TARGET)}")
+    print(f"delta_time node-rk4 vs mlp:          {delta:.3f}   target <= {DELTA_TIME_TARGET}: "
+          f"{_verdict(delta <= DELTA_TIME_TARGET)}")
+    print(f"delta_time node-rk4 (4 steps):       {delta_4:.3f}   target <= {DELTA_TIME_4_STEPS_TARGET}: "
+          f"{_verdict(delta_4 <= DELTA_TIME_4_STEPS_TARGET)}")
+    met = max(sps, compiled) >= SPS_TARGET and delta <= DELTA_TIME_TARGET and delta_4 <= DELTA_TIME_4_STEPS_TARGET
+    return 0 if met else 1
+
+
+SCALING = ((1, "sync"), (8, "sync"), (8, "async"))
+
+
+def scaling(updates: int, rounds: int) -> int:
+    """SPS of ours and SB3 with 1 and 8 envs, sync and async (median over rounds)."""
+    steps = BATCH * updates
+    sps = {(n, vector, who): [] for n, vector in SCALING for who in ("ours", "sb3")}
+    with tempfile.TemporaryDirectory() as scratch:
+        for round_ in range(1, rounds + 1):
+            for num_envs, vector in SCALING:
+                sps[num_envs, vector, "ours"].append(
+                    steps / ours(Path(scratch), "mlp", steps, num_envs=num_envs, vector=vector))
+                sps[num_envs, vector, "sb3"].append(steps / stable_baselines(steps, num_envs, vector))
+            print(f"round {round_} of {rounds} done", flush=True)
+    print(f"\nHalfCheetah-v5, mlp, {steps} steps a run, batch {BATCH}; SPS, median of {rounds} rounds")
+    print(f"  {'envs':>4}  {'vector':<6}  {'ours':>7}  {'SB3':>7}  ours / SB3")
+    for num_envs, vector in SCALING:
+        mine, theirs = (statistics.median(sps[num_envs, vector, who]) for who in ("ours", "sb3"))
+        print(f"  {num_envs:>4}  {vector:<6}  {mine:7,.0f}  {theirs:7,.0f}  {mine / theirs:9.2f}")
+    return 0
 
 
 def breakdown(updates: int, rounds: int) -> int:
     """The breakdown and floor of each policy, interleaved over ``rounds`` rounds (each figure the median over
     rounds); exits 1 when mlp's ours / floor misses its target."""
     policies = {"mlp": ("mlp", None), "node-rk4, 1 step": ("node", 1), "node-rk4, 4 steps": ("node", 4)}
-    ours, bare = {label: [] for label in policies}, {label: [] for label in policies}
+    ours_parts, bare = {label: [] for label in policies}, {label: [] for label in policies}
     for round_ in range(1, rounds + 1):
         for label, (policy, ode_steps) in policies.items():
-            config = PPOConfig(env_id=ENV_ID, policy=policy, solver="rk4", ode_steps=ode_steps, preset="mujoco",
-                               total_timesteps=2048 * updates, progress=False, torch_threads=1)
-            ours[label].append(trainer_breakdown(config, updates))
+            config = _config(policy, BATCH * updates, ode_steps=ode_steps)
+            ours_parts[label].append(trainer_breakdown(config, updates))
             bare[label].append(floor(config, updates))
         print(f"round {round_} of {rounds} done", flush=True)
-    ratios = {label: print_breakdown(f"{label} (median of {rounds} rounds)", median_parts(ours[label]),
+    ratios = {label: print_breakdown(f"{label} (median of {rounds} rounds)", median_parts(ours_parts[label]),
                                      median_parts(bare[label]))
               for label in policies}
     met = ratios["mlp"] <= FLOOR_TARGET
-    print(f"\nours / floor (mlp):            {ratios['mlp']:.3f}   target <= {FLOOR_TARGET}: "
-          f"{'met' if met else 'NOT MET'}")
+    print(f"\nours / floor (mlp):            {ratios['mlp']:.3f}   target <= {FLOOR_TARGET}: {_verdict(met)}")
     return 0 if met else 1
 
 
@@ -93,10 +168,11 @@ def parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m node_rl.ppo_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--updates", type=int, default=3, help="PPO updates (of 2048 steps) per run [default: 3]")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds [default: 3]")
-    parser.add_argument("--ode-steps", type=int, default=None,
-                        help="rk4 steps of the NODE policy's block [default: the PPO default]")
-    parser.add_argument("--breakdown", action="store_true",
-                        help="print where one update's time goes, for mlp and node (1 and 4 steps), and the floor")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--breakdown", action="store_true",
+                      help="print where one update's time goes, for mlp and node (1 and 4 steps), and the floor")
+    mode.add_argument("--scaling", action="store_true",
+                      help="print SPS with 1 and 8 envs, sync and async, ours and SB3's (needs [sb3])")
     return parser
 
 
@@ -110,25 +186,7 @@ def main(argv=None) -> int:
         sys.stderr.write("this benchmark compares with Stable-Baselines3: pip install 'node-rl[sb3]'\n")
         return 2
     torch.set_num_threads(1)
-    steps = 2048 * args.updates
-    sps_ratios, delta_times = [], []
-    with tempfile.TemporaryDirectory() as scratch:
-        for round_ in range(1, args.rounds + 1):
-            mlp_s = ours("mlp", steps, Path(scratch))
-            torch.set_num_threads(1)
-            sb3_s = stable_baselines(steps)
-            node_s = ours("node", steps, Path(scratch), args.ode_steps)
-            sps_ratios.append(sb3_s / mlp_s)
-            delta_times.append((node_s - mlp_s) / mlp_s)
-            print(f"round {round_}: {steps} steps each; ours mlp {steps / mlp_s:,.0f} SPS, "
-                  f"SB3 {steps / sb3_s:,.0f} SPS, "
-                  f"ours node-rk4 {steps / node_s:,.0f} SPS", flush=True)
-    sps_ratio, delta_time = statistics.median(sps_ratios), statistics.median(delta_times)
-    sps_ok, time_ok = sps_ratio >= SPS_TARGET, delta_time <= DELTA_TIME_TARGET
-    print(f"SPS ours / SPS SB3 (mlp):      {sps_ratio:.3f}   target >= {SPS_TARGET}: {'met' if sps_ok else 'NOT MET'}")
-    print(f"delta_time NODE-rk4 vs mlp:    {delta_time:.3f}   target <= {DELTA_TIME_TARGET}: "
-          f"{'met' if time_ok else 'NOT MET'}")
-    return 0 if sps_ok and time_ok else 1
+    return scaling(args.updates, args.rounds) if args.scaling else speed(args.updates, args.rounds)
 
 
 if __name__ == "__main__":

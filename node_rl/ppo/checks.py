@@ -20,7 +20,8 @@ from .errors import BadRequest
 from .run_folder import RunFolder
 
 # What may differ from the saved config when a run is resumed: how it runs, and how long.
-RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads")
+RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads",
+                       "compile")
 
 POSITIVE_INTS = ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
                  "latent_dim", "ode_hidden", "checkpoint_every", "torch_threads")

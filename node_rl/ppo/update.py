@@ -9,6 +9,9 @@ and dtype (the results are the same bits).
 
 from __future__ import annotations
 
+import sys
+from typing import Callable
+
 import torch
 from torch import nn
 
@@ -32,6 +35,69 @@ def clip_gradients(parameters: list[torch.Tensor], max_norm: float) -> torch.Ten
     return total_norm
 
 
+def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config):
+    """PPO's loss on the rows ``index`` of the batch: ``(loss, policy loss, value loss, mean entropy, log ratio,
+    ratio)``. ``per_row`` holds the old log-probabilities, old values, advantages and returns as its rows."""
+    old_log_probs, old_values, advantages, target = per_row[:, index].unbind()
+    _, log_prob, entropy, value = agent.get_action_and_value(obs[index], actions[index])
+    log_ratio = log_prob - old_log_probs
+    ratio = log_ratio.exp()
+
+    if config.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    clipped_ratio = ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)
+    negative_advantages = -advantages
+    policy_loss = torch.max(negative_advantages * ratio, negative_advantages * clipped_ratio).mean()
+
+    if config.clip_vloss:
+        clipped = old_values + (value - old_values).clamp(-config.clip_coef, config.clip_coef)
+        value_loss = 0.5 * torch.max((value - target) ** 2, (clipped - target) ** 2).mean()
+    else:
+        value_loss = 0.5 * ((value - target) ** 2).mean()
+    entropy_mean = entropy.mean()
+    loss = policy_loss - config.ent_coef * entropy_mean + config.vf_coef * value_loss
+    return loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio
+
+
+class CompiledOrEager:
+    """``torch.compile(function)`` until compiling fails, then ``function`` itself, with one warning.
+
+    Compiling happens on the first call (and again if the inputs change kind). When the compiled call
+    raises, the call is repeated eagerly: if that works, compiling was what failed (no C++ compiler, an op
+    inductor cannot lower) and later calls stay eager; if it raises too, that is the function's own error
+    (a diverged ODE, say), raised as it would be without compiling."""
+
+    def __init__(self, function: Callable):
+        self.function, self.compiled = function, torch.compile(function)
+
+    def __call__(self, *args):
+        if self.compiled is None:
+            return self.function(*args)
+        try:
+            return self.compiled(*args)
+        except Exception as error:  # noqa: BLE001 -- whatever compiling raised: the eager call tells which
+            result = self.function(*args)  # an error of the function itself is raised here, as without compiling
+            self.compiled = None
+            first_line = (str(error).strip().splitlines() or [""])[0][:200]
+            sys.stderr.write(f"warning: --compile: torch.compile failed ({type(error).__name__}: {first_line}); "
+                             "training goes on without it\n")
+            return result
+
+
+_compiled_loss = None
+
+
+def loss_function(compile: bool) -> Callable:
+    """``minibatch_loss``, compiled when asked (one compiled function per process: its compiled graphs are
+    reused by every run that has the same shapes)."""
+    global _compiled_loss
+    if not compile:
+        return minibatch_loss
+    if _compiled_loss is None:
+        _compiled_loss = CompiledOrEager(minibatch_loss)
+    return _compiled_loss
+
+
 def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions, old_log_probs, old_values,
                advantages, returns, config) -> dict[str, float]:
     """Runs ``config.update_epochs`` epochs; returns the diagnostics of the last minibatch (and the clip fraction
@@ -42,31 +108,14 @@ def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions,
     # the result (reductions over strided views may sum in another order, and change the bits).
     per_row = torch.stack((old_log_probs, old_values, advantages, returns))
     ratios = []  # each minibatch's probability ratios, for the clip fraction
+    loss_of = loss_function(config.compile)
     for _ in range(config.update_epochs):
         order = torch.randperm(batch_size, device=obs.device)
         for start in range(0, batch_size, minibatch_size):
             index = order[start:start + minibatch_size]
-            minibatch_old_log_probs, minibatch_old_values, minibatch_advantages, target = per_row[:, index].unbind()
-            _, log_prob, entropy, value = agent.get_action_and_value(obs[index], actions[index])
-            log_ratio = log_prob - minibatch_old_log_probs
-            ratio = log_ratio.exp()
+            loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio = loss_of(agent, obs, actions, per_row,
+                                                                                 index, config)
             ratios.append(ratio.detach())
-
-            if config.norm_adv:
-                minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (
-                    minibatch_advantages.std() + 1e-8)
-            clipped_ratio = ratio.clamp(1 - config.clip_coef, 1 + config.clip_coef)
-            negative_advantages = -minibatch_advantages
-            policy_loss = torch.max(negative_advantages * ratio, negative_advantages * clipped_ratio).mean()
-
-            if config.clip_vloss:
-                clipped = minibatch_old_values + (value - minibatch_old_values).clamp(-config.clip_coef,
-                                                                                      config.clip_coef)
-                value_loss = 0.5 * torch.max((value - target) ** 2, (clipped - target) ** 2).mean()
-            else:
-                value_loss = 0.5 * ((value - target) ** 2).mean()
-            entropy_mean = entropy.mean()
-            loss = policy_loss - config.ent_coef * entropy_mean + config.vf_coef * value_loss
             if not torch.isfinite(loss):
                 raise NonFiniteLoss(f"the PPO loss became {loss.item()} (policy {policy_loss.item():.4g}, "
                                     f"value {value_loss.item():.4g}, entropy {entropy_mean.item():.4g})")
