@@ -45,6 +45,23 @@ class TimeDependentField(nn.Module):
         hidden = torch.addcmul(F.linear(h, inner["weight"], inner["bias"]), t, self._parameters["time"])
         return F.linear(torch.tanh(hidden), outer["weight"], outer["bias"])
 
+    def bound(self):
+        """This field as a plain function of ``(t, h)`` for one solve, with the weights' transposes taken once
+        instead of at every stage: ``F.linear`` on a 2-d input is ``addmm(bias, x, weight.t())``, so calling
+        ``addmm`` with the transposes made beforehand gives the same bits for less (an RK4 step has four
+        stages). Built per solve, so that the transposes are views of the current weights in the current
+        autograd graph."""
+        inner, outer = self._modules["input"]._parameters, self._modules["output"]._parameters
+        first_bias, time_weight, second_bias = inner["bias"], self._parameters["time"], outer["bias"]
+        first_t, second_t = inner["weight"].t(), outer["weight"].t()
+
+        def field(t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+            if h.ndim != 2:  # F.linear's other path (matmul, then the bias)
+                return self.forward(t, h)
+            hidden = torch.addcmul(torch.addmm(first_bias, h, first_t), t, time_weight)
+            return torch.addmm(second_bias, torch.tanh(hidden), second_t)
+        return field
+
 
 class LinearTanh(nn.Sequential):
     """``tanh(W x + b)``: an ``nn.Sequential`` of ``nn.Linear`` and ``nn.Tanh`` (its parameters and checkpoint
@@ -186,8 +203,9 @@ class LatentODEBlock(nn.Module):
         """``h(t1)`` from ``h(0)``."""
         field = self._modules["field"]
         params = tuple(p for p in field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
-        # Module.__call__ costs about 5 us, once per stage: call forward itself unless a hook needs the call.
-        func = field if self.adjoint is not None or _has_hooks(field) else field.forward
+        # Module.__call__ costs about 5 us, once per stage: call the bound field unless a hook needs the call
+        # (or an adjoint, which solves again later, needs the module).
+        func = field if self.adjoint is not None or _has_hooks(field) else field.bound()
         latent, self._last_pass.stats = run_final(self._method, func, h0, self._time_span(h0), self._config,
                                                   self.adjoint, params)
         return latent
