@@ -17,7 +17,7 @@ distribution comes from the action space (``adapters.distributions``).
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from ..latent_ode import LatentODEBlock
+from ..latent_ode import LatentODEBlock, has_hooks
 from .distributions import ActionHead, action_head
 from .spaces import observation_size
 
@@ -49,6 +49,37 @@ class TanhMLP(nn.Sequential):
         x = torch.tanh(F.linear(x, first.weight, first.bias))
         x = torch.tanh(F.linear(x, second.weight, second.bias))
         return F.linear(x, last.weight, last.bias)
+
+    def bound(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """This network as a plain function while its weights keep their values (a rollout): the transposes
+        that ``F.linear`` takes on every call are taken once (on a 2-d input it is ``addmm(bias, x,
+        weight.t())``, so the bits are the same)."""
+        first, _, second, _, last = self
+        w1, w2, w3 = first.weight.t(), second.weight.t(), last.weight.t()
+        b1, b2, b3 = first.bias, second.bias, last.bias
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            if x.ndim != 2:
+                return self.forward(x)
+            return torch.addmm(b3, torch.tanh(torch.addmm(b2, torch.tanh(torch.addmm(b1, x, w1)), w2)), w3)
+        return forward
+
+
+def _bound_linear(layer: nn.Linear) -> Callable[[torch.Tensor], torch.Tensor]:
+    weight_t, bias = layer.weight.t(), layer.bias
+    return lambda x: torch.addmm(bias, x, weight_t) if x.ndim == 2 and bias is not None else layer(x)
+
+
+def bound(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``module`` as a function for a stretch in which its parameters keep their values (see
+    ``ActorCritic.rollout_act``); the module itself when it has hooks or is not one of ours to bind."""
+    if has_hooks(module):
+        return module
+    if isinstance(module, TanhMLP):
+        return module.bound()
+    if type(module) is nn.Linear:
+        return _bound_linear(module)
+    return module
 
 
 def mlp(in_features: int, hidden: int, out_features: int, out_gain: float) -> TanhMLP:
@@ -130,6 +161,20 @@ class ActorCritic(nn.Module):
         inputs = self._inputs(obs)
         action, log_prob = self.head.sample_with_log_prob(self.actor(inputs))
         return action, log_prob, self.critic(inputs).squeeze(-1)
+
+    def rollout_act(self) -> Callable[[torch.Tensor], tuple]:
+        """``act`` for one rollout, during which the parameters keep their values: what depends on them
+        alone (the weights' transposes, the Gaussian's std and log-probability offset) is computed here once
+        instead of at every step. Same ops, so the same bits as ``act``; build a new one after the
+        parameters change (the collector builds one per rollout)."""
+        torso, actor, critic = self.shared_torso, bound(self.actor), bound(self.critic)
+        sample = self.head.rollout_sampler()
+
+        def act(obs: torch.Tensor):
+            inputs = obs if torso is None else torso(obs)
+            action, log_prob = sample(actor(inputs))
+            return action, log_prob, critic(inputs).squeeze(-1)
+        return act
 
     def act_deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The most likely action (for evaluation)."""

@@ -51,6 +51,11 @@ class ActionHead(nn.Module):
         action = self.sample(params)
         return action, self.log_prob(params, action)
 
+    def rollout_sampler(self):
+        """``sample_with_log_prob`` for a stretch in which the head's own parameters keep their values (a
+        rollout); a head with parameters may precompute what depends on them alone."""
+        return self.sample_with_log_prob
+
     def entropy(self, params: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
@@ -123,6 +128,16 @@ class DiagGaussianHead(ActionHead):
         action = torch.addcmul(params, noise, log_std.exp())
         log_prob = (noise * noise).sum(-1).mul_(-0.5).sub_(log_std.sum() + _HALF_LOG_TWO_PI * self.param_size)
         return action, log_prob
+
+    def rollout_sampler(self):
+        log_std = self.log_std.detach()
+        std, offset = log_std.exp(), log_std.sum() + _HALF_LOG_TWO_PI * self.param_size
+
+        def sample_with_log_prob(params):  # sample_with_log_prob's ops, with its std and offset made once
+            params = params.detach()
+            noise = torch.randn_like(params)
+            return torch.addcmul(params, noise, std), (noise * noise).sum(-1).mul_(-0.5).sub_(offset)
+        return sample_with_log_prob
 
     def log_prob(self, params, action):
         # Actions may come back in the space's own shape (a rollout buffer's); score them flat.

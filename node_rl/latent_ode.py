@@ -77,7 +77,7 @@ class LinearTanh(nn.Sequential):
         return torch.tanh(F.linear(x, linear["weight"], linear["bias"]))
 
 
-def _has_hooks(module: nn.Module) -> bool:
+def has_hooks(module: nn.Module) -> bool:
     """Whether calling ``module`` would run hooks (its own or global ones), as ``Module.__call__`` checks."""
     from torch.nn.modules import module as module_impl
     return bool(module._forward_hooks or module._forward_pre_hooks or module._backward_hooks
@@ -205,7 +205,7 @@ class LatentODEBlock(nn.Module):
         params = tuple(p for p in field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
         # Module.__call__ costs about 5 us, once per stage: call the bound field unless a hook needs the call
         # (or an adjoint, which solves again later, needs the module).
-        func = field if self.adjoint is not None or _has_hooks(field) else field.bound()
+        func = field if self.adjoint is not None or has_hooks(field) else field.bound()
         latent, self._last_pass.stats = run_final(self._method, func, h0, self._time_span(h0), self._config,
                                                   self.adjoint, params)
         return latent

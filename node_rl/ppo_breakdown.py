@@ -80,7 +80,8 @@ def _instrument(session: TrainingSession, watch: Stopwatch) -> None:
     session.envs.step = watch.timed("env step", session.envs.step)
     collector.normalize_obs = watch.timed("obs + reward normalization", collector.normalize_obs)
     collector.scale_reward = watch.timed("obs + reward normalization", collector.scale_reward)
-    agent.act = watch.timed("rollout forward", agent.act)
+    rollout_act = agent.rollout_act
+    agent.rollout_act = lambda: watch.timed("rollout forward", rollout_act())
     agent.get_value = watch.timed("rollout forward", agent.get_value)  # bootstraps: truncations, the last obs
     session.buffer.advantages = watch.timed("GAE", session.buffer.advantages)
     session.optimizer.step = watch.timed("optimizer step", session.optimizer.step)
@@ -136,8 +137,9 @@ def floor(config: PPOConfig, updates: int) -> dict[str, float]:
     obs = torch.randn(num_envs, observation_space.shape[0])
     start = time.perf_counter()
     with torch.inference_mode():
+        act = agent.rollout_act()
         for _ in range(steps):
-            agent.act(obs)
+            act(obs)
     result["rollout forwards alone"] = time.perf_counter() - start
 
     result["gradient steps alone"] = _bare_gradient_steps(agent, config, observation_space, updates)
@@ -162,8 +164,9 @@ def _bare_rollout(agent, config: PPOConfig, actions: list) -> float:
     raw_obs, _ = envs.reset(seed=config.seed)
     start = time.perf_counter()
     with torch.inference_mode():
+        act = agent.rollout_act()
         for _ in actions:
-            action, _, _ = agent.act(torch.from_numpy(raw_obs.astype("float32")))
+            action, _, _ = act(torch.from_numpy(raw_obs.astype("float32")))
             raw_obs, *_ = envs.step(agent.to_env(action))
     seconds = time.perf_counter() - start
     envs.close()

@@ -226,3 +226,23 @@ def test_actor_critic_act_matches_get_action_and_value_on_its_action():
             _, expected_log_prob, _, expected_value = net.get_action_and_value(obs, action)
         torch.testing.assert_close(log_prob, expected_log_prob, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(value, expected_value)
+
+
+@pytest.mark.parametrize("torso", ["mlp", "node"])
+@pytest.mark.parametrize("act_space", [spaces.Box(-2, 2, (2,)), spaces.Discrete(3)], ids=["box", "discrete"])
+def test_rollout_act_gives_acts_bits(torso, act_space):
+    """The rollout's act, with what depends on the parameters alone made once, is act to the bit."""
+    net = ActorCritic.from_spaces(spaces.Box(-1, 1, (5,)), act_space, torso=torso)
+    if isinstance(net.head, DiagGaussianHead):
+        with torch.no_grad():
+            net.head.log_std.copy_(torch.tensor([-0.5, 0.7]))
+    obs = torch.randn(8, 5)
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        expected = [net.act(obs) for _ in range(3)]
+        torch.manual_seed(0)
+        act = net.rollout_act()
+        got = [act(obs) for _ in range(3)]
+    for want, have in zip(expected, got):
+        for a, b in zip(want, have):
+            assert torch.equal(a, b)

@@ -28,6 +28,9 @@ class KnownValueAgent:
         n = obs.shape[0]
         return torch.zeros(n, dtype=torch.long), torch.zeros(n), known_value(obs)
 
+    def rollout_act(self):  # what the collector acts with (ActorCritic's act, prepared for one rollout)
+        return self.act
+
     def get_value(self, obs):
         return known_value(obs)
 

@@ -218,7 +218,7 @@ def _update(clip_coef, seed=0, target_kl=None, epochs=10, minibatches=4):
     advantages, returns = torch.randn(256), torch.randn(256)
     config = SimpleNamespace(minibatch_size=256 // minibatches, update_epochs=epochs, clip_coef=clip_coef,
                              norm_adv=True, clip_vloss=True, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-                             target_kl=target_kl)
+                             target_kl=target_kl, compile=False)
     losses = ppo_update(agent, optimizer, obs, actions, old_log_probs, old_values, advantages, returns, config)
     with torch.no_grad():
         _, log_probs, _, _ = agent.get_action_and_value(obs, actions)

@@ -41,11 +41,13 @@ class RolloutCollector:
         self.normalize_obs, self.scale_reward, self.episodes = normalize_obs, scale_reward, episodes
         self.on_episode = on_episode  # (return, length, global_step) of each finished episode
         self._ode_blocks = agent.ode_blocks  # looked up once: walking the modules every step costs
+        self._on_cpu = device.type == "cpu"
         self.raw_obs: Optional[np.ndarray] = None
         self.obs: Optional[torch.Tensor] = None
 
     def observe(self, raw_obs: np.ndarray, update: bool = True) -> torch.Tensor:
-        return torch.from_numpy(self.normalize_obs(raw_obs, update)).to(self.device)
+        obs = torch.from_numpy(self.normalize_obs(raw_obs, update))
+        return obs if self._on_cpu else obs.to(self.device)  # .to costs a microsecond even when it does nothing
 
     def start(self, raw_obs: np.ndarray, obs: Optional[torch.Tensor] = None, global_step: int = 0) -> None:
         """Begins from these observations (``obs``: their normalized form, when restored from a checkpoint)."""
@@ -59,10 +61,12 @@ class RolloutCollector:
         (nan for an MLP torso)."""
         agent, envs, num_envs = self.agent, self.envs, buffer.num_envs
         nfe_total = 0.0
+        act = agent.rollout_act()  # the parameters stay as they are until the update
         for step in range(buffer.num_steps):
             global_step += num_envs
-            action, log_prob, value = agent.act(self.obs)
-            nfe_total += sum(block.nfe for block in self._ode_blocks)
+            action, log_prob, value = act(self.obs)
+            if self._ode_blocks:
+                nfe_total += sum(block.nfe for block in self._ode_blocks)
             buffer.store(step, self.obs, action, log_prob, value)
             raw_obs, reward, terminated, truncated, info = envs.step(agent.to_env(action))
             check_finite("reward", reward, self.env_name, global_step)
