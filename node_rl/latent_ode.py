@@ -19,6 +19,7 @@ from torch.nn import functional as F
 
 from . import solvers
 from .solvers import SolveConfig, SolveStats, registry
+from .solvers.explicit_rk import FixedGridRK
 from .solvers.solve import run_final
 from .solvers.validation import check_adjoint, check_options, check_step_controls, check_tolerances
 
@@ -178,12 +179,15 @@ class LatentODEBlock(nn.Module):
     # are rebuilt rather than copied or pickled: copy.deepcopy and torch.save(model) work.
     def _restore_runtime_state(self):
         self._method = registry.get(self.method)
+        stepper, steps = self._method.integrate, self._config.options.get("steps")
+        # An in-house fixed-grid stepper, which torch.compile can trace whole (see integrate).
+        self._traceable = stepper if isinstance(stepper, FixedGridRK) and self.adjoint is None and steps else None
         self._last_pass = _LastPass()
         self._times: dict = {}
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        for key in ("_method", "_last_pass", "_times"):
+        for key in ("_method", "_last_pass", "_times", "_traceable"):
             state.pop(key, None)
         return state
 
@@ -202,6 +206,12 @@ class LatentODEBlock(nn.Module):
     def integrate(self, h0: torch.Tensor) -> torch.Tensor:
         """``h(t1)`` from ``h(0)``."""
         field = self._modules["field"]
+        if self._traceable is not None and torch.compiler.is_compiling():
+            # Traced by torch.compile (PPO's --compile): the stepper itself, over the grid as Python floats, so
+            # that the graph stays whole. The solve's own entry would split it twice: reading the times off
+            # their tensor and the finiteness check are host syncs. A state gone non-finite shows up in what
+            # the caller computes from it (PPO checks its loss), and the stats are the eager passes'.
+            return self._traceable.advance(field.bound(), h0, 0.0, self.t1, self._config.options["steps"], h0)
         params = tuple(p for p in field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
         # Module.__call__ costs about 5 us, once per stage: call the bound field unless a hook needs the call
         # (or an adjoint, which solves again later, needs the module).

@@ -140,3 +140,14 @@ def test_hooks_on_the_field_still_run_and_give_the_same_output():
     handle.remove()
     assert len(calls) == 8  # 2 rk4 steps x 4 stages, each through Module.__call__
     torch.testing.assert_close(hooked, plain)
+
+
+def test_a_fixed_grid_block_traces_into_one_graph_for_torch_compile():
+    """Under torch.compile the block runs its stepper over float times, without the solve entry's host syncs
+    (reading the times, the finiteness check), so PPO's --compile gets one graph; the numbers are eager's."""
+    block = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="rk4", steps=2)
+    x = torch.randn(6, 5)
+    torch._dynamo.reset()
+    assert torch._dynamo.explain(block)(x).graph_break_count == 0
+    traced = torch.compile(block, backend="eager")  # dynamo's trace, run by eager torch: same ops, same bits
+    assert torch.equal(traced(x), block(x))

@@ -51,6 +51,8 @@ RESUME_CASES = {
     "lunarlander-mlp": dict(env_id="LunarLander-v3", policy="mlp", num_steps=32),
     # --compile: the minibatch loss and its backward run compiled (each session compiles them afresh)
     "halfcheetah-mlp-compiled": dict(env_id="HalfCheetah-v5", policy="mlp", max_episode_steps=7, compile=True),
+    "acrobot-node-compiled": dict(env_id="Acrobot-v1", policy="node", solver="rk4", max_episode_steps=10,
+                                  update_epochs=2, compile=True),
     # environments in subprocesses: replay state goes through the workers' pipes
     "cartpole-mlp-async": dict(env_id="CartPole-v1", policy="mlp", vector="async", max_episode_steps=12),
 }
