@@ -180,14 +180,16 @@ class LatentODEBlock(nn.Module):
     def _restore_runtime_state(self):
         self._method = registry.get(self.method)
         stepper, steps = self._method.integrate, self._config.options.get("steps")
-        # An in-house fixed-grid stepper, which torch.compile can trace whole (see integrate).
+        # An in-house fixed-grid stepper, which torch.compile can trace whole (see integrate), and its stats.
         self._traceable = stepper if isinstance(stepper, FixedGridRK) and self.adjoint is None and steps else None
+        if self._traceable is not None:
+            self._traced_stats = SolveStats(nfe=stepper.stages * steps, steps=steps, rejected=0)
         self._last_pass = _LastPass()
         self._times: dict = {}
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        for key in ("_method", "_last_pass", "_times", "_traceable"):
+        for key in ("_method", "_last_pass", "_times", "_traceable", "_traced_stats"):
             state.pop(key, None)
         return state
 
@@ -210,8 +212,9 @@ class LatentODEBlock(nn.Module):
             # Traced by torch.compile (PPO's --compile): the stepper itself, over the grid as Python floats, so
             # that the graph stays whole. The solve's own entry would split it twice: reading the times off
             # their tensor and the finiteness check are host syncs. A state gone non-finite shows up in what
-            # the caller computes from it (PPO checks its loss), and the stats are the eager passes'.
-            return self._traceable.advance(field.bound(), h0, 0.0, self.t1, self._config.options["steps"], h0)
+            # the caller computes from it (PPO checks its loss and the environments' observations).
+            self._last_pass.stats = self._traced_stats
+            return self._traceable.traced_advance(field.bound(), h0, 0.0, self.t1, self._config.options["steps"])
         params = tuple(p for p in field.parameters() if p.requires_grad) if self.adjoint == "backsolve" else None
         # Module.__call__ costs about 5 us, once per stage: call the bound field unless a hook needs the call
         # (or an adjoint, which solves again later, needs the module).

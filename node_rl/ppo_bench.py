@@ -4,10 +4,12 @@ On HalfCheetah-v5 with CleanRL's MuJoCo hyperparameters (1 env, 2048 steps per
 update, 10 epochs of 32 minibatches, observation normalization and reward
 scaling), one CPU thread each, it trains in turn, for the same number of steps:
 
-- our PPO with the MLP policy, as it runs by default and with ``--compile``;
+- our PPO with the MLP policy;
 - Stable-Baselines3's PPO with the same settings and network (VecNormalize for the
   normalization; needs ``pip install 'node-rl[sb3]'``);
-- our NODE-PPO (rk4, the default block) with 1 and with 4 solver steps.
+- our NODE-PPO (rk4, the default block) with 1 and with 4 solver steps;
+
+and ours again with ``--compile``.
 
 The runs are interleaved over ``--rounds`` rounds and each ratio is the median of
 the per-round ratios, so a slow spell on a shared machine hits all of them. It prints
@@ -16,8 +18,9 @@ the per-round ratios, so a slow spell on a shared machine hits all of them. It p
     delta_time node-rk4 vs mlp        (T_node - T_mlp) / T_mlp, target <= 0.15
     delta_time node-rk4, 4 steps      target <= 0.5
 
-and exits 1 when a target is missed. Setup (building envs and networks) is not timed, nor is
-``--compile``'s compiling: a first, untimed run compiles (its time is printed).
+each also with ``--compile`` (NODE against the compiled MLP), and exits 1 when a target is missed
+both ways. Setup (building envs and networks) is not timed, nor is compiling: a first, untimed
+run of each compiled network compiles (its time is printed).
 
 ``--scaling`` instead prints SPS with 1 and 8 envs, sync and async, ours and SB3's side by side
 (the batch stays 2048 steps: 8 envs take 256 steps each).
@@ -87,40 +90,54 @@ def _verdict(met: bool) -> str:
     return "met" if met else "NOT MET"
 
 
+# (label, policy, ode_steps, compile) of the runs in each round of ``speed``
+RUNS = (("mlp", "mlp", None, False), ("mlp --compile", "mlp", None, True), ("node-rk4", "node", 1, False),
+        ("node-rk4, 4 steps", "node", 4, False), ("node-rk4 --compile", "node", 1, True),
+        ("node-rk4, 4 steps --compile", "node", 4, True))
+
+
 def speed(updates: int, rounds: int) -> int:
     """The SPS ratio against SB3 and NODE-PPO's delta_time, interleaved over ``rounds`` rounds."""
     steps = BATCH * updates
-    sps_ratios, compiled_ratios, delta_times, delta_times_4 = [], [], [], []
+    ratios = {name: [] for name in ("sps", "sps --compile", "delta", "delta 4", "delta --compile",
+                                    "delta 4 --compile")}
     with tempfile.TemporaryDirectory() as scratch:
         folder = Path(scratch)
-        start = time.perf_counter()
-        ours(folder, "mlp", BATCH, compile=True)  # compiles (once per process): not timed below
-        print(f"--compile: the first run (compiling, one update) took {time.perf_counter() - start:.1f} s",
-              flush=True)
+        for label, policy, ode_steps, compile in RUNS:
+            if compile:  # compiled once per process and network: not timed below
+                start = time.perf_counter()
+                ours(folder, policy, BATCH, ode_steps=ode_steps, compile=True)
+                print(f"{label}: the first run (compiling, one update) took {time.perf_counter() - start:.1f} s",
+                      flush=True)
         for round_ in range(1, rounds + 1):
-            mlp_s = ours(folder, "mlp", steps)
-            compiled_s = ours(folder, "mlp", steps, compile=True)
-            sb3_s = stable_baselines(steps)
-            node_s = ours(folder, "node", steps, ode_steps=1)
-            node4_s = ours(folder, "node", steps, ode_steps=4)
-            sps_ratios.append(sb3_s / mlp_s)
-            compiled_ratios.append(sb3_s / compiled_s)
-            delta_times.append((node_s - mlp_s) / mlp_s)
-            delta_times_4.append((node4_s - mlp_s) / mlp_s)
-            print(f"round {round_}: {steps} steps each; SPS ours mlp {steps / mlp_s:,.0f}, "
-                  f"--compile {steps / compiled_s:,.0f}, SB3 {steps / sb3_s:,.0f}, "
-                  f"node-rk4 {steps / node_s:,.0f}, 4 steps {steps / node4_s:,.0f}", flush=True)
-    sps, compiled = statistics.median(sps_ratios), statistics.median(compiled_ratios)
-    delta, delta_4 = statistics.median(delta_times), statistics.median(delta_times_4)
-    print(f"SPS ours / SPS SB3 (mlp):            {sps:.3f}   target >= {SPS_TARGET}: {_verdict(sps >= SPS_TARGET)}")
-    print(f"SPS ours --compile / SPS SB3 (mlp):  {compiled:.3f}   target >= {SPS_TARGET}: "
-          f"{_verdict(compiled >= SPS_TARGET)}")
-    print(f"delta_time node-rk4 vs mlp:          {delta:.3f}   target <= {DELTA_TIME_TARGET}: "
-          f"{_verdict(delta <= DELTA_TIME_TARGET)}")
-    print(f"delta_time node-rk4 (4 steps):       {delta_4:.3f}   target <= {DELTA_TIME_4_STEPS_TARGET}: "
-          f"{_verdict(delta_4 <= DELTA_TIME_4_STEPS_TARGET)}")
-    met = max(sps, compiled) >= SPS_TARGET and delta <= DELTA_TIME_TARGET and delta_4 <= DELTA_TIME_4_STEPS_TARGET
-    return 0 if met else 1
+            seconds = {label: ours(folder, policy, steps, ode_steps=ode_steps, compile=compile)
+                       for label, policy, ode_steps, compile in RUNS}
+            seconds["SB3"] = stable_baselines(steps)
+            mlp, compiled = seconds["mlp"], seconds["mlp --compile"]
+            ratios["sps"].append(seconds["SB3"] / mlp)
+            ratios["sps --compile"].append(seconds["SB3"] / compiled)
+            ratios["delta"].append((seconds["node-rk4"] - mlp) / mlp)
+            ratios["delta 4"].append((seconds["node-rk4, 4 steps"] - mlp) / mlp)
+            ratios["delta --compile"].append((seconds["node-rk4 --compile"] - compiled) / compiled)
+            ratios["delta 4 --compile"].append((seconds["node-rk4, 4 steps --compile"] - compiled) / compiled)
+            print(f"round {round_}: {steps} steps each; SPS " + ", ".join(
+                f"{label} {steps / elapsed:,.0f}" for label, elapsed in seconds.items()), flush=True)
+    median = {name: statistics.median(values) for name, values in ratios.items()}
+    checks = (("SPS ours / SPS SB3 (mlp)", "sps", SPS_TARGET, True),
+              ("  the same, ours with --compile", "sps --compile", SPS_TARGET, True),
+              ("delta_time node-rk4 vs mlp", "delta", DELTA_TIME_TARGET, False),
+              ("  the same, both with --compile", "delta --compile", DELTA_TIME_TARGET, False),
+              ("delta_time node-rk4, 4 steps", "delta 4", DELTA_TIME_4_STEPS_TARGET, False),
+              ("  the same, both with --compile", "delta 4 --compile", DELTA_TIME_4_STEPS_TARGET, False))
+    met = {}
+    for text, name, target, at_least in checks:
+        value = median[name]
+        met[name] = value >= target if at_least else value <= target
+        print(f"{text + ':':<38} {value:7.3f}   target {'>=' if at_least else '<='} {target}: "
+              f"{_verdict(met[name])}")
+    # Each target counts as met when the default or --compile meets it (both are one flag away).
+    all_met = all(met[name] or met[name + " --compile"] for name in ("sps", "delta", "delta 4"))
+    return 0 if all_met else 1
 
 
 SCALING = ((1, "sync"), (8, "sync"), (8, "async"))

@@ -80,8 +80,8 @@ def _instrument(session: TrainingSession, watch: Stopwatch) -> None:
     session.envs.step = watch.timed("env step", session.envs.step)
     collector.normalize_obs = watch.timed("obs + reward normalization", collector.normalize_obs)
     collector.scale_reward = watch.timed("obs + reward normalization", collector.scale_reward)
-    rollout_act = agent.rollout_act
-    agent.rollout_act = lambda: watch.timed("rollout forward", rollout_act())
+    rollout_act = collector.rollout_act
+    collector.rollout_act = lambda: watch.timed("rollout forward", rollout_act())
     agent.get_value = watch.timed("rollout forward", agent.get_value)  # bootstraps: truncations, the last obs
     session.buffer.advantages = watch.timed("GAE", session.buffer.advantages)
     session.optimizer.step = watch.timed("optimizer step", session.optimizer.step)

@@ -130,7 +130,20 @@ class FixedGridRK:
 
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
-        stage_times, later_stages, weights = self._grid(ta, tb, n, like.dtype, like.device)
+        return self._steps(func, y, n, self._grid(ta, tb, n, like.dtype, like.device), check_first, method)
+
+    def traced_advance(self, func, y: torch.Tensor, ta: float, tb: float, n: int) -> torch.Tensor:
+        """``advance`` for ``torch.compile`` to trace (``LatentODEBlock`` under PPO's ``--compile``): the grid
+        is made in the graph instead of read from the cache or stored in it. A cache filled by a traced call
+        would hold what the graph made, such as inference tensors from a rollout's trace, which a later
+        training pass cannot use."""
+        h = (tb - ta) / n
+        grid = (_grid_times(ta, tb, n, self._nodes, y.dtype, y.device),
+                [_plan(terms, h) for terms in self._stage_terms[1:]], _plan(self._weight_terms, h))
+        return self._steps(func, y, n, grid, False, "")
+
+    def _steps(self, func, y, n, grid, check_first, method):
+        stage_times, later_stages, weights = grid
         times = iter(stage_times)
         for step in range(n):
             k = [func(next(times), y)]
@@ -179,10 +192,14 @@ def _stage_times(ta: float, tb: float, n: int, nodes: tuple, dtype: torch.dtype,
     (rollouts under inference_mode, then training, is the usual RL pattern).
     """
     with torch.inference_mode(False), torch.no_grad():
-        starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
-        h = (tb - ta) / n
-        grid = starts[:, None] + torch.tensor(nodes, dtype=torch.float64)[None, :] * h
-        return grid.to(dtype=dtype, device=device).reshape(-1).unbind(0)
+        return _grid_times(ta, tb, n, nodes, dtype, device)
+
+
+def _grid_times(ta: float, tb: float, n: int, nodes: tuple, dtype: torch.dtype, device: torch.device) -> tuple:
+    starts = torch.linspace(ta, tb, n + 1, dtype=torch.float64)[:-1]
+    h = (tb - ta) / n
+    grid = starts[:, None] + torch.tensor(nodes, dtype=torch.float64)[None, :] * h
+    return grid.to(dtype=dtype, device=device).reshape(-1).unbind(0)
 
 
 def _plan(terms, h):

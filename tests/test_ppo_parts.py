@@ -295,26 +295,26 @@ def test_atomic_writes_set_modes_without_the_umask_and_sync_the_folder(tmp_path,
 
 
 def test_compiled_or_eager_falls_back_once_when_compiling_fails(capsys):
-    from node_rl.ppo.update import CompiledOrEager
+    from node_rl.ppo.compiled import CompiledOrEager
 
     def compiling_fails(x):
         raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
 
-    loss = CompiledOrEager(lambda x: x * 2)
+    loss = CompiledOrEager(lambda x: x * 2, "a test function")
     loss.compiled = compiling_fails  # what torch.compile's wrapper raises without a compiler
     assert torch.equal(loss(torch.tensor([1.0, 2.0])), torch.tensor([2.0, 4.0]))
-    assert "torch.compile failed (RuntimeError: InvalidCxxCompiler" in capsys.readouterr().err
+    assert "torch.compile failed for a test function (RuntimeError: InvalidCxxCompiler" in capsys.readouterr().err
     assert loss.compiled is None and torch.equal(loss(torch.tensor([3.0])), torch.tensor([6.0]))
     assert capsys.readouterr().err == ""  # warned once
 
 
 def test_compiled_or_eager_raises_the_functions_own_error_and_keeps_compiling(capsys):
-    from node_rl.ppo.update import CompiledOrEager
+    from node_rl.ppo.compiled import CompiledOrEager
 
     def diverges(x):
         raise ValueError("the ODE diverged")
 
-    loss = CompiledOrEager(diverges)
+    loss = CompiledOrEager(diverges, "a test function")
     compiled = loss.compiled = lambda x: diverges(x)
     with pytest.raises(ValueError, match="the ODE diverged"):
         loss(torch.tensor([1.0]))

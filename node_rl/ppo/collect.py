@@ -11,6 +11,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from .compiled import CompiledOrEager
 from .episodes import EpisodeTracker
 from .normalization import ObservationNormalizer, RewardScaler
 from .rollout import RolloutBuffer
@@ -35,13 +36,16 @@ def check_finite(kind: str, values: np.ndarray, env_name: str, global_step: int)
 class RolloutCollector:
     def __init__(self, envs, agent, normalize_obs: ObservationNormalizer, scale_reward: RewardScaler,
                  episodes: EpisodeTracker, gamma: float, device: torch.device,
-                 on_episode: Optional[Callable[[float, int, int], None]] = None, env_name: str = "the vector env"):
+                 on_episode: Optional[Callable[[float, int, int], None]] = None, env_name: str = "the vector env",
+                 compile: bool = False):
         self.envs, self.agent, self.gamma, self.device = envs, agent, gamma, device
         self.env_name = env_name  # for error messages
         self.normalize_obs, self.scale_reward, self.episodes = normalize_obs, scale_reward, episodes
         self.on_episode = on_episode  # (return, length, global_step) of each finished episode
         self._ode_blocks = agent.ode_blocks  # looked up once: walking the modules every step costs
         self._on_cpu = device.type == "cpu"
+        # --compile: the NODE torso's forward compiled (for an MLP, eager is faster: see compiled.py)
+        self._compiled_act = CompiledOrEager(agent.act, "the rollout forward") if compile and self._ode_blocks else None
         self.raw_obs: Optional[np.ndarray] = None
         self.obs: Optional[torch.Tensor] = None
 
@@ -55,13 +59,19 @@ class RolloutCollector:
         self.raw_obs = raw_obs
         self.obs = self.observe(raw_obs) if obs is None else obs.to(self.device)
 
+    def rollout_act(self) -> Callable:
+        """What acts in the next rollout: ``obs -> (action, log_prob, value)``."""
+        if self._compiled_act is not None:
+            return self._compiled_act
+        return self.agent.rollout_act()
+
     @torch.inference_mode()  # cheaper per op than no_grad; the buffer copies the values into normal tensors
     def collect(self, buffer: RolloutBuffer, global_step: int) -> tuple[int, float]:
         """Fills ``buffer``; returns the new global step and the mean ODE evaluations per forward pass
         (nan for an MLP torso)."""
         agent, envs, num_envs = self.agent, self.envs, buffer.num_envs
         nfe_total = 0.0
-        act = agent.rollout_act()  # the parameters stay as they are until the update
+        act = self.rollout_act()  # the parameters stay as they are until the update
         for step in range(buffer.num_steps):
             global_step += num_envs
             action, log_prob, value = act(self.obs)

@@ -42,7 +42,7 @@ class TrainingSession:
         self.buffer = RolloutBuffer(config.num_steps, config.num_envs, obs_size, device)
         self.collector = RolloutCollector(self.envs, self.agent, self.normalize_obs, self.scale_reward,
                                           self.episodes, config.gamma, device, on_episode=self._log_episode,
-                                          env_name=config.env_id)
+                                          env_name=config.env_id, compile=config.compile)
         self.writer = None
         self.iteration = 0  # updates completed
         self.global_step = 0

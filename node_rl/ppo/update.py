@@ -9,11 +9,12 @@ and dtype (the results are the same bits).
 
 from __future__ import annotations
 
-import sys
 from typing import Callable
 
 import torch
 from torch import nn
+
+from .compiled import CompiledOrEager
 
 
 class NonFiniteLoss(RuntimeError):
@@ -59,31 +60,6 @@ def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config):
     return loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio
 
 
-class CompiledOrEager:
-    """``torch.compile(function)`` until compiling fails, then ``function`` itself, with one warning.
-
-    Compiling happens on the first call (and again if the inputs change kind). When the compiled call
-    raises, the call is repeated eagerly: if that works, compiling was what failed (no C++ compiler, an op
-    inductor cannot lower) and later calls stay eager; if it raises too, that is the function's own error
-    (a diverged ODE, say), raised as it would be without compiling."""
-
-    def __init__(self, function: Callable):
-        self.function, self.compiled = function, torch.compile(function)
-
-    def __call__(self, *args):
-        if self.compiled is None:
-            return self.function(*args)
-        try:
-            return self.compiled(*args)
-        except Exception as error:  # noqa: BLE001 -- whatever compiling raised: the eager call tells which
-            result = self.function(*args)  # an error of the function itself is raised here, as without compiling
-            self.compiled = None
-            first_line = (str(error).strip().splitlines() or [""])[0][:200]
-            sys.stderr.write(f"warning: --compile: torch.compile failed ({type(error).__name__}: {first_line}); "
-                             "training goes on without it\n")
-            return result
-
-
 _compiled_loss = None
 
 
@@ -94,7 +70,7 @@ def loss_function(compile: bool) -> Callable:
     if not compile:
         return minibatch_loss
     if _compiled_loss is None:
-        _compiled_loss = CompiledOrEager(minibatch_loss)
+        _compiled_loss = CompiledOrEager(minibatch_loss, "the minibatch loss")
     return _compiled_loss
 
 
