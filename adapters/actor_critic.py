@@ -75,7 +75,7 @@ def bound(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
     ``ActorCritic.rollout_act``); the module itself when it has hooks or is not one of ours to bind."""
     if has_hooks(module):
         return module
-    if isinstance(module, TanhMLP):
+    if isinstance(module, (TanhMLP, LatentODEBlock)):
         return module.bound()
     if type(module) is nn.Linear:
         return _bound_linear(module)
@@ -167,7 +167,8 @@ class ActorCritic(nn.Module):
         alone (the weights' transposes, the Gaussian's std and log-probability offset) is computed here once
         instead of at every step. Same ops, so the same bits as ``act``; build a new one after the
         parameters change (the collector builds one per rollout)."""
-        torso, actor, critic = self.shared_torso, bound(self.actor), bound(self.critic)
+        torso = None if self.shared_torso is None else bound(self.shared_torso)
+        actor, critic = bound(self.actor), bound(self.critic)
         sample = self.head.rollout_sampler()
 
         def act(obs: torch.Tensor):

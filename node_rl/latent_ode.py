@@ -21,7 +21,7 @@ from . import solvers
 from .solvers import SolveConfig, SolveStats, registry
 from .solvers.explicit_rk import FixedGridRK
 from .solvers.solve import run_final
-from .solvers.validation import check_adjoint, check_options, check_step_controls, check_tolerances
+from .solvers.validation import all_finite, check_adjoint, check_options, check_step_controls, check_tolerances
 
 
 class TimeDependentField(nn.Module):
@@ -76,6 +76,14 @@ class LinearTanh(nn.Sequential):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         linear = self._modules["0"]._parameters
         return torch.tanh(F.linear(x, linear["weight"], linear["bias"]))
+
+    def bound(self):
+        """This layer as a plain function while its weights keep their values (a rollout), with the transpose
+        ``F.linear`` takes on every call taken once: ``addmm(bias, x, weight.t())`` is ``F.linear`` on a
+        2-d input, so the bits are the same."""
+        linear = self._modules["0"]._parameters
+        weight_t, bias = linear["weight"].t(), linear["bias"]
+        return lambda x: torch.tanh(torch.addmm(bias, x, weight_t)) if x.ndim == 2 else self.forward(x)
 
 
 def has_hooks(module: nn.Module) -> bool:
@@ -230,6 +238,32 @@ class LatentODEBlock(nn.Module):
         if self.reconstruction is not None:
             self._last_pass.remember(x, latent, self)
         return self.decoder(latent)
+
+    def bound(self):
+        """This block as a plain function of ``x`` while its parameters keep their values (a rollout): the
+        layers bound once (see ``LinearTanh.bound``) and, for an in-house fixed-grid method, the stepper
+        called directly over the grid ``node_rl.solve`` would use, then checked for finiteness as the solve
+        checks it. The same ops as ``forward``, so the same bits, at less Python per call. The block itself
+        where that does not hold: other methods, an adjoint, a reconstruction head, hooks."""
+        field = self._modules["field"]
+        if self._traceable is None or self.reconstruction is not None or has_hooks(field):
+            return self
+        encode, decode, bound_field = self.encoder.bound(), self.decoder.bound(), field.bound()
+        stepper, steps, ends = self._traceable, self._config.options["steps"], {}
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            if x.ndim != 2:
+                return self(x)  # its error message
+            h0 = encode(x)
+            end = ends.get(h0.dtype)
+            if end is None:  # t1 as the solve reads it off the time tensor, in this dtype
+                end = ends[h0.dtype] = self._time_span(h0).tolist()[-1]
+            latent = stepper.advance(bound_field, h0, 0.0, end, steps, h0)
+            if not all_finite(latent):
+                return self(x)  # the solve's own path locates the failing step and raises SolverError
+            self._last_pass.stats = self._traced_stats
+            return decode(latent)
+        return forward
 
     def reconstruction_loss(self, x: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the input rebuilt from ``h(t1)``.

@@ -9,7 +9,8 @@ itself) is reported as "trainer, the rest".
 
 The floor is the same work with nothing around it, timed the same way:
 
-- the environment stepped alone, plain Gymnasium, with pre-drawn random actions;
+- the environment stepped alone, as ``gym.make`` makes it (none of the trainer's wrappers) in the trainer's
+  vector env, with pre-drawn random actions;
 - the same number of rollout forwards of the same network, on a fixed batch;
 - the same number of minibatch gradient steps (forward, the clipped PPO loss, backward, gradient
   clipping, Adam) on fixed random data.
@@ -32,12 +33,12 @@ from typing import Callable, Iterator
 
 import gymnasium as gym
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from .ppo import PPOConfig, train
 from .ppo import loop as loop_module
 from .ppo.agent import build_agent, make_optimizer
 from .ppo.checks import checked
+from .ppo.envs import FinalObsSyncVectorEnv
 from .ppo.session import TrainingSession
 from .ppo.update import clip_gradients
 
@@ -152,10 +153,10 @@ def floor(config: PPOConfig, updates: int) -> dict[str, float]:
     return per_update
 
 
-def _plain_envs(config: PPOConfig) -> SyncVectorEnv:
-    """The run's environments as plain Gymnasium makes them: none of the trainer's wrappers."""
-    return SyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(config.num_envs)],
-                         autoreset_mode=AutoresetMode.SAME_STEP)
+def _plain_envs(config: PPOConfig) -> FinalObsSyncVectorEnv:
+    """The run's environments as plain Gymnasium makes them, in the trainer's vector env: none of the trainer's
+    wrappers (the vector env is part of the floor: stepping the environments needs one)."""
+    return FinalObsSyncVectorEnv([lambda: gym.make(config.env_id) for _ in range(config.num_envs)])
 
 
 def _bare_rollout(agent, config: PPOConfig, actions: list) -> float:

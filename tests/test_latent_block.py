@@ -3,6 +3,7 @@ import torch
 
 import node_rl
 from node_rl import LatentODEBlock
+from node_rl.solvers import SolverError
 
 
 @pytest.mark.parametrize("method", ["euler", "rk4", "dopri5", "torchode:tsit5", "radau5", "backward_euler"])
@@ -151,3 +152,16 @@ def test_a_fixed_grid_block_traces_into_one_graph_for_torch_compile():
     assert torch._dynamo.explain(block)(x).graph_break_count == 0
     traced = torch.compile(block, backend="eager")  # dynamo's trace, run by eager torch: same ops, same bits
     assert torch.equal(traced(x), block(x))
+
+
+def test_the_bound_block_is_the_block_to_the_bit_and_reports_a_diverged_state_as_the_solve_does():
+    block = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="rk4", steps=3, t1=0.3)  # 0.3: not a float32
+    x = torch.randn(6, 5)
+    bound = block.bound()
+    assert bound is not block and torch.equal(bound(x), block(x)) and block.nfe == 12
+    with torch.no_grad():
+        block.field.output.bias.fill_(float("inf"))
+    with pytest.raises(SolverError, match="non-finite"):
+        block.bound()(x)
+    adaptive = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="dopri5")
+    assert adaptive.bound() is adaptive  # only in-house fixed-grid methods are bound

@@ -154,3 +154,29 @@ def test_gae_matches_a_slow_reference(seed):
     last_value = rng.normal(size=num_envs).astype(np.float32)
     got = gae(rewards, values, ends, last_value, gamma, lam)
     np.testing.assert_allclose(got, slow_gae(rewards, values, ends, last_value, gamma, lam), rtol=1e-4, atol=1e-5)
+
+
+def test_the_trainers_sync_vector_env_steps_as_gymnasiums_and_keeps_the_final_observations():
+    """FinalObsSyncVectorEnv drops the per-step info batching only: observations, rewards, endings and the
+    final observations of ended episodes are gymnasium's own SyncVectorEnv's."""
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from node_rl.ppo.envs import FinalObsSyncVectorEnv
+
+    makers = [lambda: gym.make("CartPole-v1", max_episode_steps=7) for _ in range(3)]
+    ours, theirs = FinalObsSyncVectorEnv(makers), SyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
+    assert np.array_equal(ours.reset(seed=5)[0], theirs.reset(seed=5)[0])
+    rng, ended = np.random.default_rng(0), 0
+    for _ in range(40):
+        actions = rng.integers(0, 2, size=3)
+        (obs, reward, terminated, truncated, info), expected = ours.step(actions), theirs.step(actions)
+        for got, want in zip((obs, reward, terminated, truncated), expected[:4]):
+            assert np.array_equal(got, want)
+        none_ended = np.zeros(3, bool)
+        assert np.array_equal(info.get("_final_obs", none_ended), expected[4].get("_final_obs", none_ended))
+        for i in np.flatnonzero(terminated | truncated):
+            assert np.array_equal(info["final_obs"][i], expected[4]["final_obs"][i])
+            ended += 1
+        assert set(info) <= {"final_obs", "_final_obs", "final_info", "_final_info"}
+    assert ended > 5  # truncations (7 steps) and terminations both happened

@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from gymnasium.vector.utils import concatenate, iterate
 
 from .errors import BadRequest
 from .interrupt import ignore_interrupts_in_worker
@@ -126,12 +127,35 @@ def _maker(env_id: str, index: int, max_episode_steps: Optional[int], in_subproc
     return make
 
 
+class FinalObsSyncVectorEnv(SyncVectorEnv):
+    """Gymnasium's ``SyncVectorEnv`` with same-step autoreset whose ``info`` holds only what an episode's end
+    leaves (``final_obs``, ``final_info`` and their masks), which is all PPO reads. The parent batches every
+    key of every step's info into arrays (MuJoCo tasks report five or more each step): that costs about a
+    tenth of a HalfCheetah step, every step, for numbers nobody reads. Everything else is the parent's."""
+
+    def __init__(self, env_fns, **kwargs):
+        super().__init__(env_fns, autoreset_mode=AutoresetMode.SAME_STEP, **kwargs)
+
+    def step(self, actions):
+        infos = {}
+        for i, (action, env) in enumerate(zip(iterate(self.action_space, actions), self.envs, strict=True)):
+            (self._env_obs[i], self._rewards[i], self._terminations[i], self._truncations[i],
+             env_info) = env.step(action)
+            if self._terminations[i] or self._truncations[i]:
+                infos = self._add_info(infos, {"final_obs": self._env_obs[i], "final_info": env_info}, i)
+                self._env_obs[i], _ = env.reset()
+        self._observations = concatenate(self.single_observation_space, self._env_obs, self._observations)
+        self._autoreset_envs = np.logical_or(self._terminations, self._truncations)
+        return (copy.deepcopy(self._observations) if self.copy else self._observations, np.copy(self._rewards),
+                np.copy(self._terminations), np.copy(self._truncations), infos)
+
+
 def make_vector_env(env_id: str, num_envs: int, mode: str = "sync",
                     max_episode_steps: Optional[int] = None) -> gym.vector.VectorEnv:
     makers = [_maker(env_id, i, max_episode_steps, in_subprocess=mode == "async") for i in range(num_envs)]
     if mode == "async":
         return AsyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
-    return SyncVectorEnv(makers, autoreset_mode=AutoresetMode.SAME_STEP)
+    return FinalObsSyncVectorEnv(makers)
 
 
 def spaces_of(env_id: str, max_episode_steps: Optional[int] = None) -> tuple[spaces.Space, spaces.Space]:

@@ -1,0 +1,43 @@
+#!/bin/bash
+# The speed work keeps the learning behaviour (issue 13): trains HalfCheetah-v5 (100,000 steps) and
+# Acrobot-v1 (100,352 steps, Table 1's budget) with the mlp and node-rk4 torsos, seeds 1 2 3, once as
+# the trainer runs by default and once with --compile, and prints each run's final return (the mean
+# over its last 100 episodes) with the mean of each group. Where Table 1 has the run (Acrobot-v1, under
+# results/table1), it prints that run's return beside ours: the default trainer gives the same bits.
+# About 20 minutes on 2 cores. Run from the repository root; OUT defaults to runs/learning-check.
+set -euo pipefail
+OUT=${1:-runs/learning-check}
+for env_id in HalfCheetah-v5 Acrobot-v1; do
+  steps=100000
+  [ "$env_id" = Acrobot-v1 ] && steps=100352
+  for policy in mlp node; do
+    for seed in 1 2 3; do
+      for mode in default compile; do
+        dir="$OUT/$env_id/$policy-$mode/seed-$seed"
+        [ -f "$dir/summary.json" ] && grep -q '"status": "finished"' "$dir/summary.json" && continue
+        rm -rf "$dir"
+        flags=()
+        [ "$mode" = compile ] && flags=(--compile)
+        python -m node_rl.ppo --env-id "$env_id" --policy "$policy" --seed "$seed" --total-timesteps "$steps" \
+          --run-dir "$dir" --no-progress "${flags[@]}" > /dev/null 2>&1
+      done
+    done
+  done
+done
+python - "$OUT" <<'PY'
+import json, statistics, sys
+from pathlib import Path
+
+out, table1 = Path(sys.argv[1]), Path("results/table1")
+print(f"{'env':<15} {'torso':<5} {'mode':<8} {'seed 1':>9} {'seed 2':>9} {'seed 3':>9} {'mean':>9}   Table 1")
+for env in ("HalfCheetah-v5", "Acrobot-v1"):
+    for policy, model in (("mlp", "ppo"), ("node", "node-rk4")):
+        for mode in ("default", "compile"):
+            returns = [json.loads((out / env / f"{policy}-{mode}" / f"seed-{seed}" / "summary.json").read_text())
+                       ["final_return"] for seed in (1, 2, 3)]
+            reference = [table1 / env / model / f"seed-{seed}" / "summary.json" for seed in (1, 2, 3)]
+            committed = ("  " + " ".join(f"{json.loads(p.read_text())['final_return']:9.2f}" for p in reference)
+                         if mode == "default" and all(p.is_file() for p in reference) else "")
+            print(f"{env:<15} {policy:<5} {mode:<8} " + " ".join(f"{r:9.2f}" for r in returns)
+                  + f" {statistics.mean(returns):9.2f}{committed}")
+PY
