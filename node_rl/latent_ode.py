@@ -280,6 +280,12 @@ class LatentODEBlock(nn.Module):
         return torch.mean((self.reconstruction(latent) - x) ** 2)
 
     @property
+    def traceable(self) -> bool:
+        """Whether ``torch.compile`` traces this block's forward whole: an in-house fixed-grid method (euler,
+        midpoint, rk4) without an adjoint. Other methods run, compiled, in pieces between graph breaks."""
+        return self._traceable is not None
+
+    @property
     def last_stats(self) -> Optional[SolveStats]:
         """``SolveStats`` of the last forward pass (None before the first)."""
         return self._last_pass.stats

@@ -147,6 +147,7 @@ def test_a_fixed_grid_block_traces_into_one_graph_for_torch_compile():
     """Under torch.compile the block runs its stepper over float times, without the solve entry's host syncs
     (reading the times, the finiteness check), so PPO's --compile gets one graph; the numbers are eager's."""
     block = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="rk4", steps=2)
+    assert block.traceable and not LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="dopri5").traceable
     x = torch.randn(6, 5)
     torch._dynamo.reset()
     assert torch._dynamo.explain(block)(x).graph_break_count == 0

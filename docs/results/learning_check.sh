@@ -4,7 +4,8 @@
 # the trainer runs by default and once with --compile, and prints each run's final return (the mean
 # over its last 100 episodes) with the mean of each group. Where Table 1 has the run (Acrobot-v1, under
 # results/table1), it prints that run's return beside ours: the default trainer gives the same bits.
-# About 20 minutes on 2 cores. Run from the repository root; OUT defaults to runs/learning-check.
+# About 20 minutes on 2 cores. Run from the repository root, in the project's environment; OUT defaults to
+# runs/learning-check.
 set -euo pipefail
 OUT=${1:-runs/learning-check}
 for env_id in HalfCheetah-v5 Acrobot-v1; do
@@ -16,10 +17,11 @@ for env_id in HalfCheetah-v5 Acrobot-v1; do
         dir="$OUT/$env_id/$policy-$mode/seed-$seed"
         [ -f "$dir/summary.json" ] && grep -q '"status": "finished"' "$dir/summary.json" && continue
         rm -rf "$dir"
+        mkdir -p "$(dirname "$dir")"
         flags=()
         [ "$mode" = compile ] && flags=(--compile)
         python -m node_rl.ppo --env-id "$env_id" --policy "$policy" --seed "$seed" --total-timesteps "$steps" \
-          --run-dir "$dir" --no-progress "${flags[@]}" > /dev/null 2>&1
+          --run-dir "$dir" --no-progress "${flags[@]}" > "$dir.log" 2>&1 || { echo "failed: see $dir.log"; exit 1; }
       done
     done
   done

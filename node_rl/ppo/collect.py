@@ -44,8 +44,10 @@ class RolloutCollector:
         self.on_episode = on_episode  # (return, length, global_step) of each finished episode
         self._ode_blocks = agent.ode_blocks  # looked up once: walking the modules every step costs
         self._on_cpu = device.type == "cpu"
-        # --compile: the NODE torso's forward compiled (for an MLP, eager is faster: see compiled.py)
-        self._compiled_act = CompiledOrEager(agent.act, "the rollout forward") if compile and self._ode_blocks else None
+        # --compile: the NODE torso's forward compiled where it traces whole (for an MLP, eager is faster: see
+        # compiled.py; a solver that splits the graph would pay a compiled call's overhead per piece)
+        traceable = bool(self._ode_blocks) and all(block.traceable for block in self._ode_blocks)
+        self._compiled_act = CompiledOrEager(agent.act, "the rollout forward") if compile and traceable else None
         self.raw_obs: Optional[np.ndarray] = None
         self.obs: Optional[torch.Tensor] = None
 
