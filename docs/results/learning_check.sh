@@ -2,8 +2,9 @@
 # The speed work keeps the learning behaviour (issue 13): trains HalfCheetah-v5 (100,000 steps) and
 # Acrobot-v1 (100,352 steps, Table 1's budget) with the mlp and node-rk4 torsos, seeds 1 2 3, once as
 # the trainer runs by default and once with --compile, and prints each run's final return (the mean
-# over its last 100 episodes) with the mean of each group. Where Table 1 has the run (Acrobot-v1, under
-# results/table1), it prints that run's return beside ours: the default trainer gives the same bits.
+# over its last 100 episodes) with the mean of each group. Where Table 1 has the run at the same budget
+# (Acrobot-v1, under results/table1), it prints that run's return beside ours: the default trainer gives
+# the same bits.
 # About 20 minutes on 2 cores. Run from the repository root, in the project's environment; OUT defaults to
 # runs/learning-check.
 set -euo pipefail
@@ -35,11 +36,15 @@ print(f"{'env':<15} {'torso':<5} {'mode':<8} {'seed 1':>9} {'seed 2':>9} {'seed 
 for env in ("HalfCheetah-v5", "Acrobot-v1"):
     for policy, model in (("mlp", "ppo"), ("node", "node-rk4")):
         for mode in ("default", "compile"):
-            returns = [json.loads((out / env / f"{policy}-{mode}" / f"seed-{seed}" / "summary.json").read_text())
-                       ["final_return"] for seed in (1, 2, 3)]
+            runs = [json.loads((out / env / f"{policy}-{mode}" / f"seed-{seed}" / "summary.json").read_text())
+                    for seed in (1, 2, 3)]
+            returns = [run["final_return"] for run in runs]
             reference = [table1 / env / model / f"seed-{seed}" / "summary.json" for seed in (1, 2, 3)]
-            committed = ("  " + " ".join(f"{json.loads(p.read_text())['final_return']:9.2f}" for p in reference)
-                         if mode == "default" and all(p.is_file() for p in reference) else "")
+            committed = [json.loads(p.read_text()) for p in reference if p.is_file()]
+            same_budget = len(committed) == 3 and all(
+                old["total_timesteps"] == new["total_timesteps"] for old, new in zip(committed, runs))
+            committed = ("  " + " ".join(f"{old['final_return']:9.2f}" for old in committed)
+                         if mode == "default" and same_budget else "")
             print(f"{env:<15} {policy:<5} {mode:<8} " + " ".join(f"{r:9.2f}" for r in returns)
                   + f" {statistics.mean(returns):9.2f}{committed}")
 PY
