@@ -121,23 +121,23 @@ class DiagGaussianHead(ActionHead):
         return params + torch.randn_like(params) * self.log_std.detach().exp()
 
     def sample_with_log_prob(self, params):
-        # The standardized deviation of a fresh sample is the noise itself: no need to recover it from the action.
-        params = params.detach()
-        log_std = self.log_std.detach()
-        noise = torch.randn_like(params)
-        action = torch.addcmul(params, noise, log_std.exp())
-        log_prob = (noise * noise).sum(-1).mul_(-0.5).sub_(log_std.sum() + _HALF_LOG_TWO_PI * self.param_size)
-        return action, log_prob
+        return self._sample_with(params, *self._std_and_offset())
 
     def rollout_sampler(self):
-        log_std = self.log_std.detach()
-        std, offset = log_std.exp(), log_std.sum() + _HALF_LOG_TWO_PI * self.param_size
+        std, offset = self._std_and_offset()  # made once for the rollout
+        return lambda params: self._sample_with(params, std, offset)
 
-        def sample_with_log_prob(params):  # sample_with_log_prob's ops, with its std and offset made once
-            params = params.detach()
-            noise = torch.randn_like(params)
-            return torch.addcmul(params, noise, std), (noise * noise).sum(-1).mul_(-0.5).sub_(offset)
-        return sample_with_log_prob
+    def _std_and_offset(self):
+        """The std and the log-probability's constant part, which depend on the log-std alone."""
+        log_std = self.log_std.detach()
+        return log_std.exp(), log_std.sum() + _HALF_LOG_TWO_PI * self.param_size
+
+    @staticmethod
+    def _sample_with(params, std, offset):
+        # The standardized deviation of a fresh sample is the noise itself: no need to recover it from the action.
+        params = params.detach()
+        noise = torch.randn_like(params)
+        return torch.addcmul(params, noise, std), (noise * noise).sum(-1).mul_(-0.5).sub_(offset)
 
     def log_prob(self, params, action):
         # Actions may come back in the space's own shape (a rollout buffer's); score them flat.

@@ -137,8 +137,9 @@ class PPOConfig:
     torch_threads: int = 1
     """CPU threads for torch (one is fastest for networks this small, and leaves cores to the envs)"""
     compile: bool = False
-    """compile PPO's minibatch loss and its backward with torch.compile (needs a C++ compiler on CPU): about 10 s
-    of compiling at the start, then faster updates (see docs/ppo.md, Speed); falls back to eager if it fails"""
+    """compile PPO's minibatch loss and its backward, and a fixed-grid NODE torso's rollout forward, with
+    torch.compile (needs a C++ compiler on CPU): seconds of compiling at the start, then faster updates (see
+    docs/ppo.md, Speed); falls back to eager if it fails"""
     run_dir: Optional[str] = None
     """folder for this run's logs, checkpoints and summary (default: a new runs/<env>__<model>__<seed>__<time>)"""
     resume: Optional[str] = None
