@@ -8,15 +8,16 @@ Nothing here imports the RL side of node_rl.
 """
 
 from . import registry as _registry
-from . import implicit_tableaux, tableaux
+from . import esdirk_tableaux, implicit_tableaux, tableaux
 from . import torchdiffeq_backend as _torchdiffeq_backend
 from . import scipy_backend as _scipy_backend
 from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
+from .esdirk import ESDIRK_OPTIONS, Esdirk
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
-from .radau import DEFAULT_MAX_STEPS as RADAU_MAX_STEPS
+from .adaptive_implicit import DEFAULT_MAX_STEPS as IMPLICIT_MAX_STEPS
 from .radau import RADAU_OPTIONS, Radau5
 from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
@@ -43,22 +44,32 @@ def _register_builtin_methods() -> None:
 
 def _implicit_methods() -> list:
     fixed = {
-        "backward_euler": (implicit_tableaux.BACKWARD_EULER, "backward Euler: fixed step, first order, L-stable"),
-        "implicit_midpoint": (implicit_tableaux.IMPLICIT_MIDPOINT,
+        "backward_euler": (implicit_tableaux.BACKWARD_EULER, True, "backward Euler: fixed step, first order, L-stable"),
+        "implicit_midpoint": (implicit_tableaux.IMPLICIT_MIDPOINT, False,
                               "implicit midpoint: fixed step, second order, A-stable (not L-stable)"),
     }
     methods = []
-    for name, (tableau, description) in fixed.items():
+    for name, (tableau, l_stable, description) in fixed.items():
         integrator = FixedStepImplicit(tableau)
         info_record = MethodInfo(name=name, backend="node_rl", order=tableau.order, adaptive=False, implicit=True,
-                                 options=FIXED_IMPLICIT_OPTIONS, description=description)
+                                 l_stable=l_stable, options=FIXED_IMPLICIT_OPTIONS, description=description)
         methods.append(_registry.Method(info=info_record, integrate=integrator, backsolve=integrator.backsolve,
                                         split=split_fixed_grid))
-    radau = Radau5()
-    info_record = MethodInfo(name="radau5", backend="node_rl", order=5, adaptive=True, implicit=True,
-                             per_sample=True, options=RADAU_OPTIONS, budget=("max_steps", RADAU_MAX_STEPS),
-                             description="Radau IIA order 5: adaptive, L-stable, each batch row with its own step")
-    methods.append(_registry.Method(info=info_record, integrate=radau, backsolve=radau.backsolve))
+    adaptive = {
+        "radau5": (Radau5(), 5, RADAU_OPTIONS,
+                   "Radau IIA order 5: adaptive, L-stable, each batch row with its own step"),
+        "kvaerno5": (Esdirk(esdirk_tableaux.KVAERNO5), 5, ESDIRK_OPTIONS,
+                     "Kvaerno 5(4) ESDIRK, 7 stages: adaptive, L-stable, one D x D system per stage, "
+                     "each batch row with its own step"),
+        "kvaerno3": (Esdirk(esdirk_tableaux.KVAERNO3), 3, ESDIRK_OPTIONS,
+                     "Kvaerno 3(2) ESDIRK, 4 stages: adaptive, L-stable, one D x D system per stage, "
+                     "each batch row with its own step"),
+    }
+    for name, (integrator, order, options, description) in adaptive.items():
+        info_record = MethodInfo(name=name, backend="node_rl", order=order, adaptive=True, implicit=True,
+                                 per_sample=True, l_stable=True, options=options,
+                                 budget=("max_steps", IMPLICIT_MAX_STEPS), description=description)
+        methods.append(_registry.Method(info=info_record, integrate=integrator, backsolve=integrator.backsolve))
     return methods
 
 

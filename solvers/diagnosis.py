@@ -42,6 +42,10 @@ class _CheckedField:
 
 
 def _time_of_first_bad_row(t, dy: torch.Tensor) -> float:
+    if isinstance(t, torch.Tensor) and t.ndim == dy.ndim and t.numel() > 1:
+        # Times shaped to broadcast against the state (per-row times, or several stages in one call).
+        bad = ~torch.isfinite(dy.detach())
+        return float(t.detach().expand(dy.shape)[bad][0])
     times = t.detach().reshape(-1) if isinstance(t, torch.Tensor) else torch.tensor([float(t)])
     if times.numel() > 1 and dy.ndim >= 1 and times.numel() == dy.shape[0]:
         # Per-row times (per-sample methods): the time of the first row that went bad.

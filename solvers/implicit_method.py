@@ -46,10 +46,16 @@ class ImplicitIntegrator:
         rows, state_shape, batched = as_rows(y0)
         field = RowwiseField(func, state_shape, batched, config.method, per_row_time=self.per_row_time,
                              time_dtype=t.dtype)
-        jac = config.options.get("jac")
+        jac, jvp = config.options.get("jac"), config.options.get("jvp")
         if jac is not None and not callable(jac):
             raise TypeError(f"{config.method}: options['jac'] must be callable as jac(t, y), got {type(jac).__name__}")
-        return ImplicitSetup(field, JacobianSource(field, jac), Coefficients.of(self.tableau, rows), rows,
+        if jvp is not None and not callable(jvp):
+            raise TypeError(f"{config.method}: options['jvp'] must be callable as jvp(t, y, v) -> J v, "
+                            f"got {type(jvp).__name__}")
+        if jac is not None and jvp is not None:
+            raise ValueError(f"{config.method}: give options['jac'] (Newton systems factored) or options['jvp'] "
+                             "(solved by GMRES), not both")
+        return ImplicitSetup(field, JacobianSource(field, jac, jvp), Coefficients.of(self.tableau, rows), rows,
                              state_shape, batched)
 
     def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):

@@ -26,24 +26,30 @@ from dataclasses import dataclass
 
 import torch
 
-from .implicit_tableaux import ImplicitTableau
+from .krylov import gmres
 from .newton import StageGrid, iteration_matrix, residual
+
+# The gradients' transposed systems, matrix-free: solved well below the solve's own tolerances.
+GRADIENT_KRYLOV_RTOL = 1e-10
 
 
 @dataclass(frozen=True)
 class Coefficients:
-    """A tableau's ``a``, ``c`` and output weights ``d`` as tensors."""
+    """A tableau's ``a``, ``c`` and output weights ``d`` as tensors; ``lower`` when ``a`` is lower
+    triangular (a diagonally implicit method), whose exact Newton matrix is solved stage by stage."""
 
     a: torch.Tensor
     c: torch.Tensor
     d: torch.Tensor
+    lower: bool = False
 
     @classmethod
-    def of(cls, tableau: ImplicitTableau, like: torch.Tensor) -> "Coefficients":
+    def of(cls, tableau, like: torch.Tensor) -> "Coefficients":
         def tensor(values):
             return torch.tensor(values, dtype=like.dtype, device=like.device)
 
-        return cls(a=tensor(tableau.a), c=tensor(tableau.c), d=tensor(tableau.output_weights))
+        a = tensor(tableau.a)
+        return cls(a=a, c=tensor(tableau.c), d=tensor(tableau.output_weights), lower=bool((a.triu(1) == 0).all()))
 
 
 @dataclass
@@ -78,11 +84,54 @@ class _ImplicitSolve(torch.autograd.Function):
         spec = ctx.spec
         a, c = spec.coefficients.a, spec.coefficients.c
         rows, stages, dim = spec.z.shape
+        times, states = [spec.t + float(c[j]) * spec.h for j in range(stages)], spec.y.unsqueeze(1) + spec.z
+        if spec.jacobian.matrix_free:  # options["jvp"] (a lower-triangular method): J^T u by autograd
+            products = [spec.jacobian.transposed_product(times[j], states[:, j]) for j in range(stages)]
+            with torch.no_grad():
+                return _solve_lower_transposed(a, products, spec.h, grad), None
         with torch.no_grad():
-            exact = [spec.jacobian(spec.t + float(c[j]) * spec.h, spec.y + spec.z[:, j]) for j in range(stages)]
+            exact = [spec.jacobian(times[j], states[:, j]) for j in range(stages)]
+            if spec.coefficients.lower:
+                jacobians = [_transposed_product_of(matrix) for matrix in exact]
+                return _solve_lower_transposed(a, jacobians, spec.h, grad, exact), None
             lu = torch.linalg.lu_factor(iteration_matrix(a, exact, spec.h))
             solved = torch.linalg.lu_solve(*lu, grad.reshape(rows, stages * dim, 1), adjoint=True)
         return solved.reshape(rows, stages, dim), None
+
+
+def _transposed_product_of(jacobian):
+    return lambda u: torch.einsum("bij,bi->bj", jacobian, u)
+
+
+def _solve_lower_transposed(a, transposed_products, h, grad, jacobians=None):
+    """``M^-T g`` for ``M = I - h [a_ij J_j]`` with ``a`` lower triangular, by block back substitution:
+
+        (I - h a_jj J_j)^T x_j = g_j + h J_j^T sum_{i>j} a_ij x_i,    j = s-1, ..., 0,
+
+    ``s`` systems of ``D x D`` instead of one of ``sD x sD`` (7 stages: about 50x less work).
+    ``transposed_products[j]`` is ``u -> J_j^T u``; each system is solved with ``jacobians[j]``
+    where given, else by GMRES on those products.
+    """
+    stages = a.shape[0]
+    h = h.to(grad.dtype).view(-1, 1)
+    identity = torch.eye(grad.shape[-1], dtype=grad.dtype, device=grad.device)
+    solved = [None] * stages
+    for j in reversed(range(stages)):
+        later = [float(a[i, j]) * solved[i] for i in range(j + 1, stages) if float(a[i, j]) != 0]
+        rhs = grad[:, j]
+        if later:
+            rhs = rhs + h * transposed_products[j](sum(later))
+        diagonal = float(a[j, j])
+        if diagonal == 0:
+            solved[j] = rhs
+        elif jacobians is None:
+            product = transposed_products[j]
+            solved[j] = gmres(lambda u, product=product, diagonal=diagonal: u - h * diagonal * product(u), rhs,
+                              rtol=GRADIENT_KRYLOV_RTOL).x
+        else:
+            matrix = identity - (h * diagonal)[..., None] * jacobians[j]
+            solved[j] = torch.linalg.solve(matrix.transpose(1, 2), rhs.unsqueeze(-1)).squeeze(-1)
+    return torch.stack(solved, dim=1)
 
 
 def differentiable_step(field, jacobian, coefficients: Coefficients, t, y, h, z_solved) -> torch.Tensor:

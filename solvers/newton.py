@@ -47,7 +47,8 @@ def error_scale(atol, rtol, magnitude: torch.Tensor) -> torch.Tensor:
 
 def rms(x: torch.Tensor) -> torch.Tensor:
     """Root-mean-square over every dimension but the first (the row)."""
-    return x.reshape(x.shape[0], -1).pow(2).mean(dim=1).sqrt()
+    flat = x.reshape(x.shape[0], -1)
+    return torch.linalg.vector_norm(flat, dim=1) / math.sqrt(flat.shape[1])
 
 
 def iteration_matrix(a: torch.Tensor, jacobians, h: torch.Tensor) -> torch.Tensor:
@@ -90,48 +91,137 @@ class NewtonResult:
     finite: torch.Tensor  # (B,) False where f returned nan/inf
 
 
-def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
-                 max_iterations=MAX_ITERATIONS) -> NewtonResult:
-    """Newton for the rows in ``active``; ``lu`` is ``torch.linalg.lu_factor`` of ``iteration_matrix``."""
-    rows, stages, dim = z0.shape
-    z = z0.clone()
-    done = ~active
-    converged = torch.zeros_like(active)
-    finite_rows = torch.ones_like(active)
-    iterations = torch.zeros(rows, dtype=torch.long, device=z.device)
-    rate = torch.full((rows,), float("nan"), dtype=scale.dtype, device=z.device)
-    last_norm = torch.full((rows,), float("nan"), dtype=scale.dtype, device=z.device)
-    evaluations = 0
-    for k in range(max_iterations):
-        if bool(done.all()):
-            break
-        g = residual(field, a, grid, y, z)
-        evaluations += stages
-        correction = -torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
-        norm = rms(correction / scale[:, None, :])
+def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_iterations: int = MAX_ITERATIONS):
+    """Convergence bookkeeping of a simplified Newton iteration, as in RADAU5, per row.
+
+    ``observe(k, norm)`` takes the scaled norm of iteration ``k``'s correction and
+    returns which rows take it (a ``(B,)`` bool tensor, or a bool for one row: see
+    ``take``); ``all_done()`` says when every row has finished; ``converged``,
+    ``iterations``, ``rate`` and ``finite`` are ``(B,)`` tensors.
+    """
+    if active.shape[0] == 1:
+        return _OneRowMonitor(active, tol, dtype, max_iterations)
+    return _RowsMonitor(active, tol, dtype, max_iterations)
+
+
+def take(update, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    """``new`` in the rows that ``update`` (from ``observe``) marks, ``old`` elsewhere."""
+    if isinstance(update, bool):
+        return new if update else old
+    return torch.where(update.view(-1, *([1] * (new.ndim - 1))), new, old)
+
+
+class _RowsMonitor:
+    def __init__(self, active, tol, dtype, max_iterations):
+        rows = active.shape[0]
+        self.tol, self.max_iterations = tol, max_iterations
+        self.done = ~active
+        self.converged = torch.zeros_like(active)
+        self.finite = torch.ones_like(active)
+        self.iterations = torch.zeros(rows, dtype=torch.long, device=active.device)
+        self.rate = torch.full((rows,), float("nan"), dtype=dtype, device=active.device)
+        self.last_norm = torch.full((rows,), float("nan"), dtype=dtype, device=active.device)
+
+    def all_done(self) -> bool:
+        return bool(self.done.all())
+
+    def observe(self, k: int, norm: torch.Tensor) -> torch.Tensor:
+        tol = self.tol
         finite = torch.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
-        live = ~done
-        iterations += live
-        finite_rows &= finite | done
+        live = ~self.done
+        self.iterations += live
+        self.finite &= finite | self.done
         negligible = norm <= NOISE_FLOOR * tol
         if k == 0:
             diverging = ~finite
             settled = negligible
         else:
-            new_rate = norm / last_norm
-            remaining = new_rate ** (max_iterations - k) / (1 - new_rate) * norm
+            new_rate = norm / self.last_norm
+            remaining = new_rate ** (self.max_iterations - k) / (1 - new_rate) * norm
             diverging = ~finite | (~negligible & ((new_rate >= 1) | (remaining > tol)))
             settled = negligible | (new_rate / (1 - new_rate) * norm < tol)
         update = live & ~diverging
-        z = torch.where(update[:, None, None], z + correction, z)
         if k > 0:
-            rate = torch.where(update, new_rate, rate)
+            self.rate = torch.where(update, new_rate, self.rate)
         finished = update & settled
-        converged = converged | finished
-        done = done | (live & diverging) | finished
-        last_norm = torch.where(update, norm, last_norm)
-    return NewtonResult(z=z, converged=converged & active, iterations=iterations, rate=rate,
-                        evaluations=evaluations, finite=finite_rows)
+        self.converged |= finished
+        self.done |= (live & diverging) | finished
+        self.last_norm = torch.where(update, norm, self.last_norm)
+        return update
+
+
+class _OneRowMonitor:
+    """The same tests for a single row, in Python floats: on a small problem each tensor op
+    costs microseconds and the bookkeeping would cost as much as the iteration itself."""
+
+    def __init__(self, active, tol, dtype, max_iterations):
+        self.like = dict(device=active.device)
+        self.dtype, self.tol, self.max_iterations = dtype, tol, max_iterations
+        self.done = not bool(active[0])
+        self.converged_, self.finite_, self.iterations_ = False, True, 0
+        self.rate_ = self.last_norm = math.nan
+
+    def all_done(self) -> bool:
+        return self.done
+
+    def observe(self, k: int, norm: torch.Tensor) -> bool:
+        if self.done:
+            return False
+        value, tol = float(norm), self.tol
+        finite = math.isfinite(value)
+        self.iterations_ += 1
+        self.finite_ &= finite
+        negligible = value <= NOISE_FLOOR * tol
+        if not finite:
+            self.done = True
+            return False
+        if k == 0:
+            settled = negligible
+        else:
+            rate = value / self.last_norm if self.last_norm > 0 else math.inf
+            if not negligible and (rate >= 1 or rate ** (self.max_iterations - k) / (1 - rate) * value > tol):
+                self.done = True
+                return False
+            self.rate_ = rate
+            settled = negligible or (rate < 1 and rate / (1 - rate) * value < tol)
+        self.last_norm = value
+        if settled:
+            self.converged_ = self.done = True
+        return True
+
+    @property
+    def converged(self):
+        return torch.tensor([self.converged_], **self.like)
+
+    @property
+    def finite(self):
+        return torch.tensor([self.finite_], **self.like)
+
+    @property
+    def iterations(self):
+        return torch.tensor([self.iterations_], dtype=torch.long, **self.like)
+
+    @property
+    def rate(self):
+        return torch.tensor([self.rate_], dtype=self.dtype, **self.like)
+
+
+def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
+                 max_iterations=MAX_ITERATIONS) -> NewtonResult:
+    """Newton for the rows in ``active``; ``lu`` is ``torch.linalg.lu_factor`` of ``iteration_matrix``."""
+    rows, stages, dim = z0.shape
+    z = z0
+    monitor = newton_monitor(active, tol, scale.dtype, max_iterations)
+    evaluations = 0
+    for k in range(max_iterations):
+        if monitor.all_done():
+            break
+        g = residual(field, a, grid, y, z)
+        evaluations += stages
+        correction = -torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
+        z = take(monitor.observe(k, rms(correction / scale[:, None, :])), z + correction, z)
+    return NewtonResult(z=z, converged=monitor.converged & active, iterations=monitor.iterations, rate=monitor.rate,
+                        evaluations=evaluations, finite=monitor.finite)
 
 
 FULL_NEWTON_ITERATIONS = 25

@@ -48,6 +48,8 @@ class MethodInfo:
         adaptive: the step size is chosen by an error estimate (rtol/atol apply).
         implicit: stage equations are solved by Newton's method; suited to stiff problems.
         per_sample: each batch row steps with its own step size; stats are per-row tensors.
+        l_stable: for implicit methods, whether the method is L-stable (stiff modes are
+            damped to zero in one long step); None where not stated.
         adjoint_modes: the ``adjoint=`` values this method supports.
         options: the keys this method accepts in ``options=``.
         time_gradient_modes: the adjoint modes under which gradients reach ``t``.
@@ -64,6 +66,7 @@ class MethodInfo:
     adaptive: bool
     implicit: bool = False
     per_sample: bool = False
+    l_stable: Optional[bool] = None
     adjoint_modes: tuple = ADJOINT_MODES
     options: tuple = ()
     time_gradient_modes: tuple = ()

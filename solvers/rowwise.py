@@ -5,6 +5,14 @@ or more dimensions is a batch along dim 0 (each row flattened), and a 1-D (or 0-
 ``y0`` is a single problem. ``RowwiseField`` calls the user's ``func`` with the
 state in its own shape; with ``per_row_time`` each row has its own time, passed
 as a ``(B, 1, ...)`` tensor that broadcasts against ``y`` (0-d when unbatched).
+
+``evaluate_many`` evaluates several points per row (the stages of one step) in one
+call of ``func`` where ``func`` broadcasts over an extra leading dimension, as
+elementwise fields and ``nn.Linear`` layers do: one call instead of ``k`` costs
+about a ``k``-th as much on small states, where each torch op's fixed cost
+dominates. Whether it does is checked once per solve, on points that differ, by
+comparing against separate calls; otherwise (an error, another shape, other
+values) the points are evaluated one by one.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ class RowwiseField:
         self.method = method
         self.per_row_time = per_row_time
         self._checked = False
+        self.broadcasts: bool | None = None  # over a leading dimension; None: not known yet
 
     def user_arguments(self, t, y):
         """``(t, y)`` as ``func`` expects them, from ``(B,)`` (or scalar) times and ``(B, D)`` rows."""
@@ -59,3 +68,37 @@ class RowwiseField:
             check_derivative(dy, y_user, self.method)
             self._checked = True
         return dy.reshape(y.shape)
+
+    def evaluate_many(self, times: list, states: torch.Tensor) -> torch.Tensor:
+        """``(B, k, D)``: ``f`` at ``times[j]`` (each ``(B,)``) and ``states[:, j]``, for ``j < k``."""
+        if self.broadcasts:
+            return self._stacked_call(times, states)
+        separate = torch.stack([self(time, states[:, j]) for j, time in enumerate(times)], dim=1)
+        if self.broadcasts is None and self.per_row_time and _pairwise_distinct(states):
+            self.broadcasts = self._stacked_call_agrees(times, states, separate)
+        return separate
+
+    def _stacked_call(self, times, states):
+        rows, count, dim = states.shape
+        t = torch.stack(times).to(self.time_dtype or states.dtype)
+        y = states.transpose(0, 1)
+        lead = (count, rows) if self.batched else (count,)
+        t_user, y_user = t.reshape(*lead, *([1] * len(self.state_shape))), y.reshape(*lead, *self.state_shape)
+        return self.func(t_user, y_user).reshape(count, rows, dim).transpose(0, 1)
+
+    def _stacked_call_agrees(self, times, states, separate) -> bool:
+        try:
+            stacked = self._stacked_call(times, states)
+        except Exception:  # noqa: BLE001 (any failure means: evaluate the points one by one)
+            return False
+        if stacked.shape != separate.shape or stacked.dtype != separate.dtype:
+            return False
+        # Rounding may differ where a batched kernel sums in another order; anything more is another function.
+        tolerance = 64 * torch.finfo(separate.dtype).eps * separate.abs().amax().clamp_min(1.0)
+        return bool(((stacked - separate).abs() <= tolerance).all())
+
+
+def _pairwise_distinct(states: torch.Tensor) -> bool:
+    """Every row's points differ from one another (so that mixing them would show)."""
+    count = states.shape[1]
+    return all(bool((states[:, i] != states[:, j]).any(dim=-1).all()) for i in range(count) for j in range(i))

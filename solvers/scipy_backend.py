@@ -241,7 +241,9 @@ def _make(name: str) -> Method:
         ys = _ScipyAdjoint.apply(problem, t, config, name, stats_out, problem.y0_rows, *params)
         return ys.reshape(len(t), *y0.shape), stats_out[0]
 
+    # Radau IIA is L-stable; variable-order BDF (and LSODA, which uses it) is not beyond order 2.
     info = MethodInfo(name=method_name, backend="scipy", order=order, adaptive=True, implicit=True,
+                      l_stable=name == "Radau",
                       adjoint_modes=(None, "backsolve"), options=options, budget=("max_nfe", DEFAULT_MAX_NFE),
                       description=f"scipy.integrate.solve_ivp(method='{name}') with torch Jacobians; "
                                   "gradients with adjoint='backsolve'")

@@ -39,3 +39,19 @@ class SolveStats:
 
     def as_dict(self) -> dict[str, Count]:
         return {key: getattr(self, key) for key in self.keys()}
+
+
+@dataclass(frozen=True)
+class ImplicitStats(SolveStats):
+    """``SolveStats`` of the in-house implicit methods, with how their Jacobians were made.
+
+    Attributes:
+        jacobians: Jacobian evaluations (in the forward solve).
+        jacobian_path: ``"torch.func"`` (one vmapped backward pass), ``"reverse passes"``
+            (one autograd pass per state component: the fallback for a func that
+            ``vmap`` cannot trace), ``"user jac"`` (``options["jac"]``) or ``"jvp"``
+            (``options["jvp"]``: no Jacobian, Newton systems solved by GMRES).
+    """
+
+    jacobians: Count = None
+    jacobian_path: str | None = None

@@ -2,19 +2,29 @@
 
 Side by side in one run, on the CPU with one thread, at rtol 1e-6:
 
-1. Robertson on [0, 1e5] and Van der Pol (mu = 1000) on [0, 2000]: accepted steps,
-   function evaluations, wall time and error at the last time of ``radau5`` (through
-   ``node_rl.solve``) and of scipy's ``Radau`` and ``BDF`` (``solve_ivp`` on numpy
+1. Robertson on [0, 1e5], Van der Pol (mu = 1000) on [0, 2000] and OREGO on [0, 360]:
+   accepted steps, rejected steps, function evaluations, wall time and error at the
+   last time of ``radau5``, ``kvaerno5`` and ``kvaerno3`` (through ``node_rl.solve``,
+   Jacobians by autograd), of ``radau5`` given the analytic Jacobian (``options["jac"]``,
+   as scipy gets it), and of scipy's ``Radau`` and ``BDF`` (``solve_ivp`` on numpy
    functions with their analytic Jacobians: scipy at its fastest). The error is the
    largest relative error over the components, against scipy Radau at rtol 1e-12.
 2. A batch of Van der Pol problems with mu spread evenly over [100, 1000], each over
    the same stretch of its limit cycle (the scaled form on [0, 2], Hairer & Wanner's
-   VDPOL): one ``radau5`` call against a Python loop of scipy Radau solves, one per
-   problem. ``--unscaled`` adds the same mu on a common unscaled [0, 2000], where
-   small-mu rows run many more cycles than the others and the batch waits for them.
+   VDPOL): one ``radau5`` call (and one ``kvaerno5`` call) against a Python loop of
+   scipy Radau solves, one per problem. ``--unscaled`` adds the same mu on a common
+   unscaled [0, 2000], where small-mu rows run many more cycles than the others and
+   the batch waits for them.
+3. The stiff neural-ODE case (``node_rl.stiff_latent_bench``): a ``LatentODEBlock`` with
+   a stiff latent field, forward and backward with dopri5, radau5 and kvaerno5, and
+   its Jacobians through ``torch.func`` and through reverse passes.
 
-Targets: radau5's accepted steps <= 1.5x scipy Radau's on each problem; the batch of
-256 at least 10x faster than the loop. Exits non-zero when a target is missed.
+Targets (the table at the end; exits non-zero when one is missed): radau5's accepted
+steps <= 1.5x scipy Radau's on each problem and its wall time <= 2x on Robertson and
+Van der Pol; kvaerno5's accepted steps <= 1.5x scipy Radau's at a relative error
+<= 1e-3; the batch of 256 at least 40x faster than the loop; in the latent case the
+``torch.func`` Jacobian >= 5x faster than reverse passes, and radau5 or kvaerno5
+faster than dopri5.
 """
 
 from __future__ import annotations
@@ -30,45 +40,15 @@ import scipy.integrate
 import torch
 
 from . import solve
+from .stiff_problems import problems, torch_jacobian, van_der_pol, van_der_pol_numpy
 
 F64 = torch.float64
 RTOL = 1e-6
-STEP_RATIO_TARGET = 1.5  # radau5's accepted steps / scipy Radau's, at most
-
-
-def robertson(t, y):
-    y1, y2, y3 = y[..., 0], y[..., 1], y[..., 2]
-    return torch.stack([-0.04 * y1 + 1e4 * y2 * y3, 0.04 * y1 - 1e4 * y2 * y3 - 3e7 * y2 ** 2, 3e7 * y2 ** 2], dim=-1)
-
-
-def robertson_numpy(t, y):
-    return [-0.04 * y[0] + 1e4 * y[1] * y[2], 0.04 * y[0] - 1e4 * y[1] * y[2] - 3e7 * y[1] ** 2, 3e7 * y[1] ** 2]
-
-
-def robertson_jacobian(t, y):
-    return [[-0.04, 1e4 * y[2], 1e4 * y[1]], [0.04, -1e4 * y[2] - 6e7 * y[1], -1e4 * y[1]], [0.0, 6e7 * y[1], 0.0]]
-
-
-def van_der_pol(mu):
-    def field(t, y):
-        return torch.stack([y[..., 1], mu * (1 - y[..., 0] ** 2) * y[..., 1] - y[..., 0]], dim=-1)
-    return field
-
-
-def van_der_pol_numpy(mu):
-    def field(t, y):
-        return [y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]]
-
-    def jacobian(t, y):
-        return [[0.0, 1.0], [-2 * mu * y[0] * y[1] - 1, mu * (1 - y[0] ** 2)]]
-    return field, jacobian
-
-
-PROBLEMS = {
-    # name: (torch field, numpy field, numpy Jacobian, y0, end, atol)
-    "Robertson [0, 1e5]": (robertson, robertson_numpy, robertson_jacobian, (1.0, 0.0, 0.0), 1e5, 1e-10),
-    "Van der Pol mu=1000 [0, 2000]": (van_der_pol(1000.0), *van_der_pol_numpy(1000.0), (2.0, 0.0), 2000.0, 1e-6),
-}
+STEP_RATIO_TARGET = 1.5  # radau5's (and kvaerno5's) accepted steps / scipy Radau's, at most
+WALL_RATIO_TARGET = 2.0  # radau5's wall time / scipy Radau's, at most (Robertson, Van der Pol)
+ERROR_TARGET = 1e-3  # kvaerno5's relative error, at most, where its steps are counted
+BATCH_SPEEDUP_TARGET = 40.0
+OURS = ("radau5", "radau5 + jac", "kvaerno5", "kvaerno3")
 
 
 def timed(fn, repeats):
@@ -85,29 +65,38 @@ def relative_error(got, want):
 
 
 def compare_single_problems(repeats):
-    rows, ratios = [], {}
-    for name, (field, field_np, jacobian_np, y0, end, atol) in PROBLEMS.items():
-        reference = scipy.integrate.solve_ivp(field_np, (0.0, end), y0, method="Radau", rtol=1e-12, atol=atol * 1e-4,
-                                              jac=jacobian_np).y[:, -1]
+    """Rows ``(problem, method, steps, rejected, nfe, seconds, error)`` and, per problem, a dict by method."""
+    rows, by_problem = [], {}
+    for problem in problems():
+        reference = scipy.integrate.solve_ivp(problem.field_numpy, (0.0, problem.end), problem.y0, method="Radau",
+                                              rtol=1e-12, atol=problem.atol * 1e-4,
+                                              jac=problem.jacobian_numpy).y[:, -1]
+        results = {}
+        for label in OURS:
+            method, options = label.split(" + ")[0], {}
+            if label.endswith("+ jac"):
+                options = {"jac": torch_jacobian(problem.jacobian_numpy)}
 
-        def ours(field=field, y0=y0, end=end, atol=atol):  # bound now: timed() calls it inside this iteration
-            with torch.no_grad():
-                return solve(field, torch.tensor(y0, dtype=F64), torch.tensor([0.0, end], dtype=F64), "radau5",
-                             rtol=RTOL, atol=atol, return_stats=True)
+            def ours(method=method, options=options, problem=problem):  # bound now: timed() calls it at once
+                with torch.no_grad():
+                    return solve(problem.field, torch.tensor(problem.y0, dtype=F64),
+                                 torch.tensor([0.0, problem.end], dtype=F64), method, rtol=RTOL, atol=problem.atol,
+                                 options=options, return_stats=True)
 
-        (ys, stats), seconds = timed(ours, repeats)
-        error = relative_error(ys[-1].numpy(), reference)
-        rows.append((name, "radau5", int(stats.steps), int(stats.nfe), seconds, error))
-        steps = {"radau5": int(stats.steps)}
+            ours()  # the first call of a solve pays torch.func's one-time set-up
+            (ys, stats), seconds = timed(ours, repeats)
+            results[label] = dict(steps=int(stats.steps), rejected=int(stats.rejected), nfe=int(stats.nfe),
+                                  seconds=seconds, error=relative_error(ys[-1].numpy(), reference))
         for method in ("Radau", "BDF"):
-            solution, seconds = timed(lambda method=method: scipy.integrate.solve_ivp(
-                field_np, (0.0, end), y0, method=method, rtol=RTOL, atol=atol, jac=jacobian_np),  # noqa: B023 (timed() calls it at once)
-                repeats)
-            steps[method] = len(solution.t) - 1
-            rows.append((name, f"scipy {method}", steps[method], solution.nfev, seconds,
-                         relative_error(solution.y[:, -1], reference)))
-        ratios[name] = steps["radau5"] / steps["Radau"]
-    return rows, ratios
+            solution, seconds = timed(lambda method=method, problem=problem: scipy.integrate.solve_ivp(
+                problem.field_numpy, (0.0, problem.end), problem.y0, method=method, rtol=RTOL, atol=problem.atol,
+                jac=problem.jacobian_numpy), repeats)
+            results[f"scipy {method}"] = dict(steps=len(solution.t) - 1, rejected=None, nfe=solution.nfev,
+                                              seconds=seconds, error=relative_error(solution.y[:, -1], reference))
+        by_problem[problem.name] = results
+        rows += [(problem.name, label, r["steps"], r["rejected"], r["nfe"], r["seconds"], r["error"])
+                 for label, r in results.items()]
+    return rows, by_problem
 
 
 def scaled_van_der_pol(epsilon):
@@ -136,17 +125,10 @@ BATCHES = {
 }
 
 
-def compare_batch(kind, batch):
+def compare_batch(kind, batch, methods=("radau5", "kvaerno5")):
     make_field, make_numpy, end, atol = BATCHES[kind]
     mus = np.linspace(100.0, 1000.0, batch)
     y0 = torch.tensor([[2.0, 0.0]] * batch, dtype=F64)
-
-    def ours():
-        with torch.no_grad():
-            return solve(make_field(torch.tensor(mus, dtype=F64)), y0, torch.tensor([0.0, end], dtype=F64), "radau5",
-                         rtol=RTOL, atol=atol, return_stats=True)
-
-    (ys, stats), batched_seconds = timed(ours, 1)
 
     def loop():
         finals = []
@@ -157,47 +139,87 @@ def compare_batch(kind, batch):
         return np.array(finals)
 
     finals, loop_seconds = timed(loop, 1)
-    deviation = float(np.max(np.abs(ys[-1].numpy() - finals) / (np.abs(finals) + atol / RTOL)))
-    return dict(batch=batch, end=end, batched_seconds=batched_seconds, loop_seconds=loop_seconds,
-                speedup=loop_seconds / batched_seconds, steps_min=int(stats.steps.min()),
-                steps_max=int(stats.steps.max()), deviation=deviation)
+    results = dict(batch=batch, end=end, loop_seconds=loop_seconds, methods={})
+    for method in methods:
+        def ours(method=method):
+            with torch.no_grad():
+                return solve(make_field(torch.tensor(mus, dtype=F64)), y0, torch.tensor([0.0, end], dtype=F64),
+                             method, rtol=RTOL, atol=atol, return_stats=True)
+
+        (ys, stats), seconds = timed(ours, 1)
+        deviation = float(np.max(np.abs(ys[-1].numpy() - finals) / (np.abs(finals) + atol / RTOL)))
+        results["methods"][method] = dict(seconds=seconds, speedup=loop_seconds / seconds,
+                                          steps_min=int(stats.steps.min()), steps_max=int(stats.steps.max()),
+                                          deviation=deviation)
+    return results
 
 
 def print_batch(title, result):
     print(f"\n{title}:")
-    print(f"  radau5, one call:          {result['batched_seconds']:8.2f} s  (accepted steps per row "
-          f"{result['steps_min']} to {result['steps_max']})")
-    print(f"  scipy Radau, Python loop:  {result['loop_seconds']:8.2f} s   speedup {result['speedup']:.1f}x")
-    print(f"  largest relative difference between the two at the last time: {result['deviation']:.2e}")
+    print(f"  scipy Radau, Python loop:  {result['loop_seconds']:8.2f} s")
+    for method, r in result["methods"].items():
+        print(f"  {method}, one call:{' ' * (10 - len(method))}{r['seconds']:8.2f} s   speedup {r['speedup']:.1f}x  "
+              f"(accepted steps per row {r['steps_min']} to {r['steps_max']}; largest relative difference from "
+              f"scipy at the last time {r['deviation']:.2e})")
+
+
+def single_problem_checks(by_problem):
+    checks = []
+    for name, results in by_problem.items():
+        radau = results["scipy Radau"]
+        checks.append((f"radau5 / scipy Radau accepted steps, {name}", results["radau5"]["steps"] / radau["steps"],
+                       f"<= {STEP_RATIO_TARGET}", results["radau5"]["steps"] / radau["steps"] <= STEP_RATIO_TARGET))
+    for name, results in list(by_problem.items())[:2]:
+        for label in ("radau5", "radau5 + jac"):
+            ratio = results[label]["seconds"] / results["scipy Radau"]["seconds"]
+            met = ratio <= WALL_RATIO_TARGET if label == "radau5" else None
+            checks.append((f"{label} / scipy Radau wall time, {name}", ratio,
+                           f"<= {WALL_RATIO_TARGET}" if met is not None else "-", met))
+    for name, results in by_problem.items():
+        kvaerno = results["kvaerno5"]
+        ratio = kvaerno["steps"] / results["scipy Radau"]["steps"]
+        checks.append((f"kvaerno5 / scipy Radau accepted steps, {name}", ratio,
+                       f"<= {STEP_RATIO_TARGET}", ratio <= STEP_RATIO_TARGET and kvaerno["error"] <= ERROR_TARGET))
+    return checks
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256, help="problems in the batch comparison (target is for 256)")
-    parser.add_argument("--repeats", type=int, default=3, help="timing repeats for the single problems (median)")
+    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (median)")
     parser.add_argument("--unscaled", action="store_true",
                         help="also time the unscaled problems on a common [0, 2000] (about 90 s more)")
+    parser.add_argument("--no-latent", action="store_true", help="leave out the stiff neural-ODE case (about 60 s)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     print(f"machine: {platform.machine()} {platform.system()}, python {platform.python_version()}, torch "
           f"{torch.__version__}, scipy {scipy.__version__}, threads {torch.get_num_threads()}; rtol {RTOL}")
-    rows, ratios = compare_single_problems(args.repeats)
-    print(f"\n{'problem':31s} {'method':12s} {'steps':>7s} {'nfe':>7s} {'wall s':>8s} {'rel. error':>11s}")
-    for name, method, steps, nfe, seconds, error in rows:
-        print(f"{name:31s} {method:12s} {steps:7d} {nfe:7d} {seconds:8.3f} {error:11.2e}")
+    rows, by_problem = compare_single_problems(args.repeats)
+    print(f"\n{'problem':31s} {'method':13s} {'steps':>7s} {'rejected':>8s} {'nfe':>7s} {'wall s':>8s} "
+          f"{'rel. error':>11s}")
+    for name, method, steps, rejected, nfe, seconds, error in rows:
+        rejected = "-" if rejected is None else str(rejected)
+        print(f"{name:31s} {method:13s} {steps:7d} {rejected:>8s} {nfe:7d} {seconds:8.3f} {error:11.2e}")
+    checks = single_problem_checks(by_problem)
     scaled = compare_batch("scaled", args.batch)
     print_batch(f"batch of {args.batch} Van der Pol problems, mu in [100, 1000], scaled form on [0, 2] "
                 "(each problem over [0, 2 mu])", scaled)
-    checks = [(f"radau5 / scipy Radau accepted steps, {name}", ratio, f"<= {STEP_RATIO_TARGET}",
-               ratio <= STEP_RATIO_TARGET)
-              for name, ratio in ratios.items()]
-    checks.append((f"scipy loop / radau5 batch, {args.batch} scaled Van der Pol", scaled["speedup"], ">= 10",
-                   scaled["speedup"] >= 10 if args.batch == 256 else None))
+    speedup = scaled["methods"]["radau5"]["speedup"]
+    checks.append((f"scipy loop / radau5 batch, {args.batch} scaled Van der Pol", speedup,
+                   f">= {BATCH_SPEEDUP_TARGET:g}", speedup >= BATCH_SPEEDUP_TARGET if args.batch == 256 else None))
+    checks.append(("  (reference) scipy loop / kvaerno5 batch", scaled["methods"]["kvaerno5"]["speedup"], "-", None))
     if args.unscaled:
-        unscaled = compare_batch("unscaled", args.batch)
+        unscaled = compare_batch("unscaled", args.batch, methods=("radau5",))
         print_batch("(reference) the same mu, unscaled on a common [0, 2000]: rows with small mu run many more "
                     "cycles, and a batch waits for its slowest row", unscaled)
-        checks.append(("  (reference) the same, unscaled on [0, 2000]", unscaled["speedup"], "-", None))
+        checks.append(("  (reference) the same, unscaled on [0, 2000]", unscaled["methods"]["radau5"]["speedup"],
+                       "-", None))
+    if not args.no_latent:
+        # The one place where node_rl.solvers reaches up to the block: the benchmark's CLI, for the case
+        # the block's users care about. The solvers themselves import nothing from it.
+        from ..stiff_latent_bench import run as run_latent
+
+        checks += run_latent(args.repeats)[1]
     print(f"\n{'measure':62s} {'value':>7s}  {'target':>7s}  met")
     for name, value, target, met in checks:
         verdict = ("" if target == "-" else "n/a (target is for 256)") if met is None else ("yes" if met else "NO")

@@ -5,28 +5,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from node_rl.solvers import stiff_problems
+from node_rl.solvers.stiff_problems import orego, orego_jacobian, orego_numpy, robertson, robertson_numpy, van_der_pol
 
-def robertson(t, y):
-    y1, y2, y3 = y[..., 0], y[..., 1], y[..., 2]
-    return torch.stack([-0.04 * y1 + 1e4 * y2 * y3, 0.04 * y1 - 1e4 * y2 * y3 - 3e7 * y2 ** 2, 3e7 * y2 ** 2], dim=-1)
-
-
-def robertson_numpy(t, y):
-    return [-0.04 * y[0] + 1e4 * y[1] * y[2], 0.04 * y[0] - 1e4 * y[1] * y[2] - 3e7 * y[1] ** 2, 3e7 * y[1] ** 2]
+__all__ = ["orego", "orego_jacobian", "orego_numpy", "robertson", "robertson_numpy", "van_der_pol"]
 
 
 ROBERTSON_Y0 = (1.0, 0.0, 0.0)
 
 
-def van_der_pol(mu):
-    """y1' = y2, y2' = mu (1 - y1^2) y2 - y1; ``mu`` may be a (B, 1) tensor for a batch."""
-    def field(t, y):
-        return torch.stack([y[..., 1], mu * (1 - y[..., 0] ** 2) * y[..., 1] - y[..., 0]], dim=-1)
-    return field
-
-
 def van_der_pol_numpy(mu):
-    return lambda t, y: [y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]]
+    return stiff_problems.van_der_pol_numpy(mu)[0]
 
 
 VAN_DER_POL_Y0 = (2.0, 0.0)
@@ -54,3 +43,9 @@ HIRES_END = 321.8122
 HIRES_AT_END = np.array([0.7371312573325668e-3, 0.1442485726316185e-3, 0.5888729740967575e-4,
                          0.1175651343283149e-2, 0.2386356198831331e-2, 0.6238968252742796e-2,
                          0.2849998395185769e-2, 0.2850001604814231e-2])
+
+
+OREGO_Y0 = (1.0, 2.0, 3.0)
+OREGO_END = 360.0
+# Published reference (Hairer & Wanner; the IVP test set of Mazzia and Magherini, orego.F).
+OREGO_AT_END = np.array([0.1000814870318523e1, 0.1228178521549917e4, 0.1320554942846706e3])
