@@ -104,11 +104,13 @@ def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_ite
     return _RowsMonitor(active, tol, dtype, max_iterations)
 
 
-def take(update, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
-    """``new`` in the rows that ``update`` (from ``observe``) marks, ``old`` elsewhere."""
+def take(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0) -> torch.Tensor:
+    """``new`` in the rows (along ``row_dim``) that ``update`` (from ``observe``) marks, ``old`` elsewhere."""
     if isinstance(update, bool):
         return new if update else old
-    return torch.where(update.view(-1, *([1] * (new.ndim - 1))), new, old)
+    shape = [1] * new.ndim
+    shape[row_dim] = -1
+    return torch.where(update.view(shape), new, old)
 
 
 class _RowsMonitor:

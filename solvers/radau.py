@@ -20,6 +20,8 @@ Meant for states of up to a few hundred components per row.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -86,7 +88,9 @@ class _RadauRun(AdaptiveImplicitRun):
         self.error_weights = torch.tensor(RADAU_ERROR_WEIGHTS, **like)
         self.lagrange_coefficients = _lagrange_coefficients(c).to(self.dtype)
         # Stage increments and step of each row's last accepted step, for extrapolation (h = 0: none yet).
-        self.previous_z = torch.zeros(self.rows, 3, self.dim, **like)
+        # Inside this class stage increments are stage-major, (3, B, D): the transformations by T and T^-1
+        # are then one (3, 3) x (3, B D) product each, not B products of 3 x 3 by 3 x D.
+        self.previous_z = torch.zeros(3, self.rows, self.dim, **like)
         self.previous_h = torch.zeros(self.rows, dtype=torch.float64, device=self.device)
 
     def on_new_jacobian(self):
@@ -108,31 +112,35 @@ class _RadauRun(AdaptiveImplicitRun):
     def solve_stages(self, h, running) -> StageSolution:
         real, complex_, singular = self.factored(h)
         y = self.y
-        scale = error_scale(self.atol, self.rtol, y.abs())[:, None, :]
-        hd = h.to(self.dtype)[:, None, None]
+        scale = error_scale(self.atol, self.rtol, y.abs())
+        hd = h.to(self.dtype)[:, None]
         times = [self.t + offset * h for offset in self.stage_offsets]
-        z = self.extrapolate(h)
-        w = self.inverse_transform @ z
+        z = self.extrapolate(h)  # (3, B, D)
+        w = self.stage_product(self.inverse_transform, z)
         monitor = newton_monitor(running & ~singular, self.tol, scale.dtype)
-        slopes = None
+        norm_divisor = math.sqrt(3 * self.dim)
         for k in range(MAX_ITERATIONS):
             if monitor.all_done():
                 break
-            stages = y.unsqueeze(1) + z
-            slopes = self.field.evaluate_many(times, stages)
-            transformed = self.inverse_transform @ (hd * slopes)
-            rhs_real = transformed[:, 0] - _MU_REAL * w[:, 0]
-            rhs_complex = (torch.complex(transformed[:, 1], transformed[:, 2])
-                           - _MU_COMPLEX * torch.complex(w[:, 1], w[:, 2]))
+            slopes = self.field.evaluate_many(times, y + z)
+            transformed = self.stage_product(self.inverse_transform, hd * slopes)
+            rhs_real = transformed[0] - _MU_REAL * w[0]
+            rhs_complex = torch.complex(transformed[1], transformed[2]) - _MU_COMPLEX * torch.complex(w[1], w[2])
             dw_real = torch.linalg.lu_solve(*real, rhs_real.unsqueeze(-1)).squeeze(-1)
             dw_complex = torch.linalg.lu_solve(*complex_, rhs_complex.unsqueeze(-1)).squeeze(-1)
-            dw = torch.stack([dw_real, dw_complex.real, dw_complex.imag], dim=1)
-            dz = self.transform @ dw
-            update = monitor.observe(k, rms(dz / scale))
-            w, z = take(update, w + dw, w), take(update, z + dz, z)
+            dw = torch.stack([dw_real, dw_complex.real, dw_complex.imag])
+            dz = self.stage_product(self.transform, dw)
+            update = monitor.observe(k, torch.linalg.vector_norm(dz / scale, dim=(0, 2)) / norm_divisor)
+            w, z = take(update, w + dw, w, row_dim=1), take(update, z + dz, z, row_dim=1)
         self.nfe += monitor.iterations * 3
-        return StageSolution(z=z, converged=monitor.converged & running, iterations=monitor.iterations,
-                             rate=monitor.rate, finite=monitor.finite, singular=singular)
+        return StageSolution(z=z.transpose(0, 1), converged=monitor.converged & running,
+                             iterations=monitor.iterations, rate=monitor.rate, finite=monitor.finite,
+                             singular=singular)
+
+    @staticmethod
+    def stage_product(matrix, stages):
+        """``matrix (3, 3)`` applied across the stages of ``(3, B, D)``: one matrix product."""
+        return (matrix @ stages.reshape(3, -1)).reshape(stages.shape)
 
     def error_norm(self, h, y_new, z, converged):
         real, _, _ = self.factored(h)
@@ -151,7 +159,7 @@ class _RadauRun(AdaptiveImplicitRun):
         return norm
 
     def on_accept(self, accept, h, z):
-        self.previous_z = torch.where(accept[:, None, None], z, self.previous_z)
+        self.previous_z = torch.where(accept[None, :, None], z.transpose(0, 1), self.previous_z)
         self.previous_h = torch.where(accept, h, self.previous_h)
 
     def extrapolate(self, h):
@@ -165,4 +173,4 @@ class _RadauRun(AdaptiveImplicitRun):
         x = (1 + self.c64[None, :] * ratio[:, None]).to(self.dtype)  # (B, 3)
         powers = torch.stack([torch.ones_like(x), x, x * x, x * x * x], dim=-1)  # (B, 3, 4)
         basis = powers @ self.lagrange_coefficients  # (B, 3 new stages, 3 old stages)
-        return basis @ self.previous_z - self.previous_z[:, -1:, :]
+        return torch.einsum("bik,kbd->ibd", basis, self.previous_z) - self.previous_z[-1]

@@ -70,21 +70,20 @@ class RowwiseField:
         return dy.reshape(y.shape)
 
     def evaluate_many(self, times: list, states: torch.Tensor) -> torch.Tensor:
-        """``(B, k, D)``: ``f`` at ``times[j]`` (each ``(B,)``) and ``states[:, j]``, for ``j < k``."""
+        """``(k, B, D)``: ``f`` at ``times[j]`` (each ``(B,)``) and ``states[j]`` (``(B, D)``), for ``j < k``."""
         if self.broadcasts:
             return self._stacked_call(times, states)
-        separate = torch.stack([self(time, states[:, j]) for j, time in enumerate(times)], dim=1)
+        separate = torch.stack([self(time, states[j]) for j, time in enumerate(times)])
         if self.broadcasts is None and self.per_row_time and _pairwise_distinct(states):
             self.broadcasts = self._stacked_call_agrees(times, states, separate)
         return separate
 
     def _stacked_call(self, times, states):
-        rows, count, dim = states.shape
+        count, rows, dim = states.shape
         t = torch.stack(times).to(self.time_dtype or states.dtype)
-        y = states.transpose(0, 1)
         lead = (count, rows) if self.batched else (count,)
-        t_user, y_user = t.reshape(*lead, *([1] * len(self.state_shape))), y.reshape(*lead, *self.state_shape)
-        return self.func(t_user, y_user).reshape(count, rows, dim).transpose(0, 1)
+        t_user, y_user = t.reshape(*lead, *([1] * len(self.state_shape))), states.reshape(*lead, *self.state_shape)
+        return self.func(t_user, y_user).reshape(count, rows, dim)
 
     def _stacked_call_agrees(self, times, states, separate) -> bool:
         try:
@@ -100,5 +99,5 @@ class RowwiseField:
 
 def _pairwise_distinct(states: torch.Tensor) -> bool:
     """Every row's points differ from one another (so that mixing them would show)."""
-    count = states.shape[1]
-    return all(bool((states[:, i] != states[:, j]).any(dim=-1).all()) for i in range(count) for j in range(i))
+    count = states.shape[0]
+    return all(bool((states[i] != states[j]).any(dim=-1).all()) for i in range(count) for j in range(i))

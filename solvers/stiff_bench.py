@@ -64,6 +64,43 @@ def relative_error(got, want):
     return float(np.max(np.abs(np.asarray(got) - want) / np.abs(want)))
 
 
+class _CountingField:
+    """``func`` with a record of the shapes it was called with."""
+
+    def __init__(self, func):
+        self.func, self.shapes = func, []
+
+    def __call__(self, t, y):
+        self.shapes.append((tuple(t.shape), tuple(y.shape)))
+        return self.func(t, y)
+
+
+def floor_seconds(problem, repeats):
+    """What radau5's solve spends in ``func`` and its Jacobians alone: as many calls of the same shapes (one
+    stage, or three stacked) and as many autograd Jacobians, timed in bare loops at the initial state."""
+    counting = _CountingField(problem.field)
+    with torch.no_grad():
+        _, stats = solve(counting, torch.tensor(problem.y0, dtype=F64), torch.tensor([0.0, problem.end], dtype=F64),
+                         "radau5", rtol=RTOL, atol=problem.atol, return_stats=True)
+    y0 = torch.tensor(problem.y0, dtype=F64)
+    inputs = {shape: (torch.zeros(shape[0], dtype=F64), y0.expand(shape[1]).clone()) for shape in set(counting.shapes)}
+
+    def calls():
+        for t_shape, y_shape in counting.shapes:
+            problem.field(*inputs[(t_shape, y_shape)])
+
+    rows = y0[None]
+    from .jacobian import func_row_jacobians  # the path radau5 took (stats.jacobian_path says so)
+
+    def jacobians():
+        for _ in range(int(stats.jacobians)):
+            func_row_jacobians(lambda t, y: problem.field(t[0], y[0])[None], torch.zeros(1, dtype=F64), rows)
+
+    with torch.no_grad():
+        seconds = timed(calls, repeats)[1]
+    return seconds + timed(jacobians, repeats)[1], len(counting.shapes), int(stats.jacobians)
+
+
 def compare_single_problems(repeats):
     """Rows ``(problem, method, steps, rejected, nfe, seconds, error)`` and, per problem, a dict by method."""
     rows, by_problem = [], {}
@@ -96,6 +133,8 @@ def compare_single_problems(repeats):
         by_problem[problem.name] = results
         rows += [(problem.name, label, r["steps"], r["rejected"], r["nfe"], r["seconds"], r["error"])
                  for label, r in results.items()]
+        floor, calls, jacobians = floor_seconds(problem, repeats)
+        results["floor"] = dict(seconds=floor, calls=calls, jacobians=jacobians)
     return rows, by_problem
 
 
@@ -170,11 +209,14 @@ def single_problem_checks(by_problem):
         checks.append((f"radau5 / scipy Radau accepted steps, {name}", results["radau5"]["steps"] / radau["steps"],
                        f"<= {STEP_RATIO_TARGET}", results["radau5"]["steps"] / radau["steps"] <= STEP_RATIO_TARGET))
     for name, results in list(by_problem.items())[:2]:
-        for label in ("radau5", "radau5 + jac"):
-            ratio = results[label]["seconds"] / results["scipy Radau"]["seconds"]
-            met = ratio <= WALL_RATIO_TARGET if label == "radau5" else None
-            checks.append((f"{label} / scipy Radau wall time, {name}", ratio,
-                           f"<= {WALL_RATIO_TARGET}" if met is not None else "-", met))
+        scipy_seconds = results["scipy Radau"]["seconds"]
+        ratio = results["radau5"]["seconds"] / scipy_seconds
+        checks.append((f"radau5 / scipy Radau wall time, {name}", ratio, f"<= {WALL_RATIO_TARGET}",
+                       ratio <= WALL_RATIO_TARGET))
+        checks.append(("  (reference) the same, radau5 given the analytic jac", results["radau5 + jac"]["seconds"]
+                       / scipy_seconds, "-", None))
+        checks.append(("  (reference) its func + Jacobians alone / scipy Radau", results["floor"]["seconds"]
+                       / scipy_seconds, "-", None))
     for name, results in by_problem.items():
         kvaerno = results["kvaerno5"]
         ratio = kvaerno["steps"] / results["scipy Radau"]["steps"]
@@ -200,6 +242,12 @@ def main(argv=None) -> int:
     for name, method, steps, rejected, nfe, seconds, error in rows:
         rejected = "-" if rejected is None else str(rejected)
         print(f"{name:31s} {method:13s} {steps:7d} {rejected:>8s} {nfe:7d} {seconds:8.3f} {error:11.2e}")
+    print("\nradau5's floor: its calls of func (as many, of the same shapes) and its Jacobians, in bare loops")
+    for name, results in by_problem.items():
+        floor, solve_seconds, scipy_seconds = results["floor"], results["radau5"]["seconds"], results["scipy Radau"][
+            "seconds"]
+        print(f"  {name:31s} {floor['calls']:5d} calls, {floor['jacobians']:4d} Jacobians: {floor['seconds']:7.3f} s "
+              f"(the solve {solve_seconds:.3f} s, scipy Radau {scipy_seconds:.3f} s)")
     checks = single_problem_checks(by_problem)
     scaled = compare_batch("scaled", args.batch)
     print_batch(f"batch of {args.batch} Van der Pol problems, mu in [100, 1000], scaled form on [0, 2] "

@@ -6,9 +6,9 @@ import numpy as np
 import torch
 
 from node_rl.solvers import stiff_problems
-from node_rl.solvers.stiff_problems import orego, orego_jacobian, orego_numpy, robertson, robertson_numpy, van_der_pol
-
-__all__ = ["orego", "orego_jacobian", "orego_numpy", "robertson", "robertson_numpy", "van_der_pol"]
+# The fields themselves are the package's (stiff_bench uses them too); the references below are published.
+from node_rl.solvers.stiff_problems import (orego, orego_jacobian, orego_numpy, robertson,  # noqa: F401
+                                            robertson_numpy, van_der_pol)
 
 
 ROBERTSON_Y0 = (1.0, 0.0, 0.0)
