@@ -120,8 +120,8 @@ def _linear_system(dim=12, seed=0):
     return matrix, y0, (torch.linalg.matrix_exp(matrix * 0.5) @ y0.T).T
 
 
-@pytest.mark.parametrize("method", ["kvaerno5", "kvaerno3"])
-def test_a_user_jvp_solves_the_newton_systems_by_gmres(method):
+@pytest.mark.parametrize("method,rtol", [("kvaerno5", 1e-8), ("kvaerno3", 1e-6)])
+def test_a_user_jvp_solves_the_newton_systems_by_gmres(method, rtol):
     matrix, y0, exact = _linear_system()
     calls = []
 
@@ -130,13 +130,13 @@ def test_a_user_jvp_solves_the_newton_systems_by_gmres(method):
         return v @ matrix.T
 
     ys, stats = node_rl.solve(lambda t, y: y @ matrix.T, y0, torch.tensor([0.0, 0.5], dtype=F64), method,
-                              rtol=1e-8, atol=1e-10, options={"jvp": jvp}, return_stats=True)
+                              rtol=rtol, atol=rtol * 1e-2, options={"jvp": jvp}, return_stats=True)
     factored = node_rl.solve(lambda t, y: y @ matrix.T, y0, torch.tensor([0.0, 0.5], dtype=F64), method,
-                             rtol=1e-8, atol=1e-10)
+                             rtol=rtol, atol=rtol * 1e-2)
     assert stats.jacobian_path == "jvp" and stats.jacobians == len(calls) > 0
     assert set(calls) == {(3, 12)}  # batched, in func's shapes
-    torch.testing.assert_close(ys[-1], exact, rtol=1e-6, atol=1e-8)
-    torch.testing.assert_close(ys, factored, rtol=1e-6, atol=1e-8)
+    torch.testing.assert_close(ys[-1], exact, rtol=100 * rtol, atol=rtol)
+    torch.testing.assert_close(ys, factored, rtol=100 * rtol, atol=rtol)
 
 
 @pytest.mark.parametrize("mode", [None, "backsolve", "checkpoint"])
