@@ -13,6 +13,8 @@ import node_rl
 from node_rl import solvers
 from node_rl.solvers import SolverError
 from node_rl.solvers.esdirk_tableaux import KVAERNO3, KVAERNO5
+# The stiff linear test system and its expm gradient, as radau5 is checked on them.
+from test_stiff import LOSS_W, STIFF_A, STIFF_Y0, _expm_gradient
 from stiff_problems import (HIRES_AT_END, HIRES_END, HIRES_Y0, OREGO_AT_END, OREGO_END, OREGO_Y0, ROBERTSON_Y0,
                             VAN_DER_POL_1000_AT_2000, VAN_DER_POL_Y0, hires, orego, orego_numpy, robertson,
                             robertson_numpy, van_der_pol, van_der_pol_numpy)
@@ -140,11 +142,6 @@ def test_the_error_falls_with_the_tolerance_as_the_order_says(method, order):
 # gradcheck in fast mode, along a random direction, which needs 2 solves where the full check needs 12).
 GRADCHECK_CONTROLS = {"kvaerno5": dict(rtol=1e-8, atol=1e-11), "kvaerno3": dict(rtol=1e-6, atol=1e-9)}
 ACCURATE_CONTROLS = {"kvaerno5": dict(rtol=1e-10, atol=1e-12), "kvaerno3": dict(rtol=1e-7, atol=1e-10)}
-STIFF_A = np.array([[-1.0, 2.0], [0.0, -200.0]])
-STIFF_Y0 = np.array([1.0, 0.5])
-LOSS_W = np.array([1.0, -2.0])
-
-
 @pytest.mark.parametrize("method,mode", [(m, mode) for m in ESDIRK for mode in (None, "backsolve", "checkpoint")])
 def test_gradcheck_on_a_stiff_linear_system(method, mode):
     def solution(y0, matrix):
@@ -155,16 +152,6 @@ def test_gradcheck_on_a_stiff_linear_system(method, mode):
     inputs = (torch.tensor(STIFF_Y0, dtype=F64, requires_grad=True),
               torch.tensor(STIFF_A, dtype=F64, requires_grad=True))
     assert torch.autograd.gradcheck(solution, inputs, atol=1e-6, rtol=1e-4, fast_mode=method == "kvaerno3")
-
-
-def _expm_gradient():
-    grad_a = np.zeros_like(STIFF_A)
-    for i in range(2):
-        for j in range(2):
-            direction = np.zeros_like(STIFF_A)
-            direction[i, j] = 1.0
-            grad_a[i, j] = LOSS_W @ scipy.linalg.expm_frechet(STIFF_A, direction, compute_expm=False) @ STIFF_Y0
-    return grad_a, scipy.linalg.expm(STIFF_A).T @ LOSS_W
 
 
 @pytest.mark.parametrize("method,mode", [(m, mode) for m in ESDIRK for mode in (None, "backsolve", "checkpoint")])
