@@ -204,3 +204,14 @@ def test_step_budget(method):
 def test_a_field_not_finite_at_the_start_is_refused(method):
     with pytest.raises(SolverError, match="nan or inf at the initial state"):
         node_rl.solve(lambda t, y: -y / t, torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), method)
+
+
+def test_a_latent_ode_block_trains_through_kvaerno5():
+    # The block with the ESDIRK method: forward, backward, and the per-row statistics it keeps.
+    torch.manual_seed(0)
+    block = node_rl.LatentODEBlock(5, 3, latent_dim=6, hidden=8, method="kvaerno5")
+    x = torch.randn(4, 5)
+    block(x).square().mean().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in block.parameters())
+    stats = block.last_stats
+    assert stats.steps.shape == (4,) and stats.jacobian_path == "torch.func" and block.nfe > 0
