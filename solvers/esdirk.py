@@ -10,8 +10,8 @@ neural ODE's latent field) want: every stage shares one factorization of
 ``I - h gamma J``, made again only when ``h`` or the Jacobian changes. Per attempt
 and row:
 
-- each stage is solved by simplified Newton, starting from a prediction made of
-  the previous stages' slopes (``predict``);
+- each stage is solved by simplified Newton, starting from its slope predicted
+  from the first stages' (``predictor_weights``);
 - a stage's slope is taken from its equation, ``k_i = (Z_i - E_i) / (h gamma)``,
   not from another evaluation of ``f`` (Hairer & Wanner's advice for stiff problems,
   IV.8: it does not amplify Newton's residual through a stiff ``J``);
@@ -25,6 +25,8 @@ in-house implicit method.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -40,6 +42,26 @@ from .validation import check_numeric_options
 # options["jvp"]: jvp(t, y, v) -> J v, for states too large to factor (see docs/solvers.md for the limits).
 ESDIRK_OPTIONS = RADAU_OPTIONS + ("jvp",)
 NEWTON_KRYLOV_RTOL = 1e-6
+
+
+def predictor_weights(tableau: EsdirkTableau, points: int = 3) -> list:
+    """Per stage ``i``, ``[(j, weight)]`` predicting its slope ``k_i`` from those of the first ``points`` stages
+    (fewer for the early stages) by Lagrange interpolation in ``c``, nodes of equal ``c`` taken once.
+
+    On Robertson, Van der Pol, OREGO and HIRES at rtol 1e-6, kvaerno5 took 7% fewer evaluations in all
+    (Robertson 34% fewer) than from the line through ``k_0`` and ``k_{i-1}``, and 4 to 5% fewer than from
+    the latest or the nearest three stages. For kvaerno5's stages 1 to 5 these are the weights of
+    diffrax's Kvaerno5 predictor.
+    """
+    c = tableau.c
+    weights = [[]]
+    for i in range(1, tableau.stages):
+        nodes = []
+        for j in range(i):
+            if len(nodes) < points and all(c[j] != c[m] for m in nodes):
+                nodes.append(j)
+        weights.append([(j, math.prod((c[i] - c[m]) / (c[j] - c[m]) for m in nodes if m != j)) for j in nodes])
+    return weights
 
 
 class Esdirk(ImplicitIntegrator):
@@ -65,6 +87,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
         self.error_exponent = 1.0 / (tableau.embedded_order + 1)
         super().__init__(setup, t, config, record)
         self.gamma = tableau.gamma
+        self.predictor = predictor_weights(tableau)
         self.diagonal = torch.tensor([[tableau.gamma]], dtype=self.dtype, device=self.device)
         self._slopes = None
 
@@ -135,13 +158,9 @@ class _EsdirkRun(AdaptiveImplicitRun):
         return gmres(operator, rhs, rtol=NEWTON_KRYLOV_RTOL).x
 
     def predict(self, i, slopes, h_gamma):
-        """Newton's start for ``h gamma k_i``: the slope carried on from the first stage through the previous
-        one, linearly in ``c``. On Van der Pol, OREGO and HIRES at rtol 1e-6 it took 8 to 14% fewer
-        evaluations than starting from ``k_{i-1}`` itself, and on Robertson 16% fewer."""
-        if i == 1:
-            return h_gamma * slopes[0]
-        c = self.tableau.c
-        return h_gamma * (slopes[0] + c[i] / c[i - 1] * (slopes[-1] - slopes[0]))
+        """Newton's start for ``h gamma k_i``: the slopes of the first stages interpolated in ``c`` (see
+        ``predictor_weights``)."""
+        return h_gamma * sum(weight * slopes[j] for j, weight in self.predictor[i])
 
     def error_norm(self, h, y_new, z, converged):
         lu, _ = self.factored(h)

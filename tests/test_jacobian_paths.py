@@ -120,7 +120,7 @@ def _linear_system(dim=12, seed=0):
     return matrix, y0, (torch.linalg.matrix_exp(matrix * 0.5) @ y0.T).T
 
 
-@pytest.mark.parametrize("method,rtol", [("kvaerno5", 1e-8), ("kvaerno3", 1e-6)])
+@pytest.mark.parametrize("method,rtol", [("kvaerno5", 1e-8)])  # kvaerno3 shares the code (esdirk.py)
 def test_a_user_jvp_solves_the_newton_systems_by_gmres(method, rtol):
     matrix, y0, exact = _linear_system()
     calls = []

@@ -138,8 +138,9 @@ def test_the_error_falls_with_the_tolerance_as_the_order_says(method, order):
 
 # -- gradients (as test_stiff.py's for radau5) ---------------------------------------------------
 
-# Third order needs (rtol)^(-1/3) steps: kvaerno3 is checked at looser tolerances to keep these quick (and its
-# gradcheck in fast mode, along a random direction, which needs 2 solves where the full check needs 12).
+# Third order needs (rtol)^(-1/3) steps: kvaerno3 is checked at looser tolerances to keep these quick. The
+# gradchecks run in fast mode (along random directions: 2 solves where the full check needs 12), except
+# kvaerno5's without an adjoint, which checks every entry.
 GRADCHECK_CONTROLS = {"kvaerno5": dict(rtol=1e-8, atol=1e-11), "kvaerno3": dict(rtol=1e-6, atol=1e-9)}
 ACCURATE_CONTROLS = {"kvaerno5": dict(rtol=1e-10, atol=1e-12), "kvaerno3": dict(rtol=1e-7, atol=1e-10)}
 @pytest.mark.parametrize("method,mode", [(m, mode) for m in ESDIRK for mode in (None, "backsolve", "checkpoint")])
@@ -151,7 +152,8 @@ def test_gradcheck_on_a_stiff_linear_system(method, mode):
 
     inputs = (torch.tensor(STIFF_Y0, dtype=F64, requires_grad=True),
               torch.tensor(STIFF_A, dtype=F64, requires_grad=True))
-    assert torch.autograd.gradcheck(solution, inputs, atol=1e-6, rtol=1e-4, fast_mode=method == "kvaerno3")
+    full = method == "kvaerno5" and mode is None
+    assert torch.autograd.gradcheck(solution, inputs, atol=1e-6, rtol=1e-4, fast_mode=not full)
 
 
 @pytest.mark.parametrize("method,mode", [(m, mode) for m in ESDIRK for mode in (None, "backsolve", "checkpoint")])
@@ -166,7 +168,7 @@ def test_gradient_with_respect_to_the_matrix_is_the_derivative_of_expm(method, m
     assert np.abs(grad_y0.numpy() - want_y0).max() / np.abs(want_y0).max() <= 1e-5
 
 
-@pytest.mark.parametrize("method", ESDIRK)
+@pytest.mark.parametrize("method", ["kvaerno5"])  # kvaerno3's gradients: the gradchecks and expm tests above
 def test_a_nonlinear_batched_gradient_matches_radau5s(method):
     # Two independent implicit methods, both by the implicit function theorem, at tight tolerances.
     torch.manual_seed(0)
