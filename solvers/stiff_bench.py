@@ -40,6 +40,7 @@ import scipy.integrate
 import torch
 
 from . import solve
+from .jacobian import TORCH_FUNC, func_row_jacobians, row_jacobians
 from .stiff_problems import problems, torch_jacobian, van_der_pol, van_der_pol_numpy
 
 F64 = torch.float64
@@ -89,12 +90,13 @@ def floor_seconds(problem, repeats):
         for t_shape, y_shape in counting.shapes:
             problem.field(*inputs[(t_shape, y_shape)])
 
-    rows = y0[None]
-    from .jacobian import func_row_jacobians  # the path radau5 took (stats.jacobian_path says so)
+    rows, row_field = y0[None], lambda t, y: problem.field(t[0], y[0])[None]
+    # The path radau5 took, as its stats say.
+    jacobian = func_row_jacobians if stats.jacobian_path == TORCH_FUNC else (lambda *a: row_jacobians(*a)[0])
 
     def jacobians():
         for _ in range(int(stats.jacobians)):
-            func_row_jacobians(lambda t, y: problem.field(t[0], y[0])[None], torch.zeros(1, dtype=F64), rows)
+            jacobian(row_field, torch.zeros(1, dtype=F64), rows)
 
     with torch.no_grad():
         seconds = timed(calls, repeats)[1]

@@ -41,33 +41,40 @@ class _Square(torch.autograd.Function):
 
 
 def _custom_function_field(t, y):
-    return -y * torch.stack([_Square.apply(y[..., 0]), y[..., 1]], dim=-1)
+    return -y * torch.stack([_Square.apply(y[..., 0]), y[..., 1], _Square.apply(y[..., 2]), y[..., 3]], dim=-1)
 
 
 @pytest.mark.parametrize("method", IMPLICIT_ADAPTIVE)
 def test_a_func_that_vmap_cannot_trace_falls_back_to_reverse_passes(method):
+    # Four components: at three or fewer the reverse passes serve anyway (they cost less there).
     t = torch.tensor([0.0, 2.0], dtype=F64)
-    y0 = torch.tensor([1.0, 0.5], dtype=F64)
-    plain = lambda t, y: -y * torch.stack([y[..., 0] ** 2, y[..., 1]], dim=-1)
+    y0 = torch.tensor([1.0, 0.5, 2.0, 1.0], dtype=F64)
+    plain = lambda t, y: -y * torch.stack([y[..., 0] ** 2, y[..., 1], y[..., 2] ** 2, y[..., 3]], dim=-1)
     fallback, fallback_stats = node_rl.solve(_custom_function_field, y0, t, method, rtol=1e-8, atol=1e-10,
                                              return_stats=True)
     traced, traced_stats = node_rl.solve(plain, y0, t, method, rtol=1e-8, atol=1e-10, return_stats=True)
     assert fallback_stats.jacobian_path == REVERSE_PASSES and traced_stats.jacobian_path == TORCH_FUNC
     assert fallback_stats.jacobians > 0
     torch.testing.assert_close(fallback, traced, rtol=1e-10, atol=1e-12)
-    # y1' = -y1^3 and y2' = -y2^2 exactly: y1 = 1/sqrt(1 + 2t), y2 = 0.5/(1 + 0.5t).
-    exact = torch.tensor([1 / 5 ** 0.5, 0.25], dtype=F64)
+    # y' = -y^3 gives 1/y^2 = 1/y0^2 + 2t, y' = -y^2 gives 1/y = 1/y0 + t.
+    exact = torch.tensor([1 / 5 ** 0.5, 0.25, 1 / 4.25 ** 0.5, 1 / 3], dtype=F64)
     torch.testing.assert_close(fallback[-1], exact, rtol=1e-6, atol=1e-8)
 
 
 def test_the_fallback_also_serves_gradients():
     theta = torch.tensor(0.7, dtype=F64, requires_grad=True)
     field = lambda t, y: -theta * _Square.apply(y) / y
-    ys, stats = node_rl.solve(field, torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "kvaerno5",
+    ys, stats = node_rl.solve(field, torch.ones(4, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "kvaerno5",
                               rtol=1e-10, atol=1e-12, return_stats=True)
     (grad,) = torch.autograd.grad(ys[-1].sum(), (theta,))
     assert stats.jacobian_path == REVERSE_PASSES
-    assert float(grad) == pytest.approx(-torch.exp(torch.tensor(-0.7, dtype=F64)).item(), rel=1e-7)
+    assert float(grad) == pytest.approx(-4 * torch.exp(torch.tensor(-0.7, dtype=F64)).item(), rel=1e-7)
+
+
+def test_small_states_take_the_reverse_passes_from_the_start():
+    ys, stats = node_rl.solve(van_der_pol(10.0), torch.tensor(VAN_DER_POL_Y0, dtype=F64),
+                              torch.tensor([0.0, 5.0], dtype=F64), "radau5", return_stats=True)
+    assert stats.jacobian_path == REVERSE_PASSES and stats.jacobians > 0
 
 
 def test_a_user_jac_is_reported():
