@@ -65,10 +65,9 @@ def predictor_weights(tableau: EsdirkTableau, points: int = 3) -> list:
 
 
 class Esdirk(ImplicitIntegrator):
-    per_row_time = True
+    """An adaptive ESDIRK method given by its tableau (``Esdirk(KVAERNO5)``)."""
 
-    def __init__(self, tableau: EsdirkTableau):
-        super().__init__(tableau)
+    per_row_time = True
 
     def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
