@@ -67,3 +67,12 @@ RK4 = ButcherTableau(
     b=(_F(1, 6), _F(1, 3), _F(1, 3), _F(1, 6)),
     order=4,
 )
+
+# Kutta's 3/8 rule: fourth order like RK4, with nodes at thirds. torchdiffeq's "rk4" is this method, not the
+# classical one (its rk4_alt_step_func), so a torchdiffeq-compatible "rk4" needs it.
+RK4_THREE_EIGHTHS = ButcherTableau(
+    c=(0, _F(1, 3), _F(2, 3), 1),
+    a=((), (_F(1, 3),), (_F(-1, 3), 1), (1, -1, 1)),
+    b=(_F(1, 8), _F(3, 8), _F(3, 8), _F(1, 8)),
+    order=4,
+)
