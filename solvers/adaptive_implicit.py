@@ -59,9 +59,10 @@ class AdaptiveImplicitRun:
     """The state of one batched solve; ``solve`` loops until every row reached the last time.
 
     Subclasses set ``error_exponent`` (1 / (order of the error estimate + 1)), may set
-``max_newton_iterations``, and
-    implement ``solve_stages`` and ``error_norm``; ``on_accept`` and
-    ``on_new_jacobian`` let them keep what they reuse between steps.
+    ``max_newton_iterations``, and implement ``solve_stages``, ``error_norm`` and
+    ``factor`` (their Newton matrices' factorization, which ``factored`` keeps while
+    ``h`` and the Jacobian stay the same); ``on_accept`` lets them keep what they reuse
+    between steps.
     """
 
     error_exponent: float
@@ -89,6 +90,7 @@ class AdaptiveImplicitRun:
             raise SolverError(config.method, float(self.times[0]), "func returned nan or inf at the initial state")
         # With options["jvp"] there is no Jacobian to keep: products are taken where they are needed.
         self.matrix_free = setup.jacobian.matrix_free
+        self._factored = None  # (h, factor(h)) of the last factorization
         self.nfe = torch.full((rows,), 1 if self.matrix_free else 2, dtype=torch.long, device=self.device)
         self.jacobian = None if self.matrix_free else self.new_jacobian(self.t, y)  # +1 above: its pass
         self.jacobian_current = torch.ones(rows, dtype=torch.bool, device=self.device)  # at this step's start
@@ -119,8 +121,16 @@ class AdaptiveImplicitRun:
     def new_jacobian(self, t, y):
         """A fresh Jacobian; where a row takes it is the caller's business (it costs one evaluation there)."""
         jacobian = self.setup.jacobian(t, y)
-        self.on_new_jacobian()
+        self._factored = None  # factors made from the old Jacobian are stale
         return jacobian
+
+    def factored(self, h: torch.Tensor):
+        """``factor(h)``, made again only when ``h`` or the Jacobian changed."""
+        if self._factored is not None and torch.equal(self._factored[0], h):
+            return self._factored[1]
+        factors = self.factor(h)
+        self._factored = (h, factors)
+        return factors
 
     # -- what a method provides --------------------------------------------------------------
 
@@ -133,8 +143,8 @@ class AdaptiveImplicitRun:
     def on_accept(self, accept: torch.Tensor, h: torch.Tensor, z: torch.Tensor):
         """Called with the accepted rows before the state moves on."""
 
-    def on_new_jacobian(self):
-        """Called when any row's Jacobian changes (a factored matrix made from it is stale)."""
+    def factor(self, h: torch.Tensor):
+        raise NotImplementedError
 
     # -- the loop ----------------------------------------------------------------------------
 
@@ -248,7 +258,8 @@ class AdaptiveImplicitRun:
         self.h_abs = torch.where(accept, next_h, self.h_abs)
         self.t = torch.where(accept, t_new, self.t)
         self.y = torch.where(accept[:, None], y_new, self.y)
-        self.f = torch.where(accept[:, None], self.next_slope(accept, y_new, z, h), self.f)
+        self.f = torch.where(accept[:, None], self.evaluate(self.t, self.y), self.f)
+        self.nfe += accept
         if bool(recompute.any()):
             self.refresh_jacobian(recompute)
         self.jacobian_current = torch.where(accept, recompute, self.jacobian_current) | self.matrix_free
@@ -259,11 +270,6 @@ class AdaptiveImplicitRun:
                 self.outputs[index] = torch.where((reached & (self.next_output == index))[:, None], self.y,
                                                   self.outputs[index])
             self.next_output += reached
-
-    def next_slope(self, accept, y_new, z, h):
-        """``f`` at the new state of the accepted rows (one more evaluation)."""
-        self.nfe += accept
-        return self.evaluate(self.t, self.y)
 
     # -- pieces ------------------------------------------------------------------------------
 

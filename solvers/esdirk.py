@@ -81,7 +81,6 @@ class _EsdirkRun(AdaptiveImplicitRun):
 
     def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool,
                  tableau: EsdirkTableau):
-        self._factored = None
         self.tableau = tableau
         self.error_exponent = 1.0 / (tableau.embedded_order + 1)
         super().__init__(setup, t, config, record)
@@ -90,20 +89,12 @@ class _EsdirkRun(AdaptiveImplicitRun):
         self.diagonal = torch.tensor([[tableau.gamma]], dtype=self.dtype, device=self.device)
         self._slopes = None
 
-    def on_new_jacobian(self):
-        self._factored = None
-
-    def factored(self, h):
-        """LU of ``I - h gamma J`` for this ``h``, made again only when ``h`` or the Jacobian changed
-        (None without a matrix: options["jvp"])."""
+    def factor(self, h):
+        """LU of ``I - h gamma J`` and where it is singular (None without a matrix: options["jvp"])."""
         if self.matrix_free:
             return None, torch.zeros(self.rows, dtype=torch.bool, device=self.device)
-        if self._factored is not None and torch.equal(self._factored[0], h):
-            return self._factored[1]
         lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.diagonal, self.jacobian, h))
-        factors = ((lu, pivots), info != 0)
-        self._factored = (h, factors)
-        return factors
+        return (lu, pivots), info != 0
 
     def solve_stages(self, h, running) -> StageSolution:
         lu, singular = self.factored(h)

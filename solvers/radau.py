@@ -76,7 +76,6 @@ class _RadauRun(AdaptiveImplicitRun):
     error_exponent = 0.25  # the error estimate is of order 3
 
     def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
-        self._factored = None
         super().__init__(setup, t, config, record)
         c = setup.coefficients.c
         self.stage_offsets = [float(cj) for cj in c.tolist()]
@@ -93,21 +92,13 @@ class _RadauRun(AdaptiveImplicitRun):
         self.previous_z = torch.zeros(3, self.rows, self.dim, **like)
         self.previous_h = torch.zeros(self.rows, dtype=torch.float64, device=self.device)
 
-    def on_new_jacobian(self):
-        self._factored = None
-
-    def factored(self, h):
-        """LU factors of ``gamma I - h J`` and ``(alpha - i beta) I - h J`` for this ``h``, made again only
-        when ``h`` or the Jacobian changed."""
-        if self._factored is not None and torch.equal(self._factored[0], h):
-            return self._factored[1]
+    def factor(self, h):
+        """LU factors of ``gamma I - h J`` and ``(alpha - i beta) I - h J``, and where either is singular."""
         h_jacobian = h.to(self.dtype)[:, None, None] * self.jacobian
         real_lu, real_pivots, real_info = torch.linalg.lu_factor_ex(_MU_REAL * self.identity - h_jacobian)
         complex_matrix = _MU_COMPLEX * self.identity.to(self.complex_dtype) - h_jacobian
         complex_lu, complex_pivots, complex_info = torch.linalg.lu_factor_ex(complex_matrix)
-        factors = ((real_lu, real_pivots), (complex_lu, complex_pivots), (real_info != 0) | (complex_info != 0))
-        self._factored = (h, factors)
-        return factors
+        return (real_lu, real_pivots), (complex_lu, complex_pivots), (real_info != 0) | (complex_info != 0)
 
     def solve_stages(self, h, running) -> StageSolution:
         real, complex_, singular = self.factored(h)
