@@ -14,6 +14,7 @@ from . import scipy_backend as _scipy_backend
 from . import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
+from .events import Event, EventRecord
 from .esdirk import ESDIRK_OPTIONS, Esdirk
 from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
@@ -75,5 +76,5 @@ def _implicit_methods() -> list:
 
 _register_builtin_methods()
 
-__all__ = ["ButcherTableau", "MethodInfo", "SolveConfig", "SolveStats", "SolverError", "available", "info",
-           "register", "solve", "tableaux", "unregister"]
+__all__ = ["ButcherTableau", "Event", "EventRecord", "MethodInfo", "SolveConfig", "SolveStats", "SolverError",
+           "available", "info", "register", "solve", "tableaux", "unregister"]

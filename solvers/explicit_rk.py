@@ -137,22 +137,32 @@ class FixedGridRK:
         is made in the graph instead of read from the cache or stored in it. A cache filled by a traced call
         would hold what the graph made, such as inference tensors from a rollout's trace, which a later
         training pass cannot use."""
-        h = (tb - ta) / n
-        grid = (_grid_times(ta, tb, n, self._nodes, y.dtype, y.device),
-                [_plan(terms, h) for terms in self._stage_terms[1:]], _plan(self._weight_terms, h))
+        grid = (_grid_times(ta, tb, n, self._nodes, y.dtype, y.device), *self.scaled_plans((tb - ta) / n))
         return self._steps(func, y, n, grid, False, "")
 
     def _steps(self, func, y, n, grid, check_first, method):
         stage_times, later_stages, weights = grid
         times = iter(stage_times)
         for step in range(n):
-            k = [func(next(times), y)]
             if check_first and step == 0:
-                check_derivative(k[0], y, method)
-            for plan in later_stages:
-                k.append(func(next(times), _combine(y, k, plan)))
-            y = _combine(y, k, weights)
+                k0 = func(next(times), y)
+                check_derivative(k0, y, method)
+                y = self.step(func, y, times, later_stages, weights, k0)
+            else:
+                y = self.step(func, y, times, later_stages, weights)
         return y
+
+    def step(self, func, y, times, later_stages, weights, k0=None):
+        """One step from ``y``: ``times`` yields the stages' times (the first one only when
+        ``k0``, the slope at ``y``, is not given); the plans come from ``scaled_plans``."""
+        k = [func(next(times), y) if k0 is None else k0]
+        for plan in later_stages:
+            k.append(func(next(times), _combine(y, k, plan)))
+        return _combine(y, k, weights)
+
+    def scaled_plans(self, h: float) -> tuple:
+        """``(later_stages, weights)`` for a step of size ``h``, as ``step`` takes them."""
+        return [_plan(terms, h) for terms in self._stage_terms[1:]], _plan(self._weight_terms, h)
 
     def _grid(self, ta, tb, n, dtype, device):
         """Stage times and step-scaled coefficients of one interval, kept for the next solve
@@ -160,10 +170,8 @@ class FixedGridRK:
         key = (ta, tb, n, dtype, device)
         grid = self._grids.get(key)
         if grid is None:
-            h = (tb - ta) / n
             # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
-            grid = (_stage_times(ta, tb, n, self._nodes, dtype, device),
-                    [_plan(terms, h) for terms in self._stage_terms[1:]], _plan(self._weight_terms, h))
+            grid = (_stage_times(ta, tb, n, self._nodes, dtype, device), *self.scaled_plans((tb - ta) / n))
             if len(self._grids) >= 64:
                 self._grids.clear()
             self._grids[key] = grid

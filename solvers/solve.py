@@ -10,6 +10,7 @@ from . import registry
 from .adjoint import backsolve, checkpointed
 from .diagnosis import explained
 from .errors import SolverError
+from .events import as_event, check_event_request, solve_with_event
 from .registry import Method, SolveConfig
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
@@ -28,6 +29,7 @@ def solve(
     adjoint_params: Optional[Iterable[torch.Tensor]] = None,
     options: Optional[dict] = None,
     return_stats: bool = False,
+    event=None,
 ):
     """Integrates ``dy/dt = func(t, y)`` from ``y(t[0]) = y0`` and returns ``y`` at every time in ``t``.
 
@@ -50,6 +52,11 @@ def solve(
             is not an ``nn.Module`` (``()`` if none).
         options: method-specific settings; ``info(method).options`` lists the keys.
         return_stats: also return a :class:`SolveStats` (``nfe``, ``steps``, ``rejected``).
+        event: ``g(t, y)`` (one value per batch row) or an ``events.Event`` with its direction,
+            whether it is terminal, its scan and tolerance. Each row's first zero crossing of
+            ``g`` is located; a terminal event holds the row at its event state for later
+            outputs. ``stats.event`` holds the times (with gradients), the rows that fired and
+            the states.
 
     Returns:
         A tensor of shape ``(len(t), *y0.shape)``, or ``(ys, stats)`` with ``return_stats``.
@@ -70,7 +77,12 @@ def solve(
     params = check_adjoint(info, adjoint, func, adjoint_params)
     check_time_gradient(info, adjoint, t)
     config = SolveConfig(method=method, rtol=rtol, atol=atol, step_size=step_size, options=options)
-    ys, stats = run_checked(chosen, func, y0, t, config, adjoint, params)
+    if event is not None:
+        event = as_event(event)
+        check_event_request(config, t)
+        ys, stats = solve_with_event(chosen, run_checked, func, y0, t, config, adjoint, params, event)
+    else:
+        ys, stats = run_checked(chosen, func, y0, t, config, adjoint, params)
     return (ys, stats) if return_stats else ys
 
 

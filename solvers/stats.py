@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Union
+from dataclasses import dataclass, field, fields
+from typing import Any, Union
 
 import torch
 
@@ -22,11 +22,14 @@ class SolveStats:
         nfe: evaluations of the vector field.
         steps: accepted steps.
         rejected: steps tried and rejected by the error control (0 for fixed-step).
+        event: with ``solve(..., event=...)``, an ``events.EventRecord`` (event times,
+            which rows fired, event states); None otherwise. Not one of the counts.
     """
 
     nfe: Count = 0
     steps: Count = 0
     rejected: Count = 0
+    event: Any = field(default=None, compare=False, repr=False)
 
     def __getitem__(self, key: str) -> Count:
         # Also readable as a mapping, for code that logs stats generically.
@@ -35,7 +38,7 @@ class SolveStats:
         return getattr(self, key)
 
     def keys(self) -> list[str]:
-        return [f.name for f in fields(self)]
+        return [f.name for f in fields(self) if f.name != "event"]
 
     def as_dict(self) -> dict[str, Count]:
         return {key: getattr(self, key) for key in self.keys()}

@@ -76,3 +76,12 @@ RK4_THREE_EIGHTHS = ButcherTableau(
     b=(_F(1, 8), _F(3, 8), _F(3, 8), _F(1, 8)),
     order=4,
 )
+
+# Heun's second- and third-order methods, as torchdiffeq's "heun2" and "heun3" step.
+HEUN2 = ButcherTableau(c=(0, 1), a=((), (1,)), b=(_F(1, 2), _F(1, 2)), order=2)
+HEUN3 = ButcherTableau(
+    c=(0, _F(1, 3), _F(2, 3)),
+    a=((), (_F(1, 3),), (0, _F(2, 3))),
+    b=(_F(1, 4), 0, _F(3, 4)),
+    order=3,
+)

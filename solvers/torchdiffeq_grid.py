@@ -1,0 +1,156 @@
+"""torchdiffeq's fixed-grid solvers, run by the in-house Runge-Kutta stepper.
+
+``node_rl.odeint(..., method="rk4")`` must give what ``torchdiffeq.odeint`` gives: the
+same grid (``t`` itself, ``options["step_size"]`` or ``options["grid_constructor"]``),
+the same stages (torchdiffeq's ``rk4`` is Kutta's 3/8 rule, not classical RK4), and
+outputs between grid points interpolated linearly as torchdiffeq does. What differs is
+the arithmetic: each stage costs one fused operation per tableau coefficient
+(``FixedGridRK.step``) instead of torchdiffeq's several, and ``func`` is called without
+its wrappers. That is why this is written here rather than reused.
+
+``plan`` says whether a call can be served here. Anything it does not recognise as a
+plain, well-formed request (perturbed times, cubic interpolation, callbacks, gradients
+through ``t``, bad input) is left to torchdiffeq, so that its errors and warnings stay
+exactly torchdiffeq's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+from torchdiffeq._impl.misc import _all_adjoint_callback_names, _all_callback_names
+
+from .explicit_rk import FixedGridRK
+from .tableaux import EULER, HEUN2, HEUN3, MIDPOINT, RK4_THREE_EIGHTHS
+
+# torchdiffeq's fixed-grid method names and the tableaux that step as they do.
+STEPPERS = {name: FixedGridRK(tableau) for name, tableau in
+            (("euler", EULER), ("midpoint", MIDPOINT), ("rk4", RK4_THREE_EIGHTHS),
+             ("heun2", HEUN2), ("heun3", HEUN3))}
+SERVED_OPTIONS = ("step_size", "grid_constructor", "interp", "perturb")
+_CALLBACKS = tuple(_all_callback_names) + tuple(_all_adjoint_callback_names)
+
+
+@dataclass
+class GridRequest:
+    """A fixed-grid odeint call that the in-house stepper serves, flattened as torchdiffeq does."""
+
+    stepper: FixedGridRK
+    func: Callable
+    y0: torch.Tensor
+    t: torch.Tensor
+    shapes: Optional[list]  # the tuple state's shapes, None for a tensor state
+    step_size: object
+    grid_constructor: Optional[Callable]
+
+
+def plan(func, y0, t, method, options, event_fn) -> Optional[GridRequest]:
+    """The request if the in-house stepper can serve it exactly, else None (torchdiffeq serves it)."""
+    if event_fn is not None or method not in STEPPERS or not _plain_options(options):
+        return None
+    if any(hasattr(func, name) for name in _CALLBACKS):
+        return None
+    if not (isinstance(t, torch.Tensor) and t.dim() == 1 and t.is_floating_point() and not t.requires_grad):
+        return None
+    states = y0 if isinstance(y0, tuple) else (y0,)
+    if not states or not all(isinstance(s, torch.Tensor) and (s.is_floating_point() or s.is_complex())
+                             and s.device == t.device for s in states):
+        return None
+    if len(t) > 1:
+        steps = t[1:] - t[:-1]
+        if not (bool((steps > 0).all()) or bool((steps < 0).all())):
+            return None  # torchdiffeq's own assertion names the problem
+    options = options or {}
+    shapes = None
+    if isinstance(y0, tuple):
+        shapes = [s.shape for s in y0]
+        func, y0 = _flat_func(func, shapes), torch.cat([s.reshape(-1) for s in y0])
+    return GridRequest(STEPPERS[method], func, y0, t, shapes, options.get("step_size"),
+                       options.get("grid_constructor"))
+
+
+def _plain_options(options) -> bool:
+    if options is None:
+        return True
+    if not isinstance(options, dict) or any(key not in SERVED_OPTIONS for key in options):
+        return False
+    if options.get("interp", "linear") != "linear" or options.get("perturb", False) is not False:
+        return False
+    # Both at once is torchdiffeq's ValueError.
+    return options.get("step_size") is None or options.get("grid_constructor") is None
+
+
+def _flat_func(func, shapes):
+    """``func`` on torchdiffeq's flat state: the tuple is split, and the slopes joined again."""
+    def flat(t, y):
+        return torch.cat([slope.reshape(-1) for slope in func(t, _split(y, (), shapes))])
+    return flat
+
+
+def _split(flat: torch.Tensor, leading: tuple, shapes) -> tuple:
+    out, start = [], 0
+    for shape in shapes:
+        end = start + shape.numel()
+        out.append(flat[..., start:end].view((*leading, *shape)))
+        start = end
+    return tuple(out)
+
+
+def time_grid(request: GridRequest) -> Optional[torch.Tensor]:
+    """The grid torchdiffeq would step on; None where torchdiffeq would refuse it."""
+    t = request.t
+    if request.grid_constructor is not None:
+        grid = request.grid_constructor(request.func, request.y0, t)
+        if not (isinstance(grid, torch.Tensor) and grid.dim() == 1 and len(grid) >= 1 and not grid.requires_grad
+                and grid[0] == t[0] and grid[-1] == t[-1]):
+            return None
+        return grid.to(t)
+    if request.step_size is None:
+        return t
+    # As torchdiffeq builds it, in its ascending time (the negated times when t decreases).
+    sign = -1.0 if len(t) > 1 and t[0] > t[1] else 1.0
+    ascending = t * sign
+    count = torch.ceil((ascending[-1] - ascending[0]) / request.step_size + 1).item()
+    grid = torch.arange(0, count, dtype=t.dtype, device=t.device) * request.step_size + ascending[0]
+    grid[-1] = ascending[-1]
+    return grid * sign
+
+
+def integrate(request: GridRequest, grid: torch.Tensor):
+    """The solution at every ``t``, torchdiffeq's layout (a tuple for a tuple state)."""
+    stepper, func, t = request.stepper, request.func, request.t
+    nodes = torch.tensor(stepper._nodes, dtype=t.dtype, device=t.device)
+    steps = grid[1:] - grid[:-1]
+    stage_times = grid[:-1, None] + steps[:, None] * nodes
+    if bool((nodes == 1).any()):
+        # torchdiffeq evaluates a stage at the step's end at t1 itself, not at t0 + 1 * dt.
+        stage_times[:, nodes == 1] = grid[1:, None]
+    stage_times = stage_times.reshape(-1).unbind(0)
+    sign = -1.0 if len(t) > 1 and t[0] > t[1] else 1.0
+    outputs = [sign * value for value in t.tolist()]
+    ends = [sign * value for value in grid.tolist()]
+    plans: dict = {}
+    solution = [request.y0]
+    y0, times, j = request.y0, iter(stage_times), 1
+    for i, h in enumerate(steps.tolist()):
+        scaled = plans.get(h)
+        if scaled is None:
+            scaled = plans[h] = stepper.scaled_plans(h)
+        y1 = stepper.step(func, y0, times, *scaled)
+        s0, s1 = ends[i], ends[i + 1]
+        while j < len(outputs) and s1 >= outputs[j]:
+            solution.append(_linear(s0, s1, y0, y1, outputs[j]))
+            j += 1
+        y0 = y1
+    ys = torch.stack(solution)
+    return ys if request.shapes is None else _split(ys, (len(t),), request.shapes)
+
+
+def _linear(s0: float, s1: float, y0, y1, s: float):
+    if s == s0:
+        return y0
+    if s == s1:
+        return y1
+    return y0 + (s - s0) / (s1 - s0) * (y1 - y0)
