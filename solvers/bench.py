@@ -2,7 +2,9 @@
 
 Every ratio is measured side by side in this one run, on the CPU with one
 thread, for a 2-layer tanh MLP vector field (batch 64, dim 16, hidden 64) and 16
-rk4 steps over [0, 1] (64 evaluations). Timings interleave the contenders and
+rk4 steps over [0, 1] (64 evaluations). ``node_rl.odeint`` is timed against
+``torchdiffeq.odeint`` on the same field, with the same call: rk4, euler and
+midpoint with ``step_size`` 1/16, and dopri5. Timings interleave the contenders and
 report the median over rounds of the ratio within each round, so a noisy
 machine moves both sides alike.
 Peak memory comes from the PyTorch profiler's allocation events (real CPU
@@ -22,8 +24,11 @@ import torchdiffeq
 from torch.profiler import ProfilerActivity, profile
 
 from . import solve
+from .torchdiffeq_api import odeint as node_rl_odeint
 
 BATCH, DIM, HIDDEN, STEPS = 64, 16, 64, 16
+# torchdiffeq's fixed-grid methods that node_rl.odeint serves in-house, timed against torchdiffeq's own.
+ODEINT_FIXED = ("rk4", "euler", "midpoint")
 
 
 class MLPField(torch.nn.Module):
@@ -119,6 +124,16 @@ def run(repeats: int, inner: int):
             "raw": lambda: torchdiffeq.odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8),
             "ours": lambda: solve(field, y0, t, "dopri5", rtol=1e-6, atol=1e-8),
         }, repeats, inner)
+        # node_rl.odeint against torchdiffeq.odeint, same call, same method names.
+        odeint_calls = {}
+        for method in ODEINT_FIXED:
+            for name, odeint in (("node_rl", node_rl_odeint), ("torchdiffeq", torchdiffeq.odeint)):
+                odeint_calls[f"{name}_{method}"] = (lambda odeint=odeint, method=method:
+                                                    odeint(field, y0, t, method=method, options={"step_size": h}))
+        for name, odeint in (("node_rl", node_rl_odeint), ("torchdiffeq", torchdiffeq.odeint)):
+            odeint_calls[f"{name}_dopri5"] = (lambda odeint=odeint:
+                                              odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8))
+        odeint_seconds = interleaved_seconds(odeint_calls, repeats, inner)
 
     y0_grad = y0.clone().requires_grad_(True)
     backward = interleaved_seconds({
@@ -146,11 +161,17 @@ def run(repeats: int, inner: int):
         row("  (reference) hand-unrolled rk4 fwd+bwd / bare", paired_ratio(backward, "hand_rk4", "bare")),
         row("torchdiffeq:rk4 / in-house rk4 (forward)", paired_ratio(forward, "torchdiffeq_rk4", "rk4"), ">= 1.5"),
         row("dopri5 via node_rl.solve / raw torchdiffeq.odeint", paired_ratio(dopri5, "ours", "raw"), "<= 1.05"),
+        *(row(f"torchdiffeq.odeint / node_rl.odeint, {method} (step_size)",
+              paired_ratio(odeint_seconds, f"torchdiffeq_{method}", f"node_rl_{method}"), ">= 1.5")
+          for method in ODEINT_FIXED),
+        row("node_rl.odeint / torchdiffeq.odeint, dopri5",
+            paired_ratio(odeint_seconds, "node_rl_dopri5", "torchdiffeq_dopri5"), "<= 1.05"),
         row("backsolve gradient peak memory, 1000 / 10 steps", backsolve_memory, "<= 1.2"),
         row("  (control) backprop gradient peak memory, 1000 / 10", backprop_memory),
     ]
     medians = {f"{group}:{name}": statistics.median(values) for group, table in
-               (("fwd", forward), ("dopri5", dopri5), ("fwd+bwd", backward)) for name, values in table.items()}
+               (("fwd", forward), ("dopri5", dopri5), ("odeint", odeint_seconds), ("fwd+bwd", backward))
+               for name, values in table.items()}
     return rows, medians
 
 

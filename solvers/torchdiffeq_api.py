@@ -25,9 +25,9 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
     """
     request = torchdiffeq_grid.plan(func, y0, t, method, options, event_fn)
     if request is not None:
-        grid = torchdiffeq_grid.time_grid(request)
-        if grid is not None:
-            return torchdiffeq_grid.integrate(request, grid)
+        schedule = torchdiffeq_grid.schedule(request)
+        if schedule is not None:
+            return torchdiffeq_grid.integrate(request, schedule)
     return torchdiffeq.odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn)
 
 

@@ -118,39 +118,83 @@ def time_grid(request: GridRequest) -> Optional[torch.Tensor]:
     return grid * sign
 
 
-def integrate(request: GridRequest, grid: torch.Tensor):
-    """The solution at every ``t``, torchdiffeq's layout (a tuple for a tuple state)."""
-    stepper, func, t = request.stepper, request.func, request.t
+@dataclass(frozen=True)
+class Schedule:
+    """Everything about a solve that does not depend on the state: made once per grid.
+
+    ``stage_times``: every stage's time, as 0-d tensors for ``func``; ``plans``: each step's
+    scaled tableau (``FixedGridRK.scaled_plans``); ``outputs``: per step, how each output
+    time that it reaches comes from its ends (``"start"``, ``"end"`` or a linear weight).
+    """
+
+    stage_times: tuple
+    plans: tuple
+    outputs: tuple
+
+
+_SCHEDULES: dict = {}
+
+
+def schedule(request: GridRequest) -> Optional[Schedule]:
+    """The request's schedule; None where torchdiffeq would refuse its grid.
+
+    Kept for the next call on the same times (a neural ODE solves the same grid on every
+    forward pass), unless a user grid_constructor makes the grid. Made outside inference
+    mode, so a schedule first made under ``inference_mode`` still serves training."""
+    key = None
+    if request.grid_constructor is None and isinstance(request.step_size, (int, float, type(None))):
+        key = (id(request.stepper), tuple(request.t.tolist()), request.step_size, request.t.dtype, request.t.device)
+        cached = _SCHEDULES.get(key)
+        if cached is not None:
+            return cached
+    with torch.inference_mode(False), torch.no_grad():
+        grid = time_grid(request)
+        if grid is None:
+            return None
+        made = _make_schedule(request.stepper, request.t, grid)
+    if key is not None:
+        if len(_SCHEDULES) >= 64:
+            _SCHEDULES.clear()
+        _SCHEDULES[key] = made
+    return made
+
+
+def _make_schedule(stepper: FixedGridRK, t: torch.Tensor, grid: torch.Tensor) -> Schedule:
     nodes = torch.tensor(stepper._nodes, dtype=t.dtype, device=t.device)
     steps = grid[1:] - grid[:-1]
     stage_times = grid[:-1, None] + steps[:, None] * nodes
     if bool((nodes == 1).any()):
         # torchdiffeq evaluates a stage at the step's end at t1 itself, not at t0 + 1 * dt.
         stage_times[:, nodes == 1] = grid[1:, None]
-    stage_times = stage_times.reshape(-1).unbind(0)
+    # torchdiffeq compares times in its ascending time: the negated ones when t decreases.
     sign = -1.0 if len(t) > 1 and t[0] > t[1] else 1.0
-    outputs = [sign * value for value in t.tolist()]
+    wanted = [sign * value for value in t.tolist()]
     ends = [sign * value for value in grid.tolist()]
-    plans: dict = {}
-    solution = [request.y0]
-    y0, times, j = request.y0, iter(stage_times), 1
+    by_size: dict = {}
+    plans, outputs, j = [], [], 1
     for i, h in enumerate(steps.tolist()):
-        scaled = plans.get(h)
-        if scaled is None:
-            scaled = plans[h] = stepper.scaled_plans(h)
-        y1 = stepper.step(func, y0, times, *scaled)
+        if h not in by_size:
+            by_size[h] = stepper.scaled_plans(h)
+        plans.append(by_size[h])
         s0, s1 = ends[i], ends[i + 1]
-        while j < len(outputs) and s1 >= outputs[j]:
-            solution.append(_linear(s0, s1, y0, y1, outputs[j]))
+        reached = []
+        while j < len(wanted) and s1 >= wanted[j]:
+            s = wanted[j]
+            reached.append("start" if s == s0 else "end" if s == s1 else (s - s0) / (s1 - s0))
             j += 1
+        outputs.append(tuple(reached))
+    return Schedule(tuple(stage_times.reshape(-1).unbind(0)), tuple(plans), tuple(outputs))
+
+
+def integrate(request: GridRequest, plan_: Schedule):
+    """The solution at every ``t``, torchdiffeq's layout (a tuple for a tuple state)."""
+    stepper, func = request.stepper, request.func
+    solution = [request.y0]
+    y0, times = request.y0, iter(plan_.stage_times)
+    for scaled, reached in zip(plan_.plans, plan_.outputs):
+        y1 = stepper.step(func, y0, times, *scaled)
+        for where in reached:
+            solution.append(y0 if where == "start" else y1 if where == "end" else y0 + where * (y1 - y0))
         y0 = y1
     ys = torch.stack(solution)
-    return ys if request.shapes is None else _split(ys, (len(t),), request.shapes)
-
-
-def _linear(s0: float, s1: float, y0, y1, s: float):
-    if s == s0:
-        return y0
-    if s == s1:
-        return y1
-    return y0 + (s - s0) / (s1 - s0) * (y1 - y0)
+    return ys if request.shapes is None else _split(ys, (len(request.t),), request.shapes)
