@@ -181,3 +181,15 @@ def test_bad_events_are_refused():
         solve(falling, y0, t, "torchdiffeq:rk4", options={"grid_constructor": lambda f, y, t: t}, event=height)
     with pytest.raises(ValueError, match="t.detach"):
         solve(falling, y0, t.clone().requires_grad_(True), "dopri5", event=height)
+
+
+def test_the_guides_event_examples_run_and_hold():
+    """docs/solvers.md's bouncing ball and threshold batch: each asserts its figures itself."""
+    from pathlib import Path
+    import re
+    guide = (Path(__file__).resolve().parents[1] / "docs" / "solvers.md").read_text()
+    section = guide.split("## Events", 1)[1].split("\n## ", 1)[0]
+    examples = [block for block in re.findall(r"```python\n(.*?)```", section, re.S) if "solve(" in block]
+    assert len(examples) == 2
+    for example in examples:
+        exec(compile(example, "docs/solvers.md", "exec"), {})
