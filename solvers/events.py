@@ -298,7 +298,8 @@ def with_time_gradient(fn, func, rows: Rows, times, state, fired):
         t_var = tau_view.clone().requires_grad_(True)
         y_var = state.detach().requires_grad_(True)
         value = rows.event_values(fn, t_var, y_var)
-        dt, dy = torch.autograd.grad(value.sum(), (t_var, y_var), allow_unused=True)
+        dt, dy = (torch.autograd.grad(value.sum(), (t_var, y_var), allow_unused=True) if value.requires_grad
+                  else (None, None))
     with torch.no_grad():
         slope = func(tau_view, state.detach())
         rate = torch.zeros(rows.count, dtype=dtype)
