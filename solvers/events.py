@@ -76,7 +76,8 @@ class EventRecord:
         fired: whether the row had an event in ``[t[0], t[-1]]``.
         states: the state at the event (with gradients); the last state where none fired.
         crossings: how many scan intervals had a crossing (for non-terminal events, all of them).
-        bracket: the width of the final bracket around each event time (0 where none fired).
+        bracket: the width of the final bracket around each event time (0 where none fired,
+            or where ``g`` came out exactly zero).
         nfe: evaluations of ``func`` spent locating the events.
     """
 
@@ -280,7 +281,8 @@ def locate(mapped: MappedBracket, event: Event, start_state, scan_t, first, fire
         # Illinois: where the far end is kept again, halve its value so it moves next time.
         a, fa = torch.where(flip, b, a), torch.where(flip, fb, torch.where(open_rows, 0.5 * fa, fa))
         b, fb = c, fc
-    width = torch.where(fired, (b - a).abs(), torch.zeros_like(b))
+    # Where g(b) came out exactly zero, b is the root itself.
+    width = torch.where(fired & (fb != 0), (b - a).abs(), torch.zeros_like(b))
     return b, width.to(t.dtype), nfe
 
 
