@@ -17,11 +17,9 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser, write_error
-from .ppo.agent import build_agent
-from .ppo.checks import check_checkpoint_fits, checkpoint_must_fit, resolve_device
-from .ppo.envs import check_env_id, make_env, spaces_of
-from .ppo.normalization import ObservationNormalizer
-from .ppo.run_folder import RunFolder
+from .policy import load_policy
+from .ppo.checks import resolve_device
+from .ppo.envs import make_env
 
 PROG = "python -m node_rl.evaluate"
 EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes start from seeds training never used
@@ -29,26 +27,6 @@ EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes start from seeds training
 
 class RenderingUnavailable(RuntimeError):
     pass
-
-
-def load_policy(run_dir: str, device: str = "cpu"):
-    """``(config, agent, observation normalizer)`` from the run's config.json and last checkpoint."""
-    folder = RunFolder(run_dir)
-    config = folder.saved_run_config()  # BadRequest (a ValueError) naming config.json when it is not one
-    if isinstance(device, str):
-        device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
-    state = folder.load_checkpoint()  # BadRequest for a missing or unreadable file
-    check_checkpoint_fits(config, state, folder)
-    check_env_id(config.env_id)
-    with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: draw them from no one's RNG
-        agent = build_agent(config, *spaces_of(config.env_id, config.max_episode_steps))
-    with checkpoint_must_fit(folder.checkpoint):
-        agent.load_state_dict(state["model"])
-    agent.to(device).eval()
-    normalizer = ObservationNormalizer(int(state["obs"].shape[-1]), config.normalize_observation,
-                                       config.observation_clip)
-    normalizer.load_state_dict(state["obs_normalizer"])
-    return config, agent, normalizer
 
 
 # What moviepy writes with its default codec for the extension (``.avi`` would need a codec named).
@@ -92,7 +70,8 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     if video is not None:
         check_video_path(video)
     device = resolve_device(device)
-    config, agent, normalizer = load_policy(run_dir, device)
+    policy = load_policy(run_dir, device)
+    config, agent, normalizer = policy.config, policy.agent, policy.normalizer
     if video is not None:
         try:
             from moviepy import ImageSequenceClip  # moviepy >= 2

@@ -42,6 +42,7 @@ from pathlib import Path
 import torch
 
 from .ppo import PPOConfig, train
+from .ppo.mujoco_notices import drop_model_file_notices
 from .ppo_breakdown import floor, median_parts, print_breakdown, trainer_breakdown
 
 ENV_ID = "HalfCheetah-v5"
@@ -195,6 +196,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    drop_model_file_notices()  # SB3's side makes its HalfCheetah envs with gym.make, outside our make_env
     if args.breakdown:
         return breakdown(args.updates, args.rounds)
     try:

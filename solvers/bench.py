@@ -14,9 +14,13 @@ allocator bytes), not from timings.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
+import re
 import statistics
+import sys
+import tempfile
 import time
 
 import torch
@@ -65,9 +69,34 @@ def paired_ratio(seconds: dict, numerator: str, denominator: str) -> float:
     return statistics.median(a / b for a, b in zip(seconds[numerator], seconds[denominator]))
 
 
+# Kineto writes these to stderr itself, at every profiler start and stop: bookkeeping, not news.
+PROFILER_NOTICE = re.compile(r"^USDT:.*\] profiler_(start|stop)\s*$")
+
+
+@contextlib.contextmanager
+def profiler_notices_dropped():
+    """Sends stderr (the file descriptor: kineto writes from C++) to a file while the profiler runs, then
+    passes on every line but the profiler's start and stop notices."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            for line in captured.read().decode(errors="replace").splitlines(keepends=True):
+                if not PROFILER_NOTICE.match(line):
+                    sys.stderr.write(line)
+            sys.stderr.flush()
+
+
 def peak_bytes(fn) -> int:
     """Peak of live CPU allocator bytes while ``fn`` runs, from the profiler's memory events."""
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+    with profiler_notices_dropped(), profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         fn()
     events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events() if e.name() == "[memory]")
     live = peak = 0

@@ -39,7 +39,8 @@ def test_evaluate_returns_the_episodes(run_dir):
 
 
 def test_load_policy_uses_the_saved_normalizer_and_weights(run_dir):
-    config, agent, normalizer = load_policy(str(run_dir))
+    policy = load_policy(str(run_dir))
+    config, agent, normalizer = policy.config, policy.agent, policy.normalizer
     checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
     assert config.normalize_observation is True and normalizer.enabled
     saved = checkpoint["obs_normalizer"]
@@ -56,7 +57,8 @@ def test_evaluation_keeps_the_statistics_frozen(run_dir, monkeypatch):
     seen = {}
 
     def spying_load_policy(*args, **kwargs):
-        config, agent, normalizer = load_policy(*args, **kwargs)
+        policy = load_policy(*args, **kwargs)
+        normalizer = policy.normalizer
         original = normalizer.__class__.__call__
         updates = seen.setdefault("updates", [])
 
@@ -67,7 +69,7 @@ def test_evaluation_keeps_the_statistics_frozen(run_dir, monkeypatch):
         normalizer.__class__ = Spy
         seen["normalizer"] = normalizer
         seen["mean"], seen["count"] = normalizer.stats.mean.copy(), normalizer.stats.count
-        return config, agent, normalizer
+        return policy
 
     monkeypatch.setattr(evaluation, "load_policy", spying_load_policy)
     evaluate(str(run_dir), episodes=2)

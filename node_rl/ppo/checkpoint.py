@@ -76,6 +76,14 @@ def tensors_not_arrays(value):
     return value
 
 
+def array_of(value) -> np.ndarray:
+    """A saved array back as a NumPy copy: from the tensor that ``tensors_not_arrays`` made (through
+    ``.numpy()``: ``np.array(tensor)`` warns on NumPy 2), or from a plain list or array."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy().copy()
+    return np.array(value)
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     state = tensors_not_arrays({"format": FORMAT, **state})
     _write_atomically(Path(path), lambda stream: torch.save(state, stream), "wb")

@@ -26,6 +26,7 @@ from gymnasium.vector.utils import concatenate, iterate
 
 from .errors import BadRequest
 from .interrupt import ignore_interrupts_in_worker
+from .mujoco_notices import drop_model_file_notices
 
 MUJOCO_ENTRY_POINT = "gymnasium.envs.mujoco"
 
@@ -103,6 +104,7 @@ def _flat_observations(env: gym.Env) -> gym.Env:
 
 
 def _make(env_id: str, max_episode_steps: Optional[int], render_mode: Optional[str] = None) -> gym.Env:
+    drop_model_file_notices()  # in this process, whichever makes the env (a vector env's worker too)
     # render_mode goes to the constructor only when asked for: many custom envs take no such argument.
     extra = {} if render_mode is None else {"render_mode": render_mode}
     try:

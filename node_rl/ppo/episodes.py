@@ -6,6 +6,8 @@ from collections import deque
 
 import numpy as np
 
+from .checkpoint import array_of
+
 RECENT = 100  # summary.json's final_return is the mean over this many last episodes
 
 
@@ -44,7 +46,7 @@ class EpisodeTracker:
                 "recent_returns": list(self.recent_returns), "recent_lengths": list(self.recent_lengths)}
 
     def load_state_dict(self, state: dict) -> None:
-        self.returns, self.lengths = np.array(state["returns"]), np.array(state["lengths"])
+        self.returns, self.lengths = array_of(state["returns"]), array_of(state["lengths"])
         self.finished = int(state["finished"])
         self.recent_returns = deque(state["recent_returns"], maxlen=RECENT)
         self.recent_lengths = deque(state["recent_lengths"], maxlen=RECENT)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checkpoint import array_of
+
 
 def clip_to_float32(values: np.ndarray, bound: float) -> np.ndarray:
     """``np.clip(values, -bound, bound)`` as float32, clipping in place (``values`` is a fresh array). The two
@@ -54,7 +56,7 @@ class RunningMeanStd:
         return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
 
     def load_state_dict(self, state: dict) -> None:
-        self.mean, self.var, self.count = np.array(state["mean"]), np.array(state["var"]), float(state["count"])
+        self.mean, self.var, self.count = array_of(state["mean"]), array_of(state["var"]), float(state["count"])
 
 
 class ObservationNormalizer:
@@ -106,4 +108,4 @@ class RewardScaler:
 
     def load_state_dict(self, state: dict) -> None:
         self.stats.load_state_dict(state["stats"])
-        self.discounted_return = np.array(state["discounted_return"])
+        self.discounted_return = array_of(state["discounted_return"])
