@@ -169,6 +169,9 @@ class Rows:
         if not isinstance(value, torch.Tensor) or value.numel() != self.count:
             shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
             raise ValueError(f"event g(t, y) must return one value per batch row ({self.count}), got {shape}")
+        if value.is_complex() or value.dtype == torch.bool:
+            raise TypeError(f"event g(t, y) must return real numbers (their sign changes are the events), "
+                            f"got {value.dtype}")
         return value.reshape(self.count)
 
 

@@ -175,6 +175,8 @@ def test_bad_events_are_refused():
         solve(falling, y0, t, "rk4", event=3.0)
     with pytest.raises(ValueError, match="one value per batch row"):
         solve(falling, y0, t, "rk4", event=lambda t, y: y)
+    with pytest.raises(TypeError, match="real numbers"):
+        solve(falling, y0, t, "rk4", event=lambda t, y: y[:, 0] > 0)
     with pytest.raises(ValueError, match="scan must be a positive int"):
         solve(falling, y0, t, "dopri5", event=Event(height, scan=0))
     with pytest.raises(ValueError, match="grid_constructor"):
