@@ -131,8 +131,9 @@ def solve_with_event(method: Method, run, func, y0, t, config: SolveConfig, adjo
     first = torch.where(fired, crossing.int().argmax(0), len(scan_t) - 1)
     start = rows.gather(ys_scan, first)
     if not bool(fired.any()):
-        record = EventRecord(times=torch.full((rows.count,), math.nan, dtype=t.dtype), fired=fired, states=start,
-                             crossings=crossing.sum(0), bracket=torch.zeros(rows.count, dtype=t.dtype), nfe=0)
+        nothing = dict(dtype=t.dtype, device=t.device)
+        record = EventRecord(times=torch.full((rows.count,), math.nan, **nothing), fired=fired, states=start,
+                             crossings=crossing.sum(0), bracket=torch.zeros(rows.count, **nothing), nfe=0)
         return ys, replace(stats, event=record)
     mapped = MappedBracket(method, run, func, rows, scan_t[first], bracket_config(method, config))
     with torch.no_grad():
@@ -256,7 +257,7 @@ def locate(mapped: MappedBracket, event: Event, start_state, scan_t, first, fire
     rows = mapped.rows
     scan = scan_t.to(torch.float64)
     a, b = scan[first], scan[(first + 1).clamp(max=len(scan_t) - 1)]
-    index = torch.arange(rows.count)
+    index = torch.arange(rows.count, device=g.device)
     fa = g[first, index].to(torch.float64)
     fb = g[(first + 1).clamp(max=len(scan_t) - 1), index].to(torch.float64)
     tol = event.tol
@@ -307,7 +308,7 @@ def with_time_gradient(fn, func, rows: Rows, times, state, fired):
                   else (None, None))
     with torch.no_grad():
         slope = func(tau_view, state.detach())
-        rate = torch.zeros(rows.count, dtype=dtype)
+        rate = torch.zeros(rows.count, dtype=dtype, device=state.device)
         if dt is not None:
             rate = rate + dt.reshape(rows.count) if rows.batched else rate + dt.reshape(1)
         if dy is not None:
