@@ -27,6 +27,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from torch import nn
 
 from .adapters.distributions import BernoulliHead, CategoricalHead, DiagGaussianHead, MultiCategoricalHead
@@ -36,6 +37,7 @@ from .policy import Policy, load_policy
 from .solvers import info, registry
 from .solvers.explicit_rk import FixedGridRK
 from .solvers.torchdiffeq_grid import STEPPERS as TORCHDIFFEQ_STEPPERS
+from .solvers.torchdiffeq_grid import step_size_grid
 
 PROG = "python -m node_rl.export"
 
@@ -73,11 +75,8 @@ def unrolled(block: LatentODEBlock) -> UnrolledBlock:
         steps = block._config.options["steps"]
         return UnrolledBlock(block, stepper, [block.t1 * i / steps for i in range(steps + 1)])
     if method.backend == "torchdiffeq" and not method.adaptive and name in TORCHDIFFEQ_STEPPERS:
-        # torchdiffeq's grid for [0, t1] in steps of step_size, as it builds it.
-        step = block._config.step_size
-        count = int(np.ceil(block.t1 / step + 1))
-        grid = [min(i * step, block.t1) for i in range(count)]
-        grid[-1] = block.t1
+        # The grid torchdiffeq steps on for the block's [0, t1] (float32, as the block passes it).
+        grid = step_size_grid(torch.tensor([0.0, block.t1]), block._config.step_size).tolist()
         return UnrolledBlock(block, TORCHDIFFEQ_STEPPERS[name], grid)
     kind = "adaptive" if method.adaptive else "implicit" if method.implicit else "multistep"
     raise NotExportable(
@@ -170,7 +169,6 @@ def export_onnx(policy: Policy, path: str) -> ExportedPolicy:
 
 
 def _observation_size(policy: Policy) -> int:
-    from gymnasium import spaces
     return int(spaces.flatdim(policy.observation_space))
 
 

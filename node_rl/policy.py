@@ -25,13 +25,11 @@ from .ppo.normalization import ObservationNormalizer
 from .ppo.run_folder import RunFolder
 
 
-def load_trained(run_dir: str, device: Union[str, torch.device] = "cpu"):
+def load_trained(run_dir: str, device: torch.device):
     """``(config, agent, observation normalizer, observation space, action space)`` from the run's
     config.json and last checkpoint; a one-line ``ValueError`` naming the file for a missing or corrupt one."""
     folder = RunFolder(run_dir)
     config = folder.saved_run_config()  # BadRequest (a ValueError) naming config.json when it is not one
-    if isinstance(device, str):
-        device = resolve_device(device)  # ValueError for cuda without CUDA or an unknown name
     state = folder.load_checkpoint()  # BadRequest for a missing or unreadable file
     check_checkpoint_fits(config, state, folder)
     check_env_id(config.env_id)
@@ -137,5 +135,6 @@ def load_policy(run_dir: str, device: Union[str, torch.device] = "cpu") -> Polic
         ValueError: a missing or corrupt run folder, config or checkpoint (the message names the file),
             or a device that is not there.
     """
+    # ValueError for cuda without CUDA or an unknown name, before any file is read.
     device = resolve_device(device) if isinstance(device, str) else device
     return Policy(*load_trained(run_dir, device), device=device)

@@ -34,6 +34,7 @@ import torch
 
 from .explicit_rk import budgeted_steps
 from .registry import Method, SolveConfig
+from .torchdiffeq_grid import step_size_grid
 
 # Options measured in units of t, meaningless on the bracket's [0, 1]; and the user
 # Jacobians, which would need the map's factor (autodiff of the mapped field is exact).
@@ -195,7 +196,7 @@ def scan_grid(method: Method, t: torch.Tensor, config: SolveConfig, scan: int):
         options = dict(config.options, steps=1)
         config = replace(config, step_size=None, options=options)
     elif not info.adaptive and config.step_size is not None:
-        points = _torchdiffeq_step_grid(times, config.step_size)  # its grid is set by t[0], t[-1] and step_size
+        points = step_size_grid(t, config.step_size)[1:-1].tolist()  # set by t[0], t[-1] and step_size alone
     elif not info.adaptive:
         points = []  # the grid is t itself: more outputs would be more steps
     else:
@@ -213,12 +214,6 @@ def scan_grid(method: Method, t: torch.Tensor, config: SolveConfig, scan: int):
 
 def _index(merged: torch.Tensor, value: float) -> int:
     return int((merged == value).nonzero()[0, 0])
-
-
-def _torchdiffeq_step_grid(times: list, step_size: float) -> list:
-    sign = 1.0 if times[-1] >= times[0] else -1.0
-    count = math.ceil(abs(times[-1] - times[0]) / step_size + 1)
-    return [times[0] + sign * i * step_size for i in range(1, count - 1)]
 
 
 def bracket_config(method: Method, config: SolveConfig) -> SolveConfig:

@@ -144,12 +144,11 @@ class FixedGridRK:
         stage_times, later_stages, weights = grid
         times = iter(stage_times)
         for step in range(n):
+            k0 = None
             if check_first and step == 0:
                 k0 = func(next(times), y)
                 check_derivative(k0, y, method)
-                y = self.step(func, y, times, later_stages, weights, k0)
-            else:
-                y = self.step(func, y, times, later_stages, weights)
+            y = self.step(func, y, times, later_stages, weights, k0)
         return y
 
     def step(self, func, y, times, later_stages, weights, k0=None):

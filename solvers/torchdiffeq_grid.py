@@ -109,11 +109,17 @@ def time_grid(request: GridRequest) -> Optional[torch.Tensor]:
         return grid.to(t)
     if request.step_size is None:
         return t
+    return step_size_grid(t, request.step_size)
+
+
+def step_size_grid(t: torch.Tensor, step_size) -> torch.Tensor:
+    """The grid torchdiffeq's fixed-grid solvers step on for ``options["step_size"]``: from ``t[0]`` in
+    steps of ``step_size``, the last point moved to ``t[-1]``; set by those two times alone."""
     # As torchdiffeq builds it, in its ascending time (the negated times when t decreases).
-    sign = -1.0 if len(t) > 1 and t[0] > t[1] else 1.0
+    sign = -1.0 if len(t) > 1 and t[0] > t[-1] else 1.0
     ascending = t * sign
-    count = torch.ceil((ascending[-1] - ascending[0]) / request.step_size + 1).item()
-    grid = torch.arange(0, count, dtype=t.dtype, device=t.device) * request.step_size + ascending[0]
+    count = torch.ceil((ascending[-1] - ascending[0]) / step_size + 1).item()
+    grid = torch.arange(0, count, dtype=t.dtype, device=t.device) * step_size + ascending[0]
     grid[-1] = ascending[-1]
     return grid * sign
 
