@@ -17,12 +17,11 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser, write_error
-from .policy import load_policy
+from .policy import EVALUATION_SEED_OFFSET, load_policy
 from .ppo.checks import resolve_device
-from .ppo.envs import make_env
+from .ppo.envs import add_allow_import, allow_import, make_env
 
 PROG = "python -m node_rl.evaluate"
-EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes start from seeds training never used
 
 
 class RenderingUnavailable(RuntimeError):
@@ -61,8 +60,10 @@ def _render_check(env) -> np.ndarray:
 
 
 def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, video: Optional[str] = None,
-             seed: Optional[int] = None, device: str = "cpu") -> dict:
-    """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``."""
+             seed: Optional[int] = None, device: str = "cpu", warn_if_elsewhere: bool = True) -> dict:
+    """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``.
+
+    ``warn_if_elsewhere``: one line on stderr when the run was trained on another machine or versions."""
     if episodes < 1:
         raise ValueError(f"--episodes must be a positive integer; got {episodes}")
     if seed is not None and seed < 0:
@@ -70,7 +71,7 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     if video is not None:
         check_video_path(video)
     device = resolve_device(device)
-    policy = load_policy(run_dir, device)
+    policy = load_policy(run_dir, device, warn_if_elsewhere=warn_if_elsewhere)
     config, agent, normalizer = policy.config, policy.agent, policy.normalizer
     if video is not None:
         try:
@@ -124,7 +125,9 @@ def main(argv=None) -> int:
     parser.add_argument("--video", default=None, help="write the first episode to this .mp4 file")
     parser.add_argument("--seed", type=int, default=None, help="seed of the first episode [default: run seed + 10000]")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto [default: cpu]")
+    add_allow_import(parser)
     args = parser.parse_args(argv)
+    allow_import(*args.allow_import)
     try:
         result = evaluate(args.run_dir, args.episodes, args.deterministic, args.video, args.seed, args.device)
     except (ValueError, RenderingUnavailable) as error:

@@ -11,12 +11,14 @@ training. Nothing in the run folder runs code (the checkpoint loads with
 
 from __future__ import annotations
 
-from typing import Union
+import contextlib
+from typing import Optional, Union
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
+from .ppo import provenance
 from .ppo.agent import build_agent
 from .ppo.checks import check_checkpoint_fits, checkpoint_must_fit, resolve_device
 from .ppo.config import PPOConfig
@@ -24,15 +26,22 @@ from .ppo.envs import check_env_id, spaces_of
 from .ppo.normalization import ObservationNormalizer
 from .ppo.run_folder import RunFolder
 
+# Sampled actions of a run's policy start from its seed plus this: seeds that training never used
+# (``evaluate`` starts its episodes there too).
+EVALUATION_SEED_OFFSET = 10_000
 
-def load_trained(run_dir: str, device: torch.device):
+
+def load_trained(run_dir: str, device: torch.device, warn_if_elsewhere: bool = True):
     """``(config, agent, observation normalizer, observation space, action space)`` from the run's
-    config.json and last checkpoint; a one-line ``ValueError`` naming the file for a missing or corrupt one."""
+    config.json and last checkpoint; a one-line ``ValueError`` naming the file for a missing or corrupt one.
+    ``warn_if_elsewhere``: one line on stderr when the run was trained on another machine or versions."""
     folder = RunFolder(run_dir)
     config = folder.saved_run_config()  # BadRequest (a ValueError) naming config.json when it is not one
     state = folder.load_checkpoint()  # BadRequest for a missing or unreadable file
     check_checkpoint_fits(config, state, folder)
-    check_env_id(config.env_id)
+    check_env_id(config.env_id, read_from=folder.config_file)  # its module only with the user's say-so
+    if warn_if_elsewhere:
+        provenance.warn_if_elsewhere(folder.path, device, "loading")
     observation_space, action_space = spaces_of(config.env_id, config.max_episode_steps)
     with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: draw them from no one's RNG
         agent = build_agent(config, observation_space, action_space)
@@ -57,21 +66,48 @@ class Policy:
     """
 
     def __init__(self, config: PPOConfig, agent, normalizer: ObservationNormalizer, observation_space: spaces.Space,
-                 action_space: spaces.Space, device: torch.device):
+                 action_space: spaces.Space, device: torch.device, seed: Optional[int] = None):
         self.config, self.agent, self.normalizer = config, agent, normalizer
         self.observation_space, self.action_space, self.device = observation_space, action_space, device
+        self.seed(config.seed + EVALUATION_SEED_OFFSET if seed is None else seed)
+
+    def seed(self, seed: int) -> None:
+        """Restarts the policy's own random numbers, from which ``act(deterministic=False)`` samples."""
+        with self._own_rng(save=False):
+            torch.manual_seed(seed)  # the CUDA devices' generators too
 
     def act(self, obs, deterministic: bool = True):
         """The action for one raw observation, or an array of actions for a batch of them.
 
         ``deterministic=True`` takes the most likely action (what ``evaluate --deterministic``
-        takes); ``False`` samples one, from torch's global RNG. Box actions are clipped to the
-        action space's bounds, as the trainer and ``evaluate`` send them to the environment."""
+        takes); ``False`` samples one, from the policy's own random numbers (seeded by
+        ``load_policy``'s ``seed``, or ``seed()``): torch's global RNG, which the caller's own code
+        draws from, is left as it was. Box actions are clipped to the action space's bounds, as the
+        trainer and ``evaluate`` send them to the environment."""
         rows, single = self._rows(obs)
         with torch.no_grad():
-            action = self.agent.act_deterministic(rows) if deterministic else self.agent.act(rows)[0]
+            if deterministic:
+                action = self.agent.act_deterministic(rows)
+            else:
+                with self._own_rng():
+                    action = self.agent.act(rows)[0]
         actions = self.agent.to_env(action)
         return actions[0] if single else actions
+
+    @contextlib.contextmanager
+    def _own_rng(self, save: bool = True):
+        """Torch's global generator (and the device's) holds the policy's state inside, the caller's outside.
+        The heads sample from the global generator, as training does (a generator argument through every
+        head would change the trainer's draws); swapping states keeps the same draws for the policy."""
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):
+            if save:
+                torch.set_rng_state(self._rng_state)
+                if cuda:
+                    torch.cuda.set_rng_state(self._cuda_rng_state, cuda[0])
+            yield
+            self._rng_state = torch.get_rng_state()
+            self._cuda_rng_state = torch.cuda.get_rng_state(cuda[0]) if cuda else None
 
     def value(self, obs):
         """The critic's value: a float for one observation, an array of shape ``(B,)`` for a batch."""
@@ -124,12 +160,19 @@ def _is_one(space: spaces.Space, obs) -> bool:
         return False
 
 
-def load_policy(run_dir: str, device: Union[str, torch.device] = "cpu") -> Policy:
+def load_policy(run_dir: str, device: Union[str, torch.device] = "cpu", seed: Optional[int] = None,
+                warn_if_elsewhere: bool = True) -> Policy:
     """The trained policy of a run folder written by ``python -m node_rl.ppo``.
+
+    Prints one warning line when the run was trained on another machine or versions (its provenance.json
+    names them), since its actions will not match bit for bit here.
 
     Args:
         run_dir: the run folder (config.json and checkpoint.pt).
         device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
+        seed: seeds the policy's own random numbers for ``act(deterministic=False)`` [default: the run's
+            seed + 10000, where ``evaluate`` starts].
+        warn_if_elsewhere: False leaves the warning out.
 
     Raises:
         ValueError: a missing or corrupt run folder, config or checkpoint (the message names the file),
@@ -137,4 +180,4 @@ def load_policy(run_dir: str, device: Union[str, torch.device] = "cpu") -> Polic
     """
     # ValueError for cuda without CUDA or an unknown name, before any file is read.
     device = resolve_device(device) if isinstance(device, str) else device
-    return Policy(*load_trained(run_dir, device), device=device)
+    return Policy(*load_trained(run_dir, device, warn_if_elsewhere), device=device, seed=seed)

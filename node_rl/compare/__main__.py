@@ -25,8 +25,11 @@ import sys
 from pathlib import Path
 
 from ..dataclass_cli import OneLineErrorParser, write_error
+from ..ppo import provenance
+from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.errors import BadRequest, TrainingStopped
-from . import aggregates, curves, table
+from . import aggregates, curves, machines, table
+from .duplicates import without_duplicates
 from .grid import train_grid
 from .pools import InlinePool, ProcessPool
 from .ray_pool import check_ray_address, check_ray_installed
@@ -51,6 +54,7 @@ def parser() -> OneLineErrorParser:
     p.add_argument("--no-eval", action="store_true", help="skip the 10-episode deterministic evaluation of each run")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar of the run training in this process (--jobs 1); run events still print")
+    add_allow_import(p)
     where = p.add_argument_group("where the runs train (see docs/scale-out.md)")
     where.add_argument("--jobs", type=int, default=None,
                        help="runs trained at once on this machine, each in a process of its own [default: 1, "
@@ -151,7 +155,7 @@ def check_out_folder(out: Path) -> None:
 
 def _write_outputs(records: list[RunRecord], out: Path, failures=()):
     try:
-        md_path, csv_path = table.write(table.rows(records), out, failures)
+        md_path, csv_path = table.write(table.rows(records), out, failures, machines.markdown(records))
         if not records:
             return md_path, csv_path, ()
         plots = (*curves.write(records, out), *curves.write_nfe(records, out))
@@ -167,11 +171,19 @@ def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
         try:
             records.append(read_run(folder, evaluate=evaluate))
         except BadRequest as error:
-            sys.stderr.write(f"{PROG}: warning: skipped {folder}: {' '.join(str(error).split())}\n")
+            _warn(f"skipped {folder}: {' '.join(str(error).split())}")
     if not records:
         raise BadRequest(f"none of the {len(folders)} run folders under {', '.join(map(str, roots))} could be "
                          "tabulated (see the warnings above)")
+    records = without_duplicates(records, _warn)
+    elsewhere = machines.elsewhere_line(records, provenance.this_machine())
+    if elsewhere is not None:
+        _warn(elsewhere)
     return records
+
+
+def _warn(line: str) -> None:
+    sys.stderr.write(f"{PROG}: warning: {line}\n")
 
 
 def train_and_read(args, out: Path, log):
@@ -190,6 +202,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     log = lambda line: print(line, file=sys.stderr, flush=True)
     failures = []
+    allow_import(*args.allow_import)
     try:
         grid_settings(args)
         check_launch(args)
@@ -206,7 +219,7 @@ def main(argv=None) -> int:
         groups = table.group(records)
         records = [record for runs in groups.values() for record in runs]  # ppo first, by seed
         for line in table.split_budgets(groups):
-            sys.stderr.write(f"{PROG}: warning: {line}\n")
+            _warn(line)
         md_path, csv_path, curve_paths = _write_outputs(records, out, failures)
     except BadRequest as error:
         write_error(PROG, error)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from ..ppo import provenance
 from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
+from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
 from .models import model_of
 
@@ -48,6 +50,13 @@ class RunRecord:
     eval_return: float  # deterministic, 10 episodes, with the run's saved normalization
     max_episode_steps: Optional[int] = None  # config.json's episode limit (None: the environment's own)
     mean_nfe: float = float("nan")  # field evaluations per forward pass, averaged over training (node only)
+    # provenance.json's segments, oldest first; None for a run trained before node-rl recorded them
+    segments: Optional[list] = field(default=None, compare=False)
+    settings: dict = field(default_factory=dict, compare=False)  # config.json, for telling duplicates apart
+
+    @property
+    def name(self) -> str:
+        return f"{self.env_id} {self.model} seed {self.seed}"
 
 
 def read_summary(folder: Path) -> dict:
@@ -95,14 +104,15 @@ def _evaluation(folder: Path, steps: int) -> dict:
             and is_json_number(cached.get("mean_return"))):
         return cached
     try:
-        result = evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True)
+        # compare says in one line which runs came from elsewhere (machines.py), not once a run here
+        result = evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True, warn_if_elsewhere=False)
     except BadRequest:
         raise
     except (ValueError, KeyError, RuntimeError) as error:  # e.g. a checkpoint that does not fit its config.json
         text = " ".join(str(error).split())  # load_state_dict lists every mismatch, a line each
         raise BadRequest(f"cannot evaluate {folder}: {type(error).__name__}: "
                          f"{text if len(text) <= 200 else text[:197] + '...'}") from None
-    result = {**result, "checkpoint_sha256": sha256, "steps": steps}
+    result = {**result, "checkpoint_sha256": sha256, "steps": steps, "machine": provenance.this_machine()}
     try:
         write_json(cache, result)
     except OSError:  # a read-only folder: the evaluation is still used, only not cached
@@ -139,6 +149,11 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
     folder = Path(folder)
     summary = read_summary(folder)
     config = _config(folder)
+    if config.get("env_id") != summary["env_id"]:
+        raise BadRequest(f"{folder}: summary.json's env_id {_shown(summary['env_id'])} is not config.json's "
+                         f"{_shown(config.get('env_id'))}: the two files come from different runs")
+    # The table's aggregates make the environment: a module:EnvId imports only with the user's say-so.
+    check_import_allowed(summary["env_id"], folder / "config.json")
     model = model_of(config)
     if summary["status"] != "finished":
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
@@ -148,7 +163,8 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
                      final_return=_number(summary["final_return"]), final_ep_len=_number(summary["final_ep_len"]),
                      elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return,
                      max_episode_steps=config.get("max_episode_steps"),
-                     mean_nfe=mean_nfe(folder) if config["policy"] == "node" else float("nan"))
+                     mean_nfe=mean_nfe(folder) if config["policy"] == "node" else float("nan"),
+                     segments=provenance.read(folder), settings=config)
 
 
 def _number(value) -> float:

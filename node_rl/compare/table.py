@@ -105,7 +105,7 @@ def _by_seed(row: dict) -> str:
     return "; ".join(f"{seed}: {value}" for seed, value in zip(row["seeds"], values))
 
 
-def markdown(table_rows: list[dict], failures=()) -> str:
+def markdown(table_rows: list[dict], failures=(), provenance_text: str = "") -> str:
     lines, reliable_lines = _header(COLUMNS), _header(RELIABLE_COLUMNS)
     for row in table_rows:
         first = [row["env_id"], row["model"], str(len(row["seeds"])), "/".join(f"{s:,}" for s in row["steps"])]
@@ -127,15 +127,17 @@ def markdown(table_rows: list[dict], failures=()) -> str:
                      "the mean.")
     splits = [f"Split: {line}." for line in split_budgets((r["env_id"], r["model"], r["steps"][0]) for r in table_rows)]
     text = "\n".join(lines + ["", note, *splits, "", *reliable_lines, "", reliable_note]) + "\n"
+    text += "\n" + provenance_text if provenance_text else ""
     return text + "\n" + failures_markdown(failures) if failures else text
 
 
-def write(table_rows: list[dict], out: Path, failures=()) -> tuple[Path, Path]:
-    """table.md (with the failed runs, if any, below the table) and table.csv (the rows' numbers)."""
+def write(table_rows: list[dict], out: Path, failures=(), provenance_text: str = "") -> tuple[Path, Path]:
+    """table.md (with the runs' provenance and the failed runs, if any, below the table) and table.csv (the rows'
+    numbers)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out / "table.md", out / "table.csv"
-    md_path.write_text(markdown(table_rows, failures))
+    md_path.write_text(markdown(table_rows, failures, provenance_text))
     with csv_path.open("w", newline="") as stream:
         writer = csv.writer(stream)
         header = ["environment", "model", "seeds", "steps", "final_return_by_seed"]

@@ -46,7 +46,8 @@ class RunTask:
         return Path(self.config.run_dir)
 
     def resume_overrides(self) -> dict:
-        overrides = {**self.overrides, "progress": self.config.progress}
+        # The grid's own env id, given on its command line: a module:EnvId there may be imported on resuming.
+        overrides = {**self.overrides, "progress": self.config.progress, "env_id": self.config.env_id}
         return {**overrides, "total_timesteps": self.config.total_timesteps} if self.budget_given else overrides
 
 

@@ -15,7 +15,7 @@ import torch
 
 from .agent import build_agent
 from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
-from .envs import check_env_id, default_preset, spaces_of
+from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
 
@@ -135,7 +135,8 @@ def checked(config: PPOConfig, explicit=None):
 
     ``explicit``: the settings the user gave (the command line's flags); by default those that differ
     from their defaults. One that this run would ignore is refused."""
-    check_env_id(config.env_id)
+    # A resumed run's id comes from its config.json, which may import a module only with the user's say-so.
+    check_env_id(config.env_id, Path(config.resume) / "config.json" if config.resume else None)
     _choice("policy", config.policy, POLICIES)
     _choice("vector", config.vector, VECTOR_MODES)
     explicit = explicit_settings(config) if explicit is None else explicit
@@ -204,5 +205,7 @@ def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
         if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
             raise BadRequest(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
                              f"{name}={saved.get(name)!r}); only {', '.join(RESUMABLE_OVERRIDES)} can")
+    if "env_id" in overrides and ":" in saved["env_id"]:  # the user named the environment again: they vouch
+        allow_import(saved["env_id"].rpartition(":")[0])  # for its module's import
     allowed = {k: v for k, v in overrides.items() if k in RESUMABLE_OVERRIDES}
     return PPOConfig.from_saved({**saved, **allowed, "resume": str(run_dir), "run_dir": str(run_dir)})

@@ -16,6 +16,9 @@ from __future__ import annotations
 import copy
 import difflib
 import importlib
+import os
+import sys
+from pathlib import Path
 from typing import Optional
 
 import gymnasium as gym
@@ -31,13 +34,51 @@ from .mujoco_notices import drop_model_file_notices
 MUJOCO_ENTRY_POINT = "gymnasium.envs.mujoco"
 
 
-def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+# Modules a run folder's ``module:EnvId`` may import, by the user's say-so: a comma-separated list in this
+# environment variable, or the command lines' --allow-import (``allow_import``).
+ALLOW_IMPORT_VARIABLE = "NODE_RL_ALLOW_IMPORT"
+_allowed_by_caller: set = set()
+
+
+def allow_import(*modules: str) -> None:
+    """Lets run folders' ``module:EnvId`` import these modules in this process (what ``--allow-import`` says)."""
+    _allowed_by_caller.update(modules)
+
+
+def add_allow_import(parser) -> None:
+    """The ``--allow-import MODULE`` flag of the commands that read run folders (``allow_import`` its value)."""
+    parser.add_argument("--allow-import", action="append", default=[], metavar="MODULE",
+                        help="let the run folders' module:EnvId environments import MODULE (repeatable; also "
+                             f"${ALLOW_IMPORT_VARIABLE}=MODULE,...): a run folder alone never imports code")
+
+
+def _import_allowed(module: str) -> bool:
+    from_variable = {name.strip() for name in os.environ.get(ALLOW_IMPORT_VARIABLE, "").split(",")}
+    # A module imported already runs no code when imported again.
+    return module in sys.modules or module in _allowed_by_caller or module in from_variable
+
+
+def check_import_allowed(env_id, read_from: Path) -> None:
+    """A ``module:EnvId`` read from ``read_from`` may import its module only where the user allowed it."""
+    module = env_id.rpartition(":")[0] if isinstance(env_id, str) else ""
+    if module and not _import_allowed(module):
+        raise BadRequest(f"{read_from} names the environment {env_id!r}, which imports the module {module!r}; a run "
+                         f"folder alone never imports code: allow it with --allow-import {module} or "
+                         f"{ALLOW_IMPORT_VARIABLE}={module} (when resuming, giving --env-id {env_id} again does too)")
+
+
+def check_env_id(env_id: str, read_from: Optional[Path] = None) -> gym.envs.registration.EnvSpec:
     """The registered spec, or ValueError suggesting the closest registered ids.
 
     ``module:EnvId`` (gymnasium's own form, as ``gym.make`` takes it) imports ``module`` first, which
-    registers the environment: how a custom environment is trained (see docs/ppo.md)."""
+    registers the environment: how a custom environment is trained (see docs/ppo.md). ``read_from`` is the
+    file the id was read from (a resumed, evaluated or tabulated run's): then the module is imported only
+    where the user allowed it (``allow_import``, $NODE_RL_ALLOW_IMPORT, or imported already), because no
+    file's content alone may run an installed module's import-time code."""
     if not isinstance(env_id, str) or not env_id:
         raise BadRequest(f"--env-id must be a Gymnasium environment id, got {env_id!r}")
+    if read_from is not None:
+        check_import_allowed(env_id, read_from)
     module, _, name = env_id.rpartition(":")
     if module:
         try:

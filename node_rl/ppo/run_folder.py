@@ -13,6 +13,7 @@ from typing import Optional
 from .checkpoint import CHECKPOINT, load_checkpoint, read_json_object, write_json
 from .config import PPOConfig
 from .errors import BadRequest
+from .provenance import PROVENANCE_FILE
 
 try:
     import fcntl
@@ -113,7 +114,8 @@ class RunFolder:
     def _forget_failed_run(self) -> None:
         """A run that stopped before its first checkpoint leaves events and a summary; a new run in the folder
         replaces them, or its curves and table would mix the two."""
-        for stale in (*self.event_files(), self.summary_file, self.path / "evaluation.json"):
+        for stale in (*self.event_files(), self.summary_file, self.path / "evaluation.json",
+                      self.path / PROVENANCE_FILE):
             stale.unlink(missing_ok=True)
 
     def write_config(self, config: PPOConfig) -> None:

@@ -24,6 +24,7 @@ from .config import PPOConfig
 from .envs import make_vector_env
 from .episodes import EpisodeTracker
 from .normalization import ObservationNormalizer, RewardScaler
+from .provenance import PROVENANCE_FILE
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
 
@@ -51,6 +52,8 @@ class TrainingSession:
         self.status = "running"
         self.stop_reason: Optional[str] = None  # why a diverged or failed run stopped (summary.json's "reason")
         self.resumes: list[int] = []  # the step each later session of this run resumed from (summary.json)
+        # the steps from which a segment ran on another machine or versions than the one before (provenance.json)
+        self.ran_elsewhere: list[int] = []
         self.checkpointed_iteration: Optional[int] = None
 
     # -- starting --------------------------------------------------------------------------
@@ -117,6 +120,7 @@ class TrainingSession:
             "episodes": self.episodes.finished, "elapsed_s": total,
             "sps": self.global_step / total if total > 0 else 0.0, "iterations": self.iteration,
             "status": self.status, "reason": self.stop_reason, "resumes": list(self.resumes),
+            "ran_elsewhere_from": list(self.ran_elsewhere), "provenance": PROVENANCE_FILE,
             "preset": config.preset, "device": str(self.device), "ode_nfe": self.ode_nfe,
             "run_dir": str(self.folder.path),
         }

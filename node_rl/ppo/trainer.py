@@ -14,7 +14,7 @@ from typing import Callable, Optional
 
 import torch
 
-from . import loop
+from . import loop, provenance
 from .agent import make_optimizer
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .collect import NonFiniteData
@@ -66,7 +66,11 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
     """Runs a session in a folder this process holds; ``state`` is the checkpoint a resume continues."""
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
+    if state is not None:
+        provenance.warn_if_elsewhere(folder.path, device, "resuming")
+    provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
     session = TrainingSession(config, device, folder, observation_space, action_space)
+    session.ran_elsewhere = provenance.ran_elsewhere(provenance.read(folder.path))
     try:
         try:
             if state is None:
