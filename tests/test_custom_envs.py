@@ -25,7 +25,9 @@ def test_module_colon_env_id_trains_a_custom_environment(tmp_path):
     assert result.returncode == 0, result.stderr
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_id"] == "custom_envs:CustomCorridor-v0" and summary["status"] == "finished"
-    evaluated = subprocess.run([sys.executable, "-m", "node_rl.evaluate", str(run_dir), "--episodes", "2"],
+    # the run folder alone does not import the module: the user says so (tests/test_env_import_consent.py)
+    evaluated = subprocess.run([sys.executable, "-m", "node_rl.evaluate", str(run_dir), "--episodes", "2",
+                                "--allow-import", "custom_envs"],
                                cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert evaluated.returncode == 0, evaluated.stderr
     assert json.loads(evaluated.stdout.splitlines()[-1])["env_id"] == "custom_envs:CustomCorridor-v0"
