@@ -15,7 +15,6 @@ per output interval; its own default is 2**31 - 1), and ``scipy_solver`` gets
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import replace
 
 import torch
@@ -25,6 +24,7 @@ from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 
 from .errors import SolverError
 from .registry import Method, MethodInfo, SolveConfig
+from .torchdiffeq_errors import STIFF_HINT, raise_translated, raised_inside, with_translated_backward
 from .stats import SolveStats
 from .validation import (all_finite, check_adjoint_tolerance, check_derivative, check_numeric_options,
                          check_outputs_finite, gradient_needed, refuse_dtypes)
@@ -46,8 +46,6 @@ DEFAULT_MAX_NUM_STEPS = 100_000
 # scipy_solver goes through solve_ivp, which has no step budget: a bound on evaluations
 # of func stands in for one (as for the scipy:* methods).
 DEFAULT_MAX_NFE = 200_000
-# What a budget message suggests when an explicit method runs out.
-STIFF_HINT = "if the problem is stiff, an implicit method (radau5, scipy:BDF) needs far fewer steps"
 
 # Plain names that mean the torchdiffeq implementation (the design's list).
 PLAIN_NAMES = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
@@ -118,6 +116,13 @@ class _ObservedFunc:
         last = None if self.last_t is None else float(self.last_t.detach())
         return last if last is not None and math.isfinite(last) else self.start
 
+    def begin_backward(self):
+        """odeint_adjoint's backward solve begins (with_translated_backward says so)."""
+
+    def backward_time_reached(self):
+        """How far the backward solve got: unknown, except for the adaptive methods."""
+        return None
+
 
 class _ObservedFixedGrid(_ObservedFunc):
     def callback_step(self, t0, y0, dt):
@@ -136,6 +141,17 @@ class _ObservedAdaptive(_ObservedFunc):
 
     def callback_reject_step(self, t0, y0, dt):
         self.rejected += 1
+
+    def begin_backward(self):
+        self.backward_t = None
+
+    def backward_time_reached(self):
+        """The end of the backward solve's last accepted step; before one, its start (the forward's end)."""
+        return self.accepted_t if self.backward_t is None else self.backward_t
+
+    def callback_accept_step_adjoint(self, t0, y0, dt):
+        # The backward solve runs against the forward direction, on its own (negated) time axis.
+        self.backward_t = float(t0.detach()) - self.direction * float(dt.detach())
 
 
 def _check_options(config: SolveConfig) -> None:
@@ -207,8 +223,13 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE) if kind == "scipy" else None
     observer = observer_class(func, config.method, 1.0 if end > start else -1.0, start, max_nfe,
                               attach=odeint is torchdiffeq.odeint_adjoint)
+    kwargs = dict(_torchdiffeq_kwargs(config, kind), **extra)
     try:
-        ys = odeint(observer, y0, t, **_torchdiffeq_kwargs(config, kind), **extra)
+        if odeint is torchdiffeq.odeint_adjoint:
+            ys = with_translated_backward(lambda y0, t: odeint(observer, y0, t, **kwargs), y0, t,
+                                          extra["adjoint_params"], config.method, observer)
+        else:
+            ys = odeint(observer, y0, t, **kwargs)
     except _NonFiniteAgain:
         raise SolverError(config.method, observer.time_reached(),
                           f"func returned nan or inf {MAX_NON_FINITE_EVALUATIONS} times, and "
@@ -218,11 +239,11 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
                           f"evaluation budget exhausted ({max_nfe} evaluations of func); raise options['max_nfe'], "
                           f"or {STIFF_HINT}", budget=True) from None
     except (ValueError, TypeError, IndexError, RuntimeError) as error:
-        if kind == "scipy" and _raised_inside(error, ("scipy", "numpy")):
+        if kind == "scipy" and raised_inside(error, ("scipy", "numpy")):
             # solve_ivp giving up, e.g. on nan values (func's, which the diagnosis then names).
             raise SolverError(config.method, observer.time_reached(),
                               f"scipy.integrate.solve_ivp failed: {error}") from error
-        if not _raised_inside(error, ("torchdiffeq",)):
+        if not raised_inside(error, ("torchdiffeq",)):
             raise  # the user's own error inside func, or ours
         if isinstance(error, RuntimeError) and y0.is_complex():
             # torchdiffeq 0.2.5's first-step selection makes a complex tensor where it needs a
@@ -233,21 +254,11 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
             raise
         raise ValueError(f"{config.method}: torchdiffeq rejected the request: {error}") from error
     except AssertionError as error:
-        if not _raised_by_torchdiffeq(error):
-            raise  # the user's own assertion inside func
-        message = str(error)
-        if "underflow" in message:
-            raise SolverError(config.method, observer.time_reached(), f"step size underflow ({message})",
-                              finite=_finite_step(message)) from error
-        if "max_num_steps" in message:
-            raise SolverError(config.method, observer.time_reached(),
-                              f"step budget exhausted ({message}: torchdiffeq counts attempted steps per output "
-                              f"interval); raise options['max_num_steps'], or {STIFF_HINT}", budget=True) from error
-        if "non-finite" in message:
-            raise SolverError(config.method, observer.time_reached(),
-                              "the state became non-finite (nan or inf)") from error
-        raise ValueError(f"{config.method}: torchdiffeq rejected the request: {message}") from error
+        raise_translated(error, config.method, observer.time_reached())
     observer.max_nfe = None  # the budget is the forward solve's; odeint_adjoint calls func again in backward
+    # The last time evaluated can be a view of a fixed grid's times: held by odeint_adjoint's graph, it would
+    # keep memory that grows with the steps (error messages of the solve, its only use, are past).
+    observer.last_t = None
     if ys.shape[0] != len(t):
         # torchdiffeq's scipy wrapper returns only the times solve_ivp reached.
         raise SolverError(config.method, float(t.detach()[ys.shape[0] - 1]) if ys.shape[0] else None,
@@ -260,31 +271,6 @@ def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
     steps = None if kind == "scipy" else observer.steps
     rejected = None if kind == "scipy" else observer.rejected
     return ys, SolveStats(nfe=observer.nfe, steps=steps, rejected=rejected)
-
-
-def _finite_step(message: str) -> bool:
-    """Whether torchdiffeq's 'underflow in dt X' is about a positive step X.
-
-    A nan derivative makes the step size nan, which torchdiffeq replaces by min_step
-    (0 by default) before it asserts: that underflow is not a finite one.
-    """
-    try:
-        dt = float(message.rsplit(" ", 1)[-1])
-    except ValueError:
-        return False
-    return math.isfinite(dt) and dt > 0
-
-
-def _raised_inside(error: BaseException, packages: tuple) -> bool:
-    """Whether the innermost frame of ``error``'s traceback is in one of these installed packages."""
-    frame = error.__traceback__
-    while frame.tb_next is not None:
-        frame = frame.tb_next
-    return any(f"{os.sep}{package}{os.sep}" in frame.tb_frame.f_code.co_filename for package in packages)
-
-
-def _raised_by_torchdiffeq(error: BaseException) -> bool:
-    return _raised_inside(error, ("torchdiffeq",))
 
 
 def _make_method(name: str, solver_class) -> Method:
