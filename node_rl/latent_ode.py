@@ -18,7 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from . import solvers
-from .solvers import SolveConfig, SolveStats, registry
+from .solvers import SolveConfig, SolverError, SolveStats, registry
 from .solvers.explicit_rk import FixedGridRK
 from .solvers.solve import run_final
 from .solvers.validation import all_finite, check_adjoint, check_options, check_step_controls, check_tolerances
@@ -93,6 +93,30 @@ def has_hooks(module: nn.Module) -> bool:
                 or module._backward_pre_hooks or module_impl._global_forward_hooks
                 or module_impl._global_forward_pre_hooks or module_impl._global_backward_hooks
                 or module_impl._global_backward_pre_hooks)
+
+
+def check_rows(x, encoder_weight: torch.Tensor) -> None:
+    """A ``LatentODEBlock`` input: a non-empty ``(batch, in_features)`` tensor.
+
+    Refused before any work, as ``node_rl.solve`` refuses a bad ``y0`` (an empty batch
+    included: the backends disagree on one, some returning it, others failing inside
+    torch). Only the type and shape are read, so a pass costs no host sync; a non-finite
+    row is named once the solve fails on it (``LatentODEBlock._latent``). The dtype is
+    left to the encoder: torch's error names both dtypes, and autocast mixes them on purpose.
+    """
+    if isinstance(x, torch.Tensor) and x.ndim == 2 and x.shape[0] > 0 and x.shape[1] == encoder_weight.shape[1]:
+        return
+    in_features = encoder_weight.shape[1]
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"LatentODEBlock takes a torch.Tensor of shape (batch, in_features={in_features}), "
+                        f"got {type(x).__name__}")
+    if x.ndim != 2:
+        raise ValueError(f"LatentODEBlock takes (batch, in_features) inputs, here (B, {in_features}) with B >= 1, "
+                         f"got shape {tuple(x.shape)}")
+    if x.shape[0] == 0:
+        raise ValueError(f"LatentODEBlock got an empty batch (shape {tuple(x.shape)}); a batch needs at least one row")
+    raise ValueError(f"LatentODEBlock was built with in_features={in_features}, got rows of {x.shape[1]} "
+                     f"(shape {tuple(x.shape)})")
 
 
 def _positive_int(name: str, value) -> int:
@@ -231,10 +255,24 @@ class LatentODEBlock(nn.Module):
                                                   self.adjoint, params)
         return latent
 
+    def _check_rows(self, x) -> None:
+        check_rows(x, self._modules["encoder"]._modules["0"]._parameters["weight"])
+
+    def _latent(self, x: torch.Tensor) -> torch.Tensor:
+        """``h(t1)`` for rows ``x`` that passed ``check_rows``."""
+        try:
+            return self.integrate(self.encoder(x))
+        except SolverError as error:
+            # Looked at only once the solve failed, so that a pass that works pays nothing for it
+            # (solve itself refuses a non-finite y0 up front, at a host sync).
+            if not all_finite(x):
+                raise ValueError("LatentODEBlock got an input with nan or inf values; its rows must be "
+                                 "finite") from error
+            raise
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.ndim != 2:
-            raise ValueError(f"LatentODEBlock takes (batch, in_features) inputs, got shape {tuple(x.shape)}")
-        latent = self.integrate(self.encoder(x))
+        self._check_rows(x)
+        latent = self._latent(x)
         if self.reconstruction is not None:
             self._last_pass.remember(x, latent, self)
         return self.decoder(latent)
@@ -250,10 +288,10 @@ class LatentODEBlock(nn.Module):
             return self
         encode, decode, bound_field = self.encoder.bound(), self.decoder.bound(), field.bound()
         stepper, steps, ends = self._traceable, self._config.options["steps"], {}
+        encoder_weight = self._modules["encoder"]._modules["0"]._parameters["weight"]
 
         def forward(x: torch.Tensor) -> torch.Tensor:
-            if x.ndim != 2:
-                return self(x)  # its error message
+            check_rows(x, encoder_weight)
             h0 = encode(x)
             end = ends.get(h0.dtype)
             if end is None:  # t1 as the solve reads it off the time tensor, in this dtype
@@ -274,9 +312,10 @@ class LatentODEBlock(nn.Module):
         """
         if self.reconstruction is None:
             raise ValueError("this block has no reconstruction head; build it with reconstruction=True")
+        self._check_rows(x)
         latent = self._last_pass.latent_for(x, self)
         if latent is None:
-            latent = self.integrate(self.encoder(x))
+            latent = self._latent(x)
         return torch.mean((self.reconstruction(latent) - x) ** 2)
 
     @property

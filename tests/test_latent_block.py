@@ -75,9 +75,56 @@ def test_bad_block_arguments(kwargs, message):
         LatentODEBlock(3, 2, **arguments)
 
 
-def test_block_refuses_inputs_that_are_not_rows():
-    with pytest.raises(ValueError, match=r"\(batch, in_features\)"):
-        LatentODEBlock(3, 2, latent_dim=4, hidden=8)(torch.randn(3))
+@pytest.mark.parametrize("shape", [(3,), (1, 2, 3), ()])
+def test_block_refuses_inputs_that_are_not_rows(shape):
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8)
+    for run in (block, block.bound()):
+        with pytest.raises(ValueError, match=r"\(batch, in_features\) inputs, here \(B, 3\) with B >= 1, got shape"):
+            run(torch.randn(shape))
+    with pytest.raises(TypeError, match=r"takes a torch.Tensor of shape \(batch, in_features=3\), got list"):
+        block([[0.0, 1.0, 2.0]])
+
+
+# An empty batch used to pass unchecked: rk4 returned an empty output, dopri5 reported a step-size underflow,
+# torchode and radau5 failed inside torch.reshape.
+@pytest.mark.parametrize("method", ["rk4", "dopri5", "torchode:tsit5", "radau5", "backward_euler"])
+def test_block_refuses_an_empty_batch_as_solve_refuses_an_empty_state(method):
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method=method, reconstruction=True)
+    empty = torch.zeros(0, 3)
+    with pytest.raises(ValueError, match=r"empty batch \(shape \(0, 3\)\); a batch needs at least one row"):
+        block(empty)
+    with pytest.raises(ValueError, match="empty batch"):
+        block.reconstruction_loss(empty)
+    with pytest.raises(ValueError, match="y0 has no elements"):  # what the block's check stands in for
+        node_rl.solve(block.field, block.encoder(empty), torch.tensor([0.0, 1.0]), method)
+
+
+def test_the_bound_block_refuses_an_empty_batch_too():
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="rk4")
+    bound = block.bound()
+    assert bound is not block
+    with pytest.raises(ValueError, match="empty batch"):
+        bound(torch.zeros(0, 3))
+
+
+@pytest.mark.parametrize("width", [0, 2, 4])
+def test_block_refuses_rows_of_the_wrong_width(width):
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8)
+    message = rf"built with in_features=3, got rows of {width} \(shape \(2, {width}\)\)"
+    for run in (block, block.bound()):
+        with pytest.raises(ValueError, match=message):
+            run(torch.zeros(2, width))
+
+
+@pytest.mark.parametrize("method", ["rk4", "dopri5", "torchode:tsit5"])
+def test_block_names_a_non_finite_input_as_bad_input(method):
+    block = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method=method)
+    x = torch.zeros(2, 3)
+    x[1, 2] = float("nan")
+    for run in (block, block.bound()):
+        with pytest.raises(ValueError, match="input with nan or inf values; its rows must be finite") as caught:
+            run(x)
+        assert isinstance(caught.value.__cause__, SolverError)  # the solve's own report, kept as the cause
 
 
 def test_block_copies_and_pickles_after_a_pass_with_a_graph():
