@@ -46,6 +46,11 @@ def gmres(matvec, rhs: torch.Tensor, rtol: float, dimension: int = DEFAULT_KRYLO
         hessenberg = torch.zeros(rows, dimension + 1, dimension, dtype=rhs.dtype, device=rhs.device)
         first = torch.zeros(rows, dimension + 1, 1, dtype=rhs.dtype, device=rhs.device)
         first[:, 0, 0] = beta
+        # Rows whose Krylov space has stopped growing (a zero residual, or a zero new direction): their later
+        # columns would be zero, and the small system rank-deficient. CUDA's lstsq has only the "gels" driver,
+        # which assumes full rank and returns nan there; a unit diagonal keeps the rank and gives those
+        # columns the coefficient 0, the solution the CPU's rank-revealing driver returns.
+        stopped = beta == 0
         for j in range(dimension):
             w = matvec(basis[j])
             products += 1
@@ -55,6 +60,8 @@ def gmres(matvec, rhs: torch.Tensor, rtol: float, dimension: int = DEFAULT_KRYLO
                 w = w - coefficient[:, None] * basis[i]
             norm = torch.linalg.vector_norm(w, dim=1)
             hessenberg[:, j + 1, j] = norm
+            hessenberg[:, j, j] = torch.where(stopped, torch.ones_like(norm), hessenberg[:, j, j])
+            stopped = stopped | (norm == 0)
             basis.append(w / torch.where(norm == 0, torch.ones_like(norm), norm)[:, None])
             small = hessenberg[:, : j + 2, : j + 1]
             coefficients = torch.linalg.lstsq(small, first[:, : j + 2]).solution
