@@ -3,8 +3,9 @@
 # Acrobot-v1 (100,352 steps, Table 1's budget) with the mlp and node-rk4 torsos, seeds 1 2 3, once as
 # the trainer runs by default and once with --compile, and prints each run's final return (the mean
 # over its last 100 episodes) with the mean of each group. Where Table 1 has the run at the same budget
-# (Acrobot-v1, under results/table1), it prints that run's return beside ours: the default trainer gives
-# the same bits.
+# (Acrobot-v1, under results/table1), it prints that run's return beside ours, and whether Table 1's
+# machine and versions are this one's: only then can the default trainer give the same bits (another CPU
+# or MuJoCo gives others: docs/results.md, "Same seed, other bits"). It asserts nothing.
 # About 20 minutes on 2 cores. Run from the repository root, in the project's environment; OUT defaults to
 # runs/learning-check.
 set -euo pipefail
@@ -31,6 +32,8 @@ python - "$OUT" <<'PY'
 import json, statistics, sys
 from pathlib import Path
 
+from node_rl.ppo import provenance
+
 out, table1 = Path(sys.argv[1]), Path("results/table1")
 print(f"{'env':<15} {'torso':<5} {'mode':<8} {'seed 1':>9} {'seed 2':>9} {'seed 3':>9} {'mean':>9}   Table 1")
 for env in ("HalfCheetah-v5", "Acrobot-v1"):
@@ -47,4 +50,15 @@ for env in ("HalfCheetah-v5", "Acrobot-v1"):
                          if mode == "default" and same_budget else "")
             print(f"{env:<15} {policy:<5} {mode:<8} " + " ".join(f"{r:9.2f}" for r in returns)
                   + f" {statistics.mean(returns):9.2f}{committed}")
+# Whether Table 1's runs came from this machine: the same bits are expected only then.
+here = provenance.this_machine()
+for run in sorted(table1.glob("Acrobot-v1/*/seed-*")):
+    segments = provenance.read(run)
+    if segments is None:
+        print(f"Table 1: {run} records no machine (trained before provenance was recorded): the same bits are "
+              "expected only on its own machine and versions, which are unknown")
+        break
+    found = provenance.differences(segments[-1]["machine"], here)
+    print(f"Table 1: {run} " + (f"was trained elsewhere: {'; '.join(found)}" if found else "was trained on this "
+                                "machine and versions: its returns should repeat to the digit"))
 PY
