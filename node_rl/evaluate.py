@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from .dataclass_cli import OneLineErrorParser, write_error
-from .policy import EVALUATION_SEED_OFFSET, load_policy
+from .policy import EVALUATION_SEED_OFFSET, load_policy, rng_devices, seed_generators
 from .ppo.checks import resolve_device
 from .ppo.envs import add_allow_import, allow_import, make_env
 
@@ -87,12 +87,11 @@ def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, vide
     returns, lengths = [], []
     # Sampled actions repeat with the seed, as the environments do. The seeded RNG is this call's own:
     # fork_rng restores the caller's (compare, a notebook, a training script) when the evaluation ends.
-    rng_devices = [device.index or 0] if device.type == "cuda" else []
     try:
         if video is not None:
             _render_check(env)
-        with torch.random.fork_rng(devices=rng_devices):
-            torch.manual_seed(seed)
+        with torch.random.fork_rng(devices=rng_devices(device)):
+            seed_generators(seed, device)
             for episode in range(episodes):
                 raw_obs, _ = env.reset(seed=seed + episode)
                 done, total, length = False, 0.0, 0

@@ -74,7 +74,7 @@ class Policy:
     def seed(self, seed: int) -> None:
         """Restarts the policy's own random numbers, from which ``act(deterministic=False)`` samples."""
         with self._own_rng(save=False):
-            torch.manual_seed(seed)  # the CUDA devices' generators too
+            seed_generators(seed, self.device)
 
     def act(self, obs, deterministic: bool = True):
         """The action for one raw observation, or an array of actions for a batch of them.
@@ -99,7 +99,7 @@ class Policy:
         """Torch's global generator (and the device's) holds the policy's state inside, the caller's outside.
         The heads sample from the global generator, as training does (a generator argument through every
         head would change the trainer's draws); swapping states keeps the same draws for the policy."""
-        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        cuda = rng_devices(self.device)
         with torch.random.fork_rng(devices=cuda):
             if save:
                 torch.set_rng_state(self._rng_state)
@@ -128,6 +128,22 @@ class Policy:
     def __repr__(self) -> str:
         return (f"Policy({self.config.env_id}, policy={self.config.policy}, solver={self.config.solver}, "
                 f"observation_space={self.observation_space}, action_space={self.action_space})")
+
+
+def rng_devices(device: torch.device) -> list[int]:
+    """The CUDA devices whose generator sampling on ``device`` draws from (``fork_rng``'s ``devices``)."""
+    if device.type != "cuda":
+        return []
+    return [device.index if device.index is not None else torch.cuda.current_device()]
+
+
+def seed_generators(seed: int, device: torch.device) -> None:
+    """Seeds the CPU generator and ``device``'s, and no other: ``torch.manual_seed`` would reseed every GPU,
+    and ``fork_rng`` restores only those it was given."""
+    torch.default_generator.manual_seed(seed)
+    for index in rng_devices(device):
+        with torch.cuda.device(index):
+            torch.cuda.manual_seed(seed)
 
 
 def flatten_observations(space: spaces.Space, obs) -> tuple[np.ndarray, bool]:
