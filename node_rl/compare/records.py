@@ -17,6 +17,7 @@ from ..ppo import provenance
 from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
 from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
+from .episode_record import episode_series
 from .models import model_of
 
 EVALUATION_EPISODES = 10
@@ -138,7 +139,6 @@ def _config(folder: Path) -> dict:
 def mean_nfe(folder: Path) -> float:
     """The mean over training of the ``ode/nfe`` the trainer logs each update (field evaluations per forward
     pass); nan when the run logged none."""
-    from .curves import episode_series
     _, values = episode_series(folder, "ode/nfe")
     return float(values.mean()) if len(values) else float("nan")
 

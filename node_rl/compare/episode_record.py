@@ -1,0 +1,127 @@
+"""A run's learning curve as compact chunks that git keeps, so that a long grid outlives its event files.
+
+A 15M-step MuJoCo run's TensorBoard file grows to about 25 MB, and committing it at every session
+would store each version again. So a run folder may hold ``record/``: CSV chunks of what compare's
+tables and plots read, each chunk the rows logged since the previous one and named by its step range:
+
+    record/episodes-<first step>-<last step>.csv   step,return,length   (one row per finished episode)
+    record/nfe-<first step>-<last step>.csv        step,nfe             (one row per update; NODE runs)
+
+``export`` (``python -m node_rl.compare.episode_record RUN_OR_GRID...``) adds a chunk with what the
+events hold after the last chunk, up to the run's last checkpoint, and never rewrites one.
+``episode_series`` reads the chunks, then the events after them: a new machine with the chunks and a
+checkpoint (and no events of earlier sessions) draws the same curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..ppo.checkpoint import read_json_object
+from ..ppo.errors import BadRequest
+from .events import event_series
+
+RECORD = "record"
+# tag -> (chunk kind, column); the kinds' columns after "step"
+TAGS = {"charts/episodic_return": ("episodes", "return"), "charts/episodic_length": ("episodes", "length"),
+        "ode/nfe": ("nfe", "nfe")}
+COLUMNS = {"episodes": ("return", "length"), "nfe": ("nfe",)}
+
+
+def _chunks(folder: Path, kind: str) -> list[tuple[int, int, Path]]:
+    """The kind's chunks, ``(first step, last step, path)``, in step order."""
+    found = []
+    for path in (Path(folder) / RECORD).glob(f"{kind}-*-*.csv"):
+        try:
+            first, last = (int(part) for part in path.stem.split("-")[1:3])
+        except ValueError:
+            raise BadRequest(f"{path} is not a chunk of the episode record (named {kind}-FIRST-LAST.csv)") from None
+        found.append((first, last, path))
+    return sorted(found)
+
+
+def recorded_until(folder: Path, kind: str = "episodes") -> int:
+    """The last step the kind's chunks cover (-1 with none)."""
+    chunks = _chunks(folder, kind)
+    return chunks[-1][1] if chunks else -1
+
+
+def _read_chunk(path: Path, columns: tuple) -> np.ndarray:
+    try:
+        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except (OSError, ValueError) as error:
+        raise BadRequest(f"{path} is not a chunk of the episode record: {error}") from None
+    if table.size and table.shape[1] != 1 + len(columns):
+        raise BadRequest(f"{path} has {table.shape[1]} columns; an episode record chunk has step,{','.join(columns)}")
+    return table.reshape(-1, 1 + len(columns))
+
+
+def episode_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of one tag: the record's chunks, then the events logged after them."""
+    if tag not in TAGS:
+        return event_series(folder, tag)
+    kind, column = TAGS[tag]
+    rows = [_read_chunk(path, COLUMNS[kind]) for _, _, path in _chunks(folder, kind)]
+    recorded = np.concatenate(rows) if rows else np.zeros((0, 1 + len(COLUMNS[kind])))
+    until = recorded_until(folder, kind)
+    steps, values = event_series(folder, tag)
+    later = steps > until
+    index = 1 + COLUMNS[kind].index(column)
+    return (np.concatenate([recorded[:, 0], steps[later]]), np.concatenate([recorded[:, index], values[later]]))
+
+
+def _checkpointed_step(folder: Path) -> int:
+    """Where the run's last checkpoint is (summary.json's steps): events after it are repeated on resuming."""
+    steps = read_json_object(Path(folder) / "summary.json").get("total_timesteps")
+    if not isinstance(steps, int):
+        raise BadRequest(f"{folder}/summary.json has no step count (total_timesteps)")
+    return steps
+
+
+def export(folder: Path) -> list[Path]:
+    """Writes a new chunk of each kind with the events after the last chunk, up to the last checkpoint; the
+    paths written (none when there is nothing new)."""
+    folder = Path(folder)
+    stop = _checkpointed_step(folder)
+    written = []
+    for kind, columns in COLUMNS.items():
+        until = recorded_until(folder, kind)
+        series = [episode_series(folder, tag) for tag, (k, _) in TAGS.items() if k == kind]
+        steps = series[0][0]
+        new = (steps > until) & (steps <= stop)
+        if not new.any():
+            continue
+        table = np.column_stack([steps[new], *(values[new] for _, values in series)])
+        path = folder / RECORD / f"{kind}-{int(table[0, 0])}-{int(table[-1, 0])}.csv"
+        path.parent.mkdir(exist_ok=True)
+        # repr-exact floats: the tables recomputed from the record equal those from the events
+        lines = [",".join(("step", *columns))] + [",".join([str(int(row[0]))] + [repr(float(v)) for v in row[1:]])
+                                                   for row in table]
+        path.write_text("\n".join(lines) + "\n")
+        written.append(path)
+    return written
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m node_rl.compare.episode_record",
+                                     description="Add a chunk of each run's episode record (record/*.csv) with "
+                                                 "what its events hold since the last chunk.")
+    parser.add_argument("folders", nargs="+", help="run folders, or folders holding them (a grid's --out)")
+    args = parser.parse_args(argv)
+    from .records import find_runs
+    try:
+        for run in find_runs(args.folders):
+            for path in export(run):
+                print(path)
+    except BadRequest as error:
+        sys.stderr.write(f"{parser.prog}: error: {' '.join(str(error).split())}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
