@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from node_rl.compare import episode_record
+from node_rl.compare import episode_record, record
 from node_rl.compare.episode_record import episode_series, export
 from node_rl.compare.records import mean_nfe
 from node_rl.ppo import PPOConfig, resumed_config, train
@@ -87,6 +87,6 @@ def test_the_command_exports_every_run_of_a_grid(two_sessions, tmp_path, capsys)
     grid = tmp_path / "grid"
     shutil.copytree(folder, grid / "a" / "seed-1")
     shutil.rmtree(grid / "a" / "seed-1" / "record")
-    assert episode_record.main([str(grid)]) == 0
+    assert record.main([str(grid)]) == 0
     printed = capsys.readouterr().out.split()
     assert len(printed) == 2 and all("record" in line for line in printed)

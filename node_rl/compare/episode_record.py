@@ -7,7 +7,7 @@ tables and plots read, each chunk the rows logged since the previous one and nam
     record/episodes-<first step>-<last step>.csv   step,return,length   (one row per finished episode)
     record/nfe-<first step>-<last step>.csv        step,nfe             (one row per update; NODE runs)
 
-``export`` (``python -m node_rl.compare.episode_record RUN_OR_GRID...``) adds a chunk with what the
+``export`` (``python -m node_rl.compare.record RUN_OR_GRID...``) adds a chunk with what the
 events hold after the last chunk, up to the run's last checkpoint, and never rewrites one.
 ``episode_series`` reads the chunks, then the events after them: a new machine with the chunks and a
 checkpoint (and no events of earlier sessions) draws the same curves.
@@ -15,8 +15,6 @@ checkpoint (and no events of earlier sessions) draws the same curves.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -104,24 +102,3 @@ def export(folder: Path) -> list[Path]:
         path.write_text("\n".join(lines) + "\n")
         written.append(path)
     return written
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m node_rl.compare.episode_record",
-                                     description="Add a chunk of each run's episode record (record/*.csv) with "
-                                                 "what its events hold since the last chunk.")
-    parser.add_argument("folders", nargs="+", help="run folders, or folders holding them (a grid's --out)")
-    args = parser.parse_args(argv)
-    from .records import find_runs
-    try:
-        for run in find_runs(args.folders):
-            for path in export(run):
-                print(path)
-    except BadRequest as error:
-        sys.stderr.write(f"{parser.prog}: error: {' '.join(str(error).split())}\n")
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
