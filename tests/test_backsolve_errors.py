@@ -126,3 +126,16 @@ def test_no_gradient_wanted_no_wrapper():
     with torch.no_grad():
         ys = node_rl.solve(Decay(), torch.ones(3, dtype=F64), T, "dopri5", adjoint="backsolve")
     assert ys.grad_fn is None
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="torch sees no CUDA device")
+def test_a_backward_step_budget_exhausted_on_cuda_is_a_solver_error():
+    # On CUDA the autograd engine runs the backward pass on a device thread of its own: torchdiffeq's
+    # assertion must still reach the translation with its traceback (which names torchdiffeq).
+    y0 = torch.zeros(3, dtype=F64, device="cuda", requires_grad=True)
+    t = T.to("cuda")
+    ys = node_rl.solve(Decay().to("cuda"), y0, t, "dopri5", adjoint="backsolve", options={"max_num_steps": 20})
+    with pytest.raises(SolverError, match=r"step budget exhausted in the backward \(adjoint\) solve") as caught:
+        ys[-1].sum().backward()
+    assert caught.value.budget and 0.0 < caught.value.t < 1.0

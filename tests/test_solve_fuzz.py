@@ -4,30 +4,40 @@ Random state shapes (empty ones included) and dtypes (float16 to float64, bfloat
 complex, int, bool), time grids (repeated, non-monotonic, nan, single, empty, 2-d,
 other dtypes, lists), tolerances (0, negative, nan, inf, huge, not numbers), step
 sizes, options (each method's own keys from ``info(name).options`` with good and bad
-values, plus unknown keys), adjoint modes and parameters, and vector fields that
-return nan, inf, a wrong shape or dtype or a non-tensor, overflow, or raise. Each
-part of a call is drawn valid or broken, most calls breaking none or one, so that
-the solvers run and not only the input checks. The property, for every call:
+values, plus unknown keys), adjoint modes and parameters, vector fields that
+return nan, inf, a wrong shape or dtype or a non-tensor, overflow, or raise, and
+events (``event=``: a bare ``g`` or an ``Event`` with its direction, terminal flag,
+scan and tolerance; a ``g`` of the time, of the state, or always nan; and broken
+ones: not callable, bad attributes, a ``g`` returning the wrong count, complex, bool
+or a list, or raising). Each part of a call is drawn valid or broken, most calls
+breaking none or one, so that the solvers run and not only the input checks. The
+property, for every call:
 
 - it returns a finite tensor of shape ``(len(t), *y0.shape)`` and y0's dtype whose
   first row is ``y0`` (for y' = -y with tolerances or steps that make it easy, close
   to the exact solution; and, when it carries a gradient, ``backward`` works or
-  raises as below), or
+  raises as below; with an event, ``stats.event`` holds each row's time, nan exactly
+  where none fired and otherwise within ``t``'s span, and a finite state at which
+  ``g`` is zero to within what the final bracket allows; a ``g = t - c`` event fires
+  exactly where its direction lets it, at ``c``; a level event of y' = -y, at its
+  exact time; and a terminal row's later outputs are its event state), or
 - it raises ``ValueError`` or ``TypeError`` from node_rl's own checks (the innermost
   frame is node_rl's: not an error torch or scipy raised by accident), or a
   ``SolverError``, or
-- the field (or a ``jac`` option) raised ``FieldError``, a user exception, and that
-  exception came through unchanged: a user's own exception is never rewritten (nor
-  wrapped in a SolverError);
+- the field (or a ``jac`` option, or an event's ``g``) raised ``FieldError``, a user
+  exception, and that exception came through unchanged: a user's own exception is
+  never rewritten (nor wrapped in a SolverError);
 
 and it finishes within ``CALL_SECONDS`` of wall time. Problems are kept small and
 non-stiff, fixed-step grids at most a few hundred steps and step-size options at
-least 1e-3, so that a legitimate call is quick and a slow one is a finding (a request
-that is merely large, such as a step size of 1e-9, is not what this looks for).
+least 1e-3 (``max_step``, which sets the step count, at least 1e-2), so that a
+legitimate call is quick and a slow one is a finding (a request that is merely
+large, such as a step size of 1e-9, is not what this looks for; the tolerances
+that make a low-order or implicit method crawl are left out in ``calls``).
 Fields misbehave from their first evaluation, which is where node_rl checks a
 field's output shape and dtype.
 
-The default profile runs 150 examples per method (about 45 s on two busy cores);
+The default profile runs 150 examples per method (about 90 s on two busy cores);
 ``test_solve_fuzz_long`` (``-m slow``) runs 1500 per method. Both are derandomized,
 so a run is reproducible. Below the property, one test per problem the fuzzer found.
 """
@@ -48,7 +58,7 @@ from hypothesis import strategies as st
 
 import node_rl
 from node_rl import solvers
-from node_rl.solvers import SolverError
+from node_rl.solvers import Event, EventRecord, SolverError
 
 CALL_SECONDS = 10.0
 METHODS = solvers.available()
@@ -122,7 +132,7 @@ USER_RAISES = {"raises"}
 # Each part of a call is drawn valid or broken; most calls break nothing or one part, so
 # that the solvers themselves run, and not only the input checks.
 
-ASPECTS = ("y0", "t", "tolerances", "step_size", "options", "adjoint", "params")
+ASPECTS = ("y0", "t", "tolerances", "step_size", "options", "adjoint", "params", "event")
 FLOATS = [torch.float32, torch.float64]
 UNUSUAL_DTYPES = [torch.float16, torch.bfloat16, torch.complex64, torch.complex128]
 
@@ -228,7 +238,8 @@ GOOD_VALUES = {
     "max_order": [1, 4, 12],
     "solver": ["RK45", "LSODA", "BDF", "DOP853"],
     "first_step": STEPS,
-    "max_step": STEPS,
+    # max_step sets the step count itself: at 1e-3, a thousand steps per unit of time, seconds with an adjoint.
+    "max_step": [1e-2, 0.1, 1.0, 1e9],
     "min_step": [0.0, 1e-3, 0.1],
     "safety": [0.9, 0.5, 0.999],
     "ifactor": [10.0, 2.0],
@@ -267,6 +278,89 @@ def option_dicts(draw, name, broken):
     return {key: draw(st.sampled_from(GOOD_VALUES.get(key, [None]))) for key in chosen}
 
 
+# Events are drawn as data (``make_event`` builds them once y0 and t are known), so that a failing
+# case prints readably. A valid one where an integer up to EVENT_ODDS comes out 1, a broken one where
+# "event" is among the broken aspects: hypothesis favours the bound, so about one call in seven draws a
+# valid event (at least 11 of the 150 for every method) and one in twenty a broken one. Not more:
+# locating an event costs solves of its own.
+EVENT_ODDS = 16
+VALID_EVENTS = ["time", "time", "level", "level", "nan"]
+BROKEN_EVENTS = ["not_callable", "fn_not_callable", "direction", "terminal", "scan", "tol", "wrong_count",
+                 "complex", "bool", "list", "raises"]
+BAD_EVENT_ATTRIBUTES = {"direction": [2, True, 0.5], "terminal": ["yes", 1, None], "scan": [0, -1, 2.5, True],
+                        "tol": [0.0, -1.0, NAN, INF, "x"]}
+LEVEL = 0.6  # a level event fires where a row's first component reaches LEVEL times its start
+
+
+@st.composite
+def events(draw, broken):
+    kind = draw(st.sampled_from(BROKEN_EVENTS if broken else VALID_EVENTS))
+    spec = dict(kind=kind, bare=draw(st.integers(0, 3)) == 0, direction=draw(st.sampled_from([0, 1, -1])),
+                terminal=draw(st.booleans()), scan=draw(st.sampled_from([1, 8, 128])),
+                tol=draw(st.sampled_from([None, None, 1e-3])), at=draw(st.sampled_from([0.3, 0.61, 1.0])))
+    if kind in BAD_EVENT_ATTRIBUTES:  # an Event whose g is a time event, with this one attribute broken
+        spec.update(bare=False, **{kind: draw(st.sampled_from(BAD_EVENT_ATTRIBUTES[kind]))})
+    return spec
+
+
+def _rows(y) -> int:
+    return y.shape[0] if y.dim() >= 2 else 1
+
+
+def _first(y, rows):
+    """Each row's first component, real: ``(rows,)``."""
+    return y.reshape(rows, -1)[:, 0].real
+
+
+def _per_row(value, rows):
+    """``g``'s values from a 0-d time (scan points) or a ``(B, 1, ...)`` one (while locating)."""
+    value = value.reshape(-1)
+    return value.expand(rows) if value.numel() == 1 else value.reshape(rows)
+
+
+def event_crossing_time(t, at: float) -> float:
+    """``c`` of a time event ``g = t - c``: a fraction ``at`` of the way through ``t`` (its end, for 1)."""
+    if isinstance(t, list) and len(t) >= 2 or isinstance(t, torch.Tensor) and t.dim() == 1 and len(t) >= 2:
+        start, end = float(t[0]), float(t[-1])
+        if math.isfinite(start) and math.isfinite(end):
+            return end if at == 1.0 else start + at * (end - start)
+    return 0.3
+
+
+def make_event(spec, y0, t):
+    """``(what to pass as event=, the g in it, or None)``."""
+    kind = spec["kind"]
+    if kind == "not_callable":
+        return "g", None
+    if kind == "fn_not_callable":
+        return Event(3), None
+    crossing = event_crossing_time(t, spec["at"])
+    valid_y0 = isinstance(y0, torch.Tensor) and y0.numel() and (y0.is_floating_point() or y0.is_complex())
+    level = LEVEL * _first(y0.detach(), _rows(y0)) if valid_y0 else None
+
+    def g(time, y):
+        rows = _rows(y)
+        if kind == "level":
+            return _first(y, rows) - level.to(y.real.dtype)
+        if kind == "nan":
+            return torch.full((rows,), NAN, dtype=y.real.dtype)
+        if kind == "wrong_count":
+            return torch.zeros(rows + 1, dtype=y.real.dtype)
+        if kind == "complex":
+            return torch.zeros(rows, dtype=torch.complex64)
+        if kind == "bool":
+            return torch.zeros(rows, dtype=torch.bool)
+        if kind == "list":
+            return [0.0] * rows
+        if kind == "raises":
+            raise FieldError("the event function failed")
+        return _per_row(time - crossing, rows)  # "time", and the Events with a broken attribute
+
+    if spec["bare"]:
+        return g, g
+    return Event(g, direction=spec["direction"], terminal=spec["terminal"], scan=spec["scan"], tol=spec["tol"]), g
+
+
 @st.composite
 def calls(draw, name):
     record = solvers.info(name)
@@ -285,14 +379,34 @@ def calls(draw, name):
         params = draw(st.sampled_from(["bare", "numbers"]))
     else:
         params = draw(st.sampled_from(["empty", "weight"] if adjoint == "backsolve" else ["none", "none", "weight"]))
+    wanted = "event" in broken or draw(st.integers(1, EVENT_ODDS)) == 1
+    event = draw(events("event" in broken)) if wanted else None
+    if event is not None and record.adaptive and (adjoint == "checkpoint" or record.implicit):
+        # Slow, not wrong, at the default scan of 128: checkpoint solves each scan interval on its own
+        # (torchode:dopri5, a batch of three: 1200 evaluations, against 56), and the in-house implicit
+        # methods step to every scan point. A short scan keeps these quick.
+        event.update(bare=False, scan=min(event["scan"], 8))
     kwargs = dict(rtol=draw(st.sampled_from(tolerances)), atol=draw(st.sampled_from(tolerances)),
                   step_size=draw(st.sampled_from(step_sizes)), adjoint=adjoint,
-                  options=draw(option_dicts(name, "options" in broken)), return_stats=draw(st.booleans()))
+                  options=draw(option_dicts(name, "options" in broken)),
+                  # stats.event is what the event checks read: mostly asked for.
+                  return_stats=draw(st.sampled_from([True, True, True, False]) if event else st.booleans()))
     for key in ("rtol", "atol"):
         if kwargs[key] is None:
             del kwargs[key]
     field = draw(st.sampled_from(sorted(GOOD_FIELDS) * 3 + sorted(BAD_FIELDS)))
-    return dict(name=name, y0=y0, t=draw(time_grids(y0, "t" in broken)), field=field, params=params, kwargs=kwargs)
+    rtol = kwargs.get("rtol", 1e-7)
+    if (field == "grows" and record.adaptive and isinstance(rtol, float)
+            and (rtol == 0.0 or rtol < 1e-3 and (record.order <= 3 or record.implicit))):
+        # A state growing to e^20 at tight tolerances is slow, bounded, not wrong: at rtol 1e-6, 15000 steps of
+        # adaptive_heun (9 s on two busy cores), or kvaerno3's gradient through 220 implicit steps (5 s); with
+        # a purely absolute tolerance, below what the dtype resolves, bosh3 crawls to its step budget (a minute).
+        kwargs["rtol"] = 1e-3
+    if record.adaptive and 0 < record.order <= 3 and rtol == 0.0 and "atol" not in kwargs:
+        # rtol 0 leaves solve's default atol, 1e-9, alone: the filtered tolerance above, by another way.
+        kwargs["atol"] = 1e-6
+    return dict(name=name, y0=y0, t=draw(time_grids(y0, "t" in broken)), field=field, params=params, kwargs=kwargs,
+                event=event)
 
 
 # -- the property ------------------------------------------------------------------------------
@@ -344,13 +458,23 @@ def run_call(case) -> tuple[str | None, str]:
                                 "numbers": [1, 2]}[case["params"]]
     options = kwargs.get("options")
     user_raises = case["field"] in USER_RAISES or (isinstance(options, dict) and options.get("jac") is _raise)
+    g = None
+    if case["event"] is not None:
+        kwargs["event"], g = make_event(case["event"], y0, t)
+        user_raises = user_raises or case["event"]["kind"] == "raises"
     try:
         with time_bound(CALL_SECONDS):
             out = node_rl.solve(field, y0, t, name, **kwargs)
             ys, stats = out if kwargs["return_stats"] else (out, None)
             problem = _check_result(ys, stats, y0, t, kwargs["return_stats"]) or _check_accuracy(case, ys)
+            if problem is None and g is not None and stats is not None:
+                problem = _check_event(case, g, field, ys, stats.event, y0, t)
             if problem is None and ys.requires_grad:
-                (ys.real if ys.is_complex() else ys).double().sum().backward()
+                loss = (ys.real if ys.is_complex() else ys).double().sum()
+                if g is not None and stats is not None and stats.event.times.requires_grad:
+                    # Through the event times too: the implicit function theorem's gradient.
+                    loss = loss + torch.nan_to_num(stats.event.times).double().sum()
+                loss.backward()
     except TimeBoundExceeded as error:
         return f"hang: {error}", "hang"
     except BaseException as error:  # noqa: B036 - every exception is judged here
@@ -391,7 +515,22 @@ def _check_accuracy(case, ys) -> str | None:
     Catches results that are finite but wrong, such as a complex state that lost its
     imaginary part. Loose on purpose (a tenth of the state's size).
     """
-    name, y0, t, kwargs = case["name"], case["y0"], case["t"], case["kwargs"]
+    y0, t, event = case["y0"], case["t"], case["event"]
+    rate = _checked_decay_rate(case)
+    if rate is None or event is not None and (event["bare"] or event["terminal"]):
+        return None  # a terminal event holds rows at their event states: _check_event looks at those
+    times = torch.as_tensor(t, dtype=torch.float64)
+    decay = torch.exp(-rate * (times - times[0])).reshape(-1, *([1] * y0.ndim))
+    exact = y0.detach().to(torch.complex128 if y0.is_complex() else torch.float64) * decay
+    error = float((ys.detach().to(exact.dtype) - exact).abs().max())
+    if error > 0.1 * max(1.0, float(y0.detach().abs().max())):
+        return f"y' = -y solved with an error of {error:.3g}"
+    return None
+
+
+def _checked_decay_rate(case) -> float | None:
+    """The rate of y' = -rate y where the call solves it with tolerances or steps that make it easy, else None."""
+    name, y0, kwargs = case["name"], case["y0"], case["kwargs"]
     record = solvers.info(name)
     if case["field"] != "decay" or name in NOT_CHECKED_FOR_ACCURACY or y0.dtype not in (
             torch.float32, torch.float64, torch.complex64, torch.complex128):
@@ -402,13 +541,78 @@ def _check_accuracy(case, ys) -> str | None:
             return None
     elif not (kwargs.get("step_size") == 0.01 or options.get("steps") == 100):
         return None
-    times = torch.as_tensor(t, dtype=torch.float64)
-    rate = 0.5 if case["params"] == "weight" else 1.0
-    decay = torch.exp(-rate * (times - times[0])).reshape(-1, *([1] * y0.ndim))
-    exact = y0.detach().to(torch.complex128 if y0.is_complex() else torch.float64) * decay
-    error = float((ys.detach().to(exact.dtype) - exact).abs().max())
-    if error > 0.1 * max(1.0, float(y0.detach().abs().max())):
-        return f"y' = -y solved with an error of {error:.3g}"
+    return 0.5 if case["params"] == "weight" else 1.0
+
+
+def _check_event(case, g, field, ys, record, y0, t) -> str | None:
+    """What ``stats.event`` must hold for the event ``case["event"]`` (see the module docstring)."""
+    if not isinstance(record, EventRecord):
+        return f"stats.event is {type(record).__name__}, not an EventRecord"
+    spec, rows = case["event"], _rows(y0)
+    times, fired, states = record.times.detach(), record.fired, record.states.detach()
+    for key, value in (("times", times), ("fired", fired), ("crossings", record.crossings),
+                       ("bracket", record.bracket)):
+        if tuple(value.shape) != (rows,):
+            return f"stats.event.{key} has shape {tuple(value.shape)}, expected ({rows},)"
+    if fired.dtype != torch.bool or states.shape != y0.shape or states.dtype != y0.dtype:
+        return f"stats.event: fired {fired.dtype}, states {tuple(states.shape)} {states.dtype} for y0 {y0.dtype}"
+    if not torch.equal(torch.isnan(times), ~fired):
+        return f"event times {times.tolist()} are not nan exactly where no row fired ({fired.tolist()})"
+    if not bool(torch.isfinite(states).all()) or bool((record.crossings < fired.int()).any()):
+        return f"event states not finite, or a fired row without a crossing: {record}"
+    direction, terminal = (0, True) if spec["bare"] else (spec["direction"], spec["terminal"])  # a bare g's defaults
+    grid = torch.as_tensor(t, dtype=torch.float64)
+    forward = float(grid[-1]) > float(grid[0])
+    slack = 256 * torch.finfo(y0.real.dtype).eps * max(1.0, float(grid.abs().max()))
+    bracket = record.bracket.detach().to(torch.float64)
+    at = times.to(torch.float64)
+    if bool(fired.any()) and (float(at[fired].min()) < float(grid.min()) - slack
+                              or float(at[fired].max()) > float(grid.max()) + slack):
+        return f"event times {times.tolist()} outside t's span [{float(grid.min())}, {float(grid.max())}]"
+    kind = spec["kind"]
+    if kind == "nan" and bool(fired.any()):
+        return "an event whose g is always nan fired"
+    if kind == "time":
+        # g = t - c is monotone in t: every row fires, at c, where the sign change between the ends is
+        # one the direction lets through; none fires otherwise.
+        native = t if isinstance(t, torch.Tensor) else torch.tensor(t, dtype=y0.real.dtype)  # as solve takes it
+        ends = [float(_per_row(g(end, y0.detach()), rows)[0]) for end in native[[0, -1]]]
+        up, down = ends[0] < 0 <= ends[1], ends[0] > 0 >= ends[1]
+        expected = up if direction > 0 else down if direction < 0 else up or down
+        if not bool((fired == expected).all()):
+            return f"a time event (g {ends[0]} -> {ends[1]}, direction {direction}) fired {fired.tolist()}"
+        c = event_crossing_time(t, spec["at"])
+        if expected and bool(((at - c).abs() > bracket + slack).any()):
+            return f"a time event located at {times.tolist()}, expected {c} (brackets {bracket.tolist()})"
+    if kind == "level" and bool(fired.any()):
+        # g at the event state is zero but for what the final bracket leaves: |g| <~ |dg/dt| bracket.
+        with torch.no_grad():
+            t_rows = times.to(y0.real.dtype).reshape((rows,) + (1,) * (y0.dim() - 1) if y0.dim() >= 2 else ())
+            value = g(t_rows, states).to(torch.float64)
+            rate = _first(field(t_rows, states), rows).to(torch.float64)
+        allowed = 4 * rate.abs() * bracket + slack * _first(states, rows).abs().to(torch.float64).clamp(min=1.0)
+        if bool((value.abs() > allowed)[fired].any()):
+            return f"g at the event states is {value.tolist()}, beyond what the brackets allow ({allowed.tolist()})"
+    rate = _checked_decay_rate(case)
+    if kind == "level" and rate is not None:
+        # The first component, y0 e^(-rate (t - t0)), reaches LEVEL y0 after log(1 / LEVEL) / rate going
+        # forward (never going backward): falling through the level where y0 > 0, rising where y0 < 0.
+        exact = float(grid[0]) + math.log(1 / LEVEL) / rate
+        falls = float(_first(y0.detach(), rows)[0]) > 0
+        expected = forward and exact < float(grid[-1]) and (direction == 0 or (direction < 0) == falls)
+        if abs(exact - float(grid[-1])) > 1e-3:  # an event at the very end can go either way
+            if not bool((fired == expected).all()):
+                return f"the level event of y' = -y fired {fired.tolist()}, expected {expected} (at t={exact})"
+            if expected and bool(((at - exact).abs() > 1e-2).any()):
+                return f"the level event of y' = -y located at {times.tolist()}, exactly {exact}"
+    if terminal:
+        # Each fired row's outputs after its event time hold its event state, bit for bit.
+        sign = 1.0 if forward else -1.0
+        for row in fired.nonzero().flatten().tolist():
+            for k in ((grid - at[row]) * sign > 0).nonzero().flatten().tolist():
+                out, held = (ys[k, row], states[row]) if y0.dim() >= 2 else (ys[k], states)
+                if not torch.equal(out.detach(), held):
+                    return f"terminal event: row {row} at t={float(grid[k])} is not held at its event state"
     return None
 
 
