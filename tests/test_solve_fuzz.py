@@ -396,11 +396,13 @@ def calls(draw, name):
             del kwargs[key]
     field = draw(st.sampled_from(sorted(GOOD_FIELDS) * 3 + sorted(BAD_FIELDS)))
     rtol = kwargs.get("rtol", 1e-7)
-    if (field == "grows" and record.adaptive and isinstance(rtol, float)
+    half = isinstance(y0, torch.Tensor) and y0.dtype in (torch.float16, torch.bfloat16)
+    if (field == "grows" and record.adaptive and isinstance(rtol, float) and not half
             and (rtol == 0.0 or rtol < 1e-3 and (record.order <= 3 or record.implicit))):
         # A state growing to e^20 at tight tolerances is slow, bounded, not wrong: at rtol 1e-6, 15000 steps of
         # adaptive_heun (9 s on two busy cores), or kvaerno3's gradient through 220 implicit steps (5 s); with
         # a purely absolute tolerance, below what the dtype resolves, bosh3 crawls to its step budget (a minute).
+        # (Not in half precision, where rtol 0 fails at once, but 1e-3 makes torchode crawl for 90 s.)
         kwargs["rtol"] = 1e-3
     if record.adaptive and 0 < record.order <= 3 and rtol == 0.0 and "atol" not in kwargs:
         # rtol 0 leaves solve's default atol, 1e-9, alone: the filtered tolerance above, by another way.
