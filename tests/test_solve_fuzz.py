@@ -404,6 +404,10 @@ def calls(draw, name):
         # a purely absolute tolerance, below what the dtype resolves, bosh3 crawls to its step budget (a minute).
         # (Not in half precision, where rtol 0 fails at once, but 1e-3 makes torchode crawl for 90 s.)
         kwargs["rtol"] = 1e-3
+    if half and field == "grows" and record.backend == "torchode":
+        # A finding left to the torchode backend (the slow profile's): a float16 state grown past 1e4 is a few
+        # ulps from rtol 1e-3, and torchode rejects and retries to its step budget, 100000 steps in 90 s.
+        field = "forced"
     if record.adaptive and 0 < record.order <= 3 and rtol == 0.0 and "atol" not in kwargs:
         # rtol 0 leaves solve's default atol, 1e-9, alone: the filtered tolerance above, by another way.
         kwargs["atol"] = 1e-6
