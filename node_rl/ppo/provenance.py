@@ -145,9 +145,10 @@ def _is_segment(segment) -> bool:
             and isinstance(segment.get("from_step"), int))
 
 
-def record_segment(folder: Path, from_step: int, device: torch.device) -> dict:
-    """Adds this session to the run's record; returns the new segment. A segment that trained nothing (the
-    last one began at this same step: its session stopped before a checkpoint) is replaced, not kept."""
+def record_segment(folder: Path, from_step: int, device: torch.device) -> list[dict]:
+    """Adds this session to the run's record; returns the record's segments, the new one last. A segment that
+    trained nothing (the last one began at this same step: its session stopped before a checkpoint) is replaced,
+    not kept."""
     try:
         segments = read(folder) or []
     except BadRequest:  # a damaged record is rewritten rather than stopping training; the warning said so
@@ -163,8 +164,9 @@ def record_segment(folder: Path, from_step: int, device: torch.device) -> dict:
                "differs": [] if previous is None else differences(previous, here, "{old} -> {new}")}
     if from_step > 0 and previous is None:
         segment["differs"] = None  # earlier segments recorded nothing to compare with
-    write_json(Path(folder) / PROVENANCE_FILE, {"format": FORMAT, "segments": [*segments, segment]})
-    return segment
+    segments = [*segments, segment]
+    write_json(Path(folder) / PROVENANCE_FILE, {"format": FORMAT, "segments": segments})
+    return segments
 
 
 def ran_elsewhere(segments: Optional[list[dict]]) -> list[int]:

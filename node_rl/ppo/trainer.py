@@ -68,9 +68,9 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
     torch.set_num_threads(config.torch_threads)
     if state is not None:
         provenance.warn_if_elsewhere(folder.path, device, "resuming")
-    provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
+    segments = provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
     session = TrainingSession(config, device, folder, observation_space, action_space)
-    session.ran_elsewhere = provenance.ran_elsewhere(provenance.read(folder.path))
+    session.ran_elsewhere = provenance.ran_elsewhere(segments)
     try:
         try:
             if state is None:
