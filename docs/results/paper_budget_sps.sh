@@ -11,6 +11,7 @@ for env_id in Humanoid-v5 HalfCheetah-v5; do
   for policy in mlp node; do
     for mode in default compile; do
       dir="$OUT/$env_id/$policy-$mode"
+      mkdir -p "$OUT/$env_id"
       [ -f "$dir/summary.json" ] && continue
       flags=()
       [ "$mode" = compile ] && flags=(--compile)

@@ -73,12 +73,18 @@ def parser() -> OneLineErrorParser:
     where.add_argument("--torch-threads", type=int, default=None, help="torch threads of each run [default: 1]")
     where.add_argument("--checkpoint-every", type=int, default=None,
                        help="updates between a run's checkpoints, the most a retry repeats [default: 10]")
+    where.add_argument("--compile", action="store_true",
+                       help="train each run with python -m node_rl.ppo's --compile (torch.compile of the update and "
+                            "of a fixed-grid NODE torso's rollout; needs a C++ compiler on CPU) for the runs this "
+                            "grid starts. A resumed run keeps the setting it started with, given or not, so that "
+                            "one run's bits come from one kind of kernel")
     return p
 
 
 GRID_DEFAULTS = {"env_id": ["Acrobot-v1"], "models": ["ppo", "node-rk4"], "seeds": [1, 2, 3],
                  "total_timesteps": None, "no_progress": False, "jobs": 1, "ray": None, "cpus_per_run": None,
-                 "gpus_per_run": None, "retries": 2, "torch_threads": 1, "checkpoint_every": None}
+                 "gpus_per_run": None, "retries": 2, "torch_threads": 1, "checkpoint_every": None,
+                 "compile": False}
 RAY_ONLY = ("cpus_per_run", "gpus_per_run")
 
 
@@ -139,6 +145,8 @@ def run_overrides(args) -> dict:
         overrides["checkpoint_every"] = args.checkpoint_every
     if args.gpus_per_run:
         overrides["device"] = "cuda"
+    if args.compile:  # for new runs: a resume keeps the run's own (RunTask.resume_overrides)
+        overrides["compile"] = True
     return overrides
 
 

@@ -47,7 +47,9 @@ class RunTask:
 
     def resume_overrides(self) -> dict:
         # The grid's own env id, given on its command line: a module:EnvId there may be imported on resuming.
-        overrides = {**self.overrides, "progress": self.config.progress, "env_id": self.config.env_id}
+        # --compile is left out: a run resumes as it started, compiled or eager, so that its kernels never mix.
+        kept = {name: value for name, value in self.overrides.items() if name != "compile"}
+        overrides = {**kept, "progress": self.config.progress, "env_id": self.config.env_id}
         return {**overrides, "total_timesteps": self.config.total_timesteps} if self.budget_given else overrides
 
 

@@ -6,6 +6,13 @@ them without a Python line per kernel. Measured on HalfCheetah-v5 (``python -m n
 docs/ppo.md): it pays for the minibatch loss of both torsos and for the NODE torso's rollout forward,
 not for the MLP's rollout forward (a compiled call costs about 50 us of guards and dispatch, more
 than that whole forward eagerly).
+
+A compiled run must give the same bits whatever its process compiled before (a grid's worker trains
+run after run, and a resume may land in a worker that trained another cell first). Two things would
+let that history in: dynamo marks an input dynamic once the same function has seen two sizes of it,
+and compiles dynamic-shape kernels from then on; and its caches (with their recompile limit) are
+per process. So each training session starts from a cleared cache (``start_afresh``) and compiles
+with ``dynamic=False``: the kernels a run uses are those a fresh process would compile.
 """
 
 from __future__ import annotations
@@ -18,6 +25,12 @@ import torch
 INDUCTOR_OPTIONS = {"cpp_wrapper": True}
 
 
+def start_afresh() -> None:
+    """Forgets what this process compiled before (see the module's docstring); inductor's on-disk cache
+    stays, so compiling the same graphs again takes seconds."""
+    torch.compiler.reset()
+
+
 class CompiledOrEager:
     """``torch.compile(function)`` until compiling fails, then ``function`` itself, with one warning.
 
@@ -28,7 +41,7 @@ class CompiledOrEager:
 
     def __init__(self, function: Callable, what: str):
         self.function, self.what = function, what
-        self.compiled = torch.compile(function, options=INDUCTOR_OPTIONS)
+        self.compiled = torch.compile(function, dynamic=False, options=INDUCTOR_OPTIONS)
 
     def __call__(self, *args):
         if self.compiled is None:

@@ -38,7 +38,8 @@ def iteration(session: TrainingSession) -> None:
     with torch.no_grad():
         last_value = agent.get_value(session.collector.obs)
     advantages, returns = buffer.advantages(last_value, config.gamma, config.gae_lambda)
-    losses = ppo_update(agent, session.optimizer, *buffer.flat(), advantages.reshape(-1), returns.reshape(-1), config)
+    losses = ppo_update(agent, session.optimizer, *buffer.flat(), advantages.reshape(-1), returns.reshape(-1), config,
+                        session.loss_of)
 
     session.iteration += 1
     session.log_update(losses, rollout_nfe)

@@ -20,6 +20,7 @@ from .agent import build_agent, make_optimizer
 from .checkpoint import restore_rng_state, rng_state, save_checkpoint
 from .checks import checkpoint_must_fit
 from .collect import RolloutCollector
+from .compiled import start_afresh
 from .config import PPOConfig
 from .envs import make_vector_env
 from .episodes import EpisodeTracker
@@ -27,6 +28,7 @@ from .normalization import ObservationNormalizer, RewardScaler
 from .provenance import PROVENANCE_FILE
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
+from .update import loss_function
 
 
 class TrainingSession:
@@ -41,6 +43,9 @@ class TrainingSession:
         self.scale_reward = RewardScaler(config.num_envs, config.gamma, config.normalize_reward, config.reward_clip)
         self.episodes = EpisodeTracker(config.num_envs)
         self.buffer = RolloutBuffer(config.num_steps, config.num_envs, obs_size, device)
+        if config.compile:
+            start_afresh()
+        self.loss_of = loss_function(config.compile)
         self.collector = RolloutCollector(self.envs, self.agent, self.normalize_obs, self.scale_reward,
                                           self.episodes, config.gamma, device, on_episode=self._log_episode,
                                           env_name=config.env_id, compile=config.compile)

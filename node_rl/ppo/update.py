@@ -60,31 +60,23 @@ def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config):
     return loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio
 
 
-_compiled_loss = None
-
-
 def loss_function(compile: bool) -> Callable:
-    """``minibatch_loss``, compiled when asked (one compiled function per process: its compiled graphs are
-    reused by every run that has the same shapes)."""
-    global _compiled_loss
-    if not compile:
-        return minibatch_loss
-    if _compiled_loss is None:
-        _compiled_loss = CompiledOrEager(minibatch_loss, "the minibatch loss")
-    return _compiled_loss
+    """``minibatch_loss``, compiled when asked: one compiled function per training session, so that what a
+    run's updates run is the same in any process (see compiled.py)."""
+    return CompiledOrEager(minibatch_loss, "the minibatch loss") if compile else minibatch_loss
 
 
 def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions, old_log_probs, old_values,
-               advantages, returns, config) -> dict[str, float]:
+               advantages, returns, config, loss_of: Callable = minibatch_loss) -> dict[str, float]:
     """Runs ``config.update_epochs`` epochs; returns the diagnostics of the last minibatch (and the clip fraction
-    over all of them), keyed by their TensorBoard tags."""
+    over all of them), keyed by their TensorBoard tags. ``loss_of`` is ``minibatch_loss`` or its compiled
+    form (``loss_function``)."""
     batch_size, minibatch_size = obs.shape[0], config.minibatch_size
     parameters = [p for p in agent.parameters() if p.requires_grad]
     # The four per-row numbers stacked: one gather per minibatch instead of four, each a contiguous row of
     # the result (reductions over strided views may sum in another order, and change the bits).
     per_row = torch.stack((old_log_probs, old_values, advantages, returns))
     ratios = []  # each minibatch's probability ratios, for the clip fraction
-    loss_of = loss_function(config.compile)
     for _ in range(config.update_epochs):
         order = torch.randperm(batch_size, device=obs.device)
         for start in range(0, batch_size, minibatch_size):
