@@ -9,12 +9,19 @@
 #   bash docs/results/paper_budget.sh status   # the grid's last progress lines
 #
 # start resumes what is there: finished runs are read, stopped ones resumed, from the same pinned commit.
-# The order is the issue's: seed 1 of the four cells first (Humanoid before HalfCheetah), then seeds 2 and 3,
-# so the command is run once per seed stage (start trains the first stage not yet finished).
+# The first start records the commit in results/paper-budget/pinned-commit and the venv's packages in
+# results/paper-budget/frozen-requirements.txt (commit both); a later start, on any machine, takes the commit
+# from there and builds its venv to the same versions, so that only the CPU can make a segment's bits differ.
+# Every run trains with --compile (issue 26 measured 20% fewer machine hours; docs/results.md).
+# The order is the issue's: seed 1 of the four cells first (Humanoid before HalfCheetah), then seeds 2 and 3:
+# one compare command per seed stage, the next starting when the one before has finished.
 set -euo pipefail
-PIN=${PAPER_BUDGET_COMMIT:-}  # the commit docs/results.md names, "At the paper's budget"
 REPO=$(pwd)
 OUT="$REPO/results/paper-budget"
+PIN_FILE="$OUT/pinned-commit"
+FROZEN="$OUT/frozen-requirements.txt"
+# the commit docs/results.md names, "At the paper's budget": the recorded one, else PAPER_BUDGET_COMMIT
+PIN=$(cat "$PIN_FILE" 2>/dev/null || echo "${PAPER_BUDGET_COMMIT:-}")
 WORKTREE=${PAPER_BUDGET_WORKTREE:-$REPO/../paper-budget-worktree}
 VENV="$WORKTREE/.venv"
 PID_FILE="$OUT/grid.pid"
@@ -31,30 +38,42 @@ case "${1:-}" in
     if [ -f "$PID_FILE" ] && kill -0 "$(cat "$PID_FILE")" 2>/dev/null; then
       echo "the grid is running (pid $(cat "$PID_FILE"))"; exit 1
     fi
-    [ -n "$PIN" ] || { echo "set PAPER_BUDGET_COMMIT to the grid's pinned commit"; exit 2; }
+    [ -n "$PIN" ] || { echo "set PAPER_BUDGET_COMMIT to the grid's pinned commit (first start only)"; exit 2; }
+    mkdir -p "$OUT"
+    [ -f "$PIN_FILE" ] || git rev-parse "$PIN" > "$PIN_FILE"
     [ -d "$WORKTREE" ] || git worktree add --detach "$WORKTREE" "$PIN"
     [ "$(git -C "$WORKTREE" rev-parse HEAD)" = "$(git rev-parse "$PIN")" ] \
       || { echo "$WORKTREE is not at the pinned commit $PIN"; exit 1; }
     if [ ! -x "$VENV/bin/python" ]; then
       { python3 -m venv "$VENV"
         "$VENV/bin/pip" install -q torch==2.13.0
-        "$VENV/bin/pip" install -q -e "$WORKTREE"; } > "$WORKTREE/venv.log" 2>&1
+        if [ -f "$FROZEN" ]; then
+          "$VENV/bin/pip" install -q -e "$WORKTREE" -c "$FROZEN"
+        else
+          "$VENV/bin/pip" install -q -e "$WORKTREE"
+          "$VENV/bin/pip" freeze --exclude-editable > "$FROZEN"
+        fi; } > "$WORKTREE/venv.log" 2>&1 || { echo "building $VENV failed: see $WORKTREE/venv.log"; exit 1; }
     fi
-    seeds=""
-    for seed in 1 2 3; do stage_done "$seed" || { seeds="$seed"; break; }; done
-    [ -n "$seeds" ] || { echo "all 12 runs have finished"; exit 0; }
-    [ "$seeds" = 1 ] || seeds="2 3"  # after the one-seed answer, the remaining seeds together
-    mkdir -p "$OUT"
+    stages=""  # the seed stages not yet finished, in order
+    stage_done 1 || stages="1"
+    { stage_done 2 && stage_done 3; } || stages="$stages${stages:+,}2 3"
+    [ -n "$stages" ] || { echo "all 12 runs have finished"; exit 0; }
     cd "$WORKTREE"
-    # setsid: the grid outlives this shell; stop sends SIGINT to the driver, which stops its workers cleanly
-    setsid nohup "$VENV/bin/python" -m node_rl.compare --env-id Humanoid-v5 HalfCheetah-v5 --models ppo node-rk4 \
-      --seeds $seeds --total-timesteps 15000000 --jobs 2 --out "$OUT" --no-eval >> "$LOG" 2>&1 &
+    # setsid: the grid outlives this shell. One driver per stage, in the foreground of one bash (a background
+    # job of a script would start with SIGINT ignored); a stopped stage (status 130) starts no later one.
+    setsid nohup bash -c '
+      IFS=, read -ra stages <<< "$1"; shift
+      for seeds in "${stages[@]}"; do
+        "$@" --seeds $seeds || exit
+      done' paper-budget "$stages" "$VENV/bin/python" -m node_rl.compare --env-id Humanoid-v5 HalfCheetah-v5 \
+      --models ppo node-rk4 --total-timesteps 15000000 --jobs 2 --compile --out "$OUT" --no-eval >> "$LOG" 2>&1 &
     echo $! > "$PID_FILE"
-    echo "training seeds $seeds from $(git -C "$WORKTREE" rev-parse --short HEAD) (pid $!); log: $LOG"
+    echo "training seed stages '$stages' from $(git -C "$WORKTREE" rev-parse --short HEAD) (pid $!); log: $LOG"
     ;;
   stop)
     pid=$(cat "$PID_FILE")
-    kill -INT "$pid"
+    driver=$(pgrep -P "$pid" -f node_rl.compare || true)
+    [ -z "$driver" ] || kill -INT "$driver"  # its workers checkpoint after their current update
     while kill -0 "$pid" 2>/dev/null; do sleep 2; done
     rm -f "$PID_FILE"
     tail -n 3 "$LOG"
@@ -66,6 +85,6 @@ case "${1:-}" in
     grep -E "^grid:|: (started|resumed|finished|failed)" "$LOG" | tail -n 8
     ;;
   *)
-    sed -n 2,13p "$0"; exit 2
+    sed -n 2,18p "$0"; exit 2
     ;;
 esac
