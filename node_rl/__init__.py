@@ -9,7 +9,7 @@ gives a trained run's policy for your own control loop.
 
 from .latent_ode import LatentODEBlock
 from .solvers import SolverError, solve
-from .solvers.torchdiffeq_api import odeint, odeint_adjoint, odeint_event
+from .solvers.torchdiffeq_api.odeint import odeint, odeint_adjoint, odeint_event
 
 __version__ = "0.1.0"
 

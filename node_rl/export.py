@@ -35,9 +35,9 @@ from .dataclass_cli import OneLineErrorParser, write_error
 from .latent_ode import LatentODEBlock
 from .policy import Policy, load_policy
 from .solvers import info, registry
-from .solvers.explicit_rk import FixedGridRK
-from .solvers.torchdiffeq_grid import STEPPERS as TORCHDIFFEQ_STEPPERS
-from .solvers.torchdiffeq_grid import step_size_grid
+from .solvers.explicit.runge_kutta import FixedGridRK
+from .solvers.torchdiffeq_api.grid import STEPPERS as TORCHDIFFEQ_STEPPERS
+from .solvers.torchdiffeq_api.grid import step_size_grid
 
 PROG = "python -m node_rl.export"
 

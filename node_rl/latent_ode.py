@@ -19,7 +19,7 @@ from torch.nn import functional as F
 
 from . import solvers
 from .solvers import SolveConfig, SolverError, SolveStats, registry
-from .solvers.explicit_rk import FixedGridRK
+from .solvers.explicit.runge_kutta import FixedGridRK
 from .solvers.solve import run_final
 from .solvers.validation import all_finite, check_adjoint, check_options, check_step_controls, check_tolerances
 

@@ -4,26 +4,33 @@
     >>> solvers.available()          # every method name
     >>> solvers.info("rk4")          # what it is: order, adaptive, implicit, per_sample, ...
 
-Nothing here imports the RL side of node_rl.
+The core is this folder: ``solve`` (the entry), ``registry``, ``validation``, ``stats``, ``errors``,
+``custom`` (``register``), ``events``, ``adjoint``, ``rowwise`` and ``diagnosis``. The methods live in
+families: ``explicit/`` (Runge-Kutta tableaux and their stepper), ``implicit/`` (Newton, Jacobians,
+Krylov and the stiff methods), ``backends/`` (torchdiffeq, torchode, scipy) and ``torchdiffeq_api/``
+(``node_rl.odeint``). docs/architecture.md draws the layers. Nothing here imports the RL side of
+node_rl (an import-linter contract in pyproject.toml).
 """
 
 from . import registry as _registry
-from . import esdirk_tableaux, implicit_tableaux, tableaux
-from . import torchdiffeq_backend as _torchdiffeq_backend
-from . import scipy_backend as _scipy_backend
-from . import torchode_backend as _torchode_backend
+from .backends import scipy_backend as _scipy_backend
+from .backends import torchdiffeq_backend as _torchdiffeq_backend
+from .backends import torchode_backend as _torchode_backend
 from .custom import register
 from .errors import SolverError
 from .events import Event, EventRecord
-from .esdirk import ESDIRK_OPTIONS, Esdirk
-from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
-from .implicit_fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
-from .adaptive_implicit import DEFAULT_MAX_STEPS as IMPLICIT_MAX_STEPS
-from .radau import RADAU_OPTIONS, Radau5
+from .explicit import tableaux
+from .explicit.runge_kutta import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
+from .explicit.tableaux import ButcherTableau
+from .implicit import esdirk_tableaux
+from .implicit import tableaux as implicit_tableaux
+from .implicit.adaptive import DEFAULT_MAX_STEPS as IMPLICIT_MAX_STEPS
+from .implicit.esdirk import ESDIRK_OPTIONS, Esdirk
+from .implicit.fixed import FIXED_IMPLICIT_OPTIONS, FixedStepImplicit
+from .implicit.radau import RADAU_OPTIONS, Radau5
 from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
 from .stats import SolveStats
-from .tableaux import ButcherTableau
 
 
 def _register_builtin_methods() -> None:

@@ -7,11 +7,11 @@ from typing import Callable, Optional
 import torch
 
 from . import registry
-from .explicit_rk import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
+from .explicit.runge_kutta import FIXED_GRID_OPTIONS, FixedGridRK, split_fixed_grid
 from .registry import ADJOINT_MODES, Method, MethodInfo
 from .stats import SolveStats
 from .validation import check_outputs_finite
-from .tableaux import ButcherTableau
+from .explicit.tableaux import ButcherTableau
 
 
 def register(

@@ -32,9 +32,9 @@ from typing import Callable, Optional
 
 import torch
 
-from .explicit_rk import budgeted_steps
+from .explicit.runge_kutta import budgeted_steps
 from .registry import Method, SolveConfig
-from .torchdiffeq_grid import step_size_grid
+from .torchdiffeq_api.grid import step_size_grid
 
 # Options measured in units of t, meaningless on the bracket's [0, 1]; and the user
 # Jacobians, which would need the map's factor (autodiff of the mapped field is exact).

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from node_rl.solvers import stiff_problems
-# The fields themselves are the package's (stiff_bench uses them too); the references below are published.
-from node_rl.solvers.stiff_problems import (orego, orego_jacobian, orego_numpy, robertson,  # noqa: F401
-                                            robertson_numpy, van_der_pol)
+from node_rl.bench import stiff_problems
+# The fields themselves are the stiff bench's (node_rl.bench.stiff_problems); the references below are published.
+from node_rl.bench.stiff_problems import (orego, orego_jacobian, orego_numpy, robertson,  # noqa: F401
+                                          robertson_numpy, van_der_pol)
 
 
 ROBERTSON_Y0 = (1.0, 0.0, 0.0)

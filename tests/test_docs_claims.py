@@ -61,7 +61,7 @@ CLUSTER_FLAGS = {"--head", "--port", "--num-cpus", "--address", "--node-ip-addre
 def test_every_training_flag_a_guide_names_exists(guide):
     """A flag in a guide is one of the three commands' flags (or pip's/pytest's, listed here)."""
     from node_rl.compare.__main__ import parser as compare_parser
-    from node_rl.ppo_bench import parser as ppo_bench_parser
+    from node_rl.bench.ppo import parser as ppo_bench_parser
     known = {option for action in ppo_parser()._actions for option in action.option_strings}
     known |= {option for action in compare_parser()._actions for option in action.option_strings}
     known |= {"--episodes", "--deterministic", "--video", "--seed", "--device"}  # python -m node_rl.evaluate

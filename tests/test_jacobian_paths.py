@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import node_rl
-from node_rl.solvers.jacobian import REVERSE_PASSES, TORCH_FUNC, USER, func_row_jacobians, row_jacobians
+from node_rl.solvers.implicit.jacobian import REVERSE_PASSES, TORCH_FUNC, USER, func_row_jacobians, row_jacobians
 from stiff_problems import VAN_DER_POL_Y0, van_der_pol
 
 F64 = torch.float64

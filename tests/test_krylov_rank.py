@@ -10,7 +10,7 @@ without pivoting and a triangular solve, with no rank check (LAPACK's own gels o
 import pytest
 import torch
 
-from node_rl.solvers import krylov
+from node_rl.solvers.implicit import krylov
 
 
 class _Solution:

@@ -13,7 +13,7 @@ import torch
 import torchdiffeq
 
 import node_rl
-from node_rl.solvers import torchdiffeq_grid
+from node_rl.solvers.torchdiffeq_api import grid as torchdiffeq_grid
 
 FIXED = ("euler", "midpoint", "rk4", "heun2", "heun3")
 

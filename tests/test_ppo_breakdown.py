@@ -3,7 +3,7 @@
 import pytest
 
 from node_rl.ppo import PPOConfig
-from node_rl.ppo_breakdown import PARTS, floor, trainer_breakdown
+from node_rl.bench.ppo_breakdown import PARTS, floor, trainer_breakdown
 
 TINY = dict(env_id="CartPole-v1", num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2,
             total_timesteps=2 * 64, progress=False, torch_threads=1, checkpoint_every=1)

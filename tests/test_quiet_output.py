@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 from node_rl.ppo import mujoco_notices
-from node_rl.solvers.bench import PROFILER_NOTICE, profiler_notices_dropped
+from node_rl.bench.solvers import PROFILER_NOTICE, profiler_notices_dropped
 
 
 def output_of(*args) -> str:
@@ -19,7 +19,7 @@ def output_of(*args) -> str:
 
 
 def test_the_bench_prints_no_profiler_notices():
-    out = output_of("-m", "node_rl.solvers.bench", "--repeats", "1", "--inner", "1")
+    out = output_of("-m", "node_rl.bench.solvers", "--repeats", "1", "--inner", "1")
     assert "backsolve gradient peak memory" in out  # the profiled rows ran
     assert "USDT" not in out and "profiler_start" not in out and "profiler_stop" not in out
 

@@ -10,7 +10,9 @@ import torch
 
 import node_rl
 from node_rl import solvers
-from node_rl.solvers import SolverError, radau, scipy_backend, torchdiffeq_backend, torchode_backend
+from node_rl.solvers import SolverError
+from node_rl.solvers.backends import scipy_backend, torchdiffeq_backend, torchode_backend
+from node_rl.solvers.implicit import radau
 
 F64 = torch.float64
 
@@ -196,7 +198,7 @@ def test_a_fixed_step_cannot_see_a_large_step_error_that_stays_finite_and_the_gu
 
 
 def test_the_guide_states_the_radau5_step_count_tolerance_that_is_checked():
-    from node_rl.solvers.stiff_bench import STEP_RATIO_TARGET
+    from node_rl.bench.stiff import STEP_RATIO_TARGET
     from test_stiff import SCIPY_RADAU_STEP_TOLERANCE
 
     guide = " ".join(_guide().split())

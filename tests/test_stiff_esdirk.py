@@ -12,7 +12,7 @@ import torch
 import node_rl
 from node_rl import solvers
 from node_rl.solvers import SolverError
-from node_rl.solvers.esdirk_tableaux import KVAERNO3, KVAERNO5
+from node_rl.solvers.implicit.esdirk_tableaux import KVAERNO3, KVAERNO5
 # The stiff linear test system and its expm gradient, as radau5 is checked on them.
 from test_stiff import LOSS_W, STIFF_A, STIFF_Y0, _expm_gradient
 from stiff_problems import (HIRES_AT_END, HIRES_END, HIRES_Y0, OREGO_AT_END, OREGO_END, OREGO_Y0, ROBERTSON_Y0,

@@ -7,7 +7,7 @@ import torch
 
 import node_rl
 from node_rl import solvers
-from node_rl.solvers.tableaux import RK4_THREE_EIGHTHS
+from node_rl.solvers.explicit.tableaux import RK4_THREE_EIGHTHS
 
 F64 = torch.float64
 

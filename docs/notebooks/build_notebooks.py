@@ -282,7 +282,7 @@ figure.tight_layout()'''),
 method and step-size control) and reaches the reference to about the requested accuracy; BDF and
 LSODA take fewer evaluations for less accuracy at the same tolerance. `radau5` runs in PyTorch, so
 it is differentiable and batched: many problems in one call cost far less than a loop of scipy
-solves (`python -m node_rl.solvers.stiff_bench`). The fixed-step methods show their limits:
+solves (`python -m node_rl.bench stiff`). The fixed-step methods show their limits:
 backward Euler is L-stable but first order; implicit midpoint is A-stable but not L-stable, so on
 Robertson over [0, 1e5] its stiff components oscillate instead of decaying and the answer is
 wrong; and on Van der Pol a fixed step of 1 cannot follow the fast transitions, where Newton's

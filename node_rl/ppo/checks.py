@@ -144,7 +144,7 @@ def checked(config: PPOConfig, explicit=None):
     check_nothing_ignored(config, explicit)
     if config.policy == "node" and config.ode_steps is None and not _solver_info(config.solver).adaptive:
         # One step over [0, t1] keeps NODE-PPO's cost near plain PPO's; each further rk4 step adds four
-        # field evaluations to every forward pass (see node_rl.ppo_bench).
+        # field evaluations to every forward pass (see node_rl.bench.ppo).
         config = dataclasses.replace(config, ode_steps=DEFAULT_ODE_STEPS)
     _check_numbers(config)
     _check_batch(config)

@@ -2,7 +2,7 @@
 
 At PPO's sizes a step costs more in per-op dispatch than in arithmetic, which is what compiling
 removes: inductor fuses the ops into a few C++ kernels, and its C++ wrapper (``cpp_wrapper``) calls
-them without a Python line per kernel. Measured on HalfCheetah-v5 (``python -m node_rl.ppo_bench``,
+them without a Python line per kernel. Measured on HalfCheetah-v5 (``python -m node_rl.bench ppo``,
 docs/ppo.md): it pays for the minibatch loss of both torsos and for the NODE torso's rollout forward,
 not for the MLP's rollout forward (a compiled call costs about 50 us of guards and dispatch, more
 than that whole forward eagerly).

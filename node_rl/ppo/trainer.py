@@ -36,7 +36,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
     ``explicit`` names the settings the user gave (the command line passes its flags); one that the
     run would ignore (``--solver`` with ``--policy mlp``, say) is refused. By default, the settings that
     differ from their defaults. ``on_session`` is called with the session once it is ready, just before its
-    first update (``node_rl.ppo_breakdown`` times the session's parts this way).
+    first update (``node_rl.bench.ppo_breakdown`` times the session's parts this way).
     Raises ``BadRequest`` (a ValueError) before anything starts, and ``TrainingStopped``
     when training diverges.
     """

@@ -19,7 +19,7 @@ from typing import Callable, NoReturn, Optional, Protocol
 
 import torch
 
-from .errors import SolverError
+from ..errors import SolverError
 
 # What a budget message suggests when an explicit method runs out.
 STIFF_HINT = "if the problem is stiff, an implicit method (radau5, scipy:BDF) needs far fewer steps"

@@ -22,8 +22,8 @@ from typing import Callable, Optional
 import torch
 from torchdiffeq._impl.misc import _all_adjoint_callback_names, _all_callback_names
 
-from .explicit_rk import FixedGridRK
-from .tableaux import EULER, HEUN2, HEUN3, MIDPOINT, RK4_THREE_EIGHTHS
+from ..explicit.runge_kutta import FixedGridRK
+from ..explicit.tableaux import EULER, HEUN2, HEUN3, MIDPOINT, RK4_THREE_EIGHTHS
 
 # torchdiffeq's fixed-grid method names and the tableaux that step as they do.
 STEPPERS = {name: FixedGridRK(tableau) for name, tableau in

@@ -1,6 +1,6 @@
-"""The stiff neural-ODE case of ``python -m node_rl.solvers.stiff_bench``.
+"""The stiff neural-ODE case of ``python -m node_rl.bench stiff``.
 
-Also on its own: ``python -m node_rl.stiff_latent_bench``.
+Also on its own: ``python -m node_rl.bench stiff-latent``.
 
 A ``LatentODEBlock`` (latent 64, hidden 64, batch 256, float32, rtol 1e-3 and atol 1e-4:
 the block's defaults) whose latent field is made stiff: ``dh/dt = K h + f_theta(t, h)``,
@@ -29,8 +29,8 @@ import time
 import torch
 from torch import nn
 
-from .latent_ode import LatentODEBlock, TimeDependentField
-from .solvers.jacobian import func_row_jacobians, row_jacobians
+from ..latent_ode import LatentODEBlock, TimeDependentField
+from ..solvers.implicit.jacobian import func_row_jacobians, row_jacobians
 
 LATENT, HIDDEN, BATCH, IN_FEATURES, OUT_FEATURES = 64, 64, 256, 16, 8
 STIFFNESS = 1e4  # the largest eigenvalue magnitude of K

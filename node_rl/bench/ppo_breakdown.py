@@ -1,4 +1,4 @@
-"""``python -m node_rl.ppo_bench --breakdown``: where one PPO update's wall time goes, and the floor under it.
+"""``python -m node_rl.bench ppo --breakdown``: where one PPO update's wall time goes, and the floor under it.
 
 The trainer runs as ``train`` runs it (a real ``TrainingSession`` in a scratch folder). Its
 parts are timed by wrapping, on this one session's objects, the calls that do each kind of
@@ -34,13 +34,13 @@ from typing import Callable, Iterator
 import gymnasium as gym
 import torch
 
-from .ppo import PPOConfig, train
-from .ppo import loop as loop_module
-from .ppo.agent import build_agent, make_optimizer
-from .ppo.checks import checked
-from .ppo.envs import FinalObsSyncVectorEnv
-from .ppo.session import TrainingSession
-from .ppo.update import clip_gradients
+from ..ppo import PPOConfig, train
+from ..ppo import loop as loop_module
+from ..ppo.agent import build_agent, make_optimizer
+from ..ppo.checks import checked
+from ..ppo.envs import FinalObsSyncVectorEnv
+from ..ppo.session import TrainingSession
+from ..ppo.update import clip_gradients
 
 # The rows of the breakdown, in the order of one iteration.
 PARTS = ("env step", "obs + reward normalization", "rollout forward", "GAE", "minibatch forward/backward",

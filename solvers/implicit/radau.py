@@ -25,12 +25,12 @@ import math
 import numpy as np
 import torch
 
-from .adaptive_implicit import DEFAULT_MAX_STEPS, AdaptiveImplicitRun, StageSolution
-from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
-from .implicit_tableaux import RADAU_ERROR_WEIGHTS, RADAU_IIA_5
+from .adaptive import DEFAULT_MAX_STEPS, AdaptiveImplicitRun, StageSolution
+from .method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
+from .tableaux import RADAU_ERROR_WEIGHTS, RADAU_IIA_5
 from .newton import MAX_ITERATIONS, error_scale, newton_monitor, rms, take
-from .registry import SolveConfig
-from .validation import check_numeric_options
+from ..registry import SolveConfig
+from ..validation import check_numeric_options
 
 RADAU_OPTIONS = IMPLICIT_OPTIONS + ("first_step", "max_step")
 __all__ = ["DEFAULT_MAX_STEPS", "RADAU_OPTIONS", "Radau5"]  # radau5's step budget, as the registry states it

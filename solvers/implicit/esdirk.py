@@ -30,14 +30,14 @@ import math
 
 import torch
 
-from .adaptive_implicit import AdaptiveImplicitRun, StageSolution
+from .adaptive import AdaptiveImplicitRun, StageSolution
 from .esdirk_tableaux import EsdirkTableau
-from .implicit_method import ImplicitIntegrator, ImplicitSetup
+from .method import ImplicitIntegrator, ImplicitSetup
 from .krylov import gmres
 from .newton import error_scale, iteration_matrix, newton_monitor, rms, take
 from .radau import RADAU_OPTIONS
-from .registry import SolveConfig
-from .validation import check_numeric_options
+from ..registry import SolveConfig
+from ..validation import check_numeric_options
 
 # options["jvp"]: jvp(t, y, v) -> J v, for states too large to factor (see docs/solvers.md for the limits).
 ESDIRK_OPTIONS = RADAU_OPTIONS + ("jvp",)

@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import SolverError
-from .implicit_method import ImplicitSetup
-from .implicit_step import StepRecord
+from ..errors import SolverError
+from .method import ImplicitSetup
+from .step import StepRecord
 from .newton import MAX_ITERATIONS, effective_rtol, error_scale, newton_tolerance, rms
-from .registry import SolveConfig
-from .stats import ImplicitStats
+from ..registry import SolveConfig
+from ..stats import ImplicitStats
 
 NEWTON, NON_FINITE, SINGULAR, ERROR_TEST = 0, 1, 2, 3
 _FAILURES = {

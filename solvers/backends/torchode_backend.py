@@ -13,11 +13,11 @@ from __future__ import annotations
 import torch
 import torchode
 
-from .errors import SolverError
-from .registry import Method, MethodInfo, SolveConfig
-from .stats import SolveStats
-from .rowwise import RowwiseField, as_rows
-from .validation import check_numeric_options, refuse_dtypes
+from ..errors import SolverError
+from ..registry import Method, MethodInfo, SolveConfig
+from ..stats import SolveStats
+from ..rowwise import RowwiseField, as_rows
+from ..validation import check_numeric_options, refuse_dtypes
 
 _STEPPERS = {"dopri5": (torchode.Dopri5, 5), "tsit5": (torchode.Tsit5, 5)}
 _OPTIONS = ("max_steps", "first_step", "min_step", "max_step", "safety", "factor_min", "factor_max",

@@ -3,7 +3,7 @@
 The signatures, defaults, method names and results are torchdiffeq's. Where the
 in-house stepper gives the same result, it serves the call: the fixed-grid methods
 (``euler``, ``midpoint``, ``rk4`` as torchdiffeq's 3/8 rule, ``heun2``, ``heun3``) on
-their grid, with ``step_size`` or ``grid_constructor`` (see ``torchdiffeq_grid``).
+their grid, with ``step_size`` or ``grid_constructor`` (see ``grid``).
 Every other call (adaptive methods, adjoints, events, perturbed or cubic grids, scipy)
 goes to torchdiffeq itself, unchanged, so its semantics and its errors are kept
 exactly. ``node_rl.solve`` is the library's own API and is unaffected.
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torchdiffeq
 
-from . import torchdiffeq_grid
+from . import grid
 
 
 def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
@@ -23,11 +23,11 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
     With ``event_fn``, returns ``(event_t, solution)`` as torchdiffeq does. See
     torchdiffeq's documentation for the methods and their options.
     """
-    request = torchdiffeq_grid.plan(func, y0, t, method, options, event_fn)
+    request = grid.plan(func, y0, t, method, options, event_fn)
     if request is not None:
-        schedule = torchdiffeq_grid.schedule(request)
+        schedule = grid.schedule(request)
         if schedule is not None:
-            return torchdiffeq_grid.integrate(request, schedule)
+            return grid.integrate(request, schedule)
     return torchdiffeq.odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn)
 
 

@@ -9,7 +9,7 @@ The step arithmetic is fused: each stage input and the step's result are built
 with ``y.add(k, alpha=h*a)`` followed by in-place ``add_`` for further terms, so
 each non-zero tableau coefficient costs one tensor operation and nothing is
 allocated besides the stages themselves (RK4: seven operations per step). The
-loop runs as fast as RK4 written out by hand (``python -m node_rl.solvers.bench``
+loop runs as fast as RK4 written out by hand (``python -m node_rl.bench solvers``
 prints both).
 """
 
@@ -21,11 +21,11 @@ from dataclasses import replace
 
 import torch
 
-from .errors import SolverError
-from .registry import SolveConfig
-from .stats import SolveStats
+from ..errors import SolverError
+from ..registry import SolveConfig
+from ..stats import SolveStats
 from .tableaux import ButcherTableau
-from .validation import all_finite, check_derivative
+from ..validation import all_finite, check_derivative
 
 FIXED_GRID_OPTIONS = ("steps", "max_steps")
 

@@ -14,15 +14,15 @@ from __future__ import annotations
 
 import torch
 
-from .errors import SolverError
-from .explicit_rk import FIXED_GRID_OPTIONS, budgeted_steps
-from .implicit_method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
-from .implicit_step import StepRecord
+from ..errors import SolverError
+from ..explicit.runge_kutta import FIXED_GRID_OPTIONS, budgeted_steps
+from .method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
+from .step import StepRecord
 from .newton import (StageGrid, effective_rtol, error_scale, full_newton, iteration_matrix, newton_tolerance,
                      solve_stages)
-from .registry import SolveConfig
-from .stats import SolveStats
-from .validation import all_finite
+from ..registry import SolveConfig
+from ..stats import SolveStats
+from ..validation import all_finite
 
 FIXED_IMPLICIT_OPTIONS = FIXED_GRID_OPTIONS + tuple(o for o in IMPLICIT_OPTIONS if o not in FIXED_GRID_OPTIONS)
 

@@ -22,13 +22,13 @@ import scipy.linalg
 import scipy.sparse
 import torch
 
-from .errors import SolverError
-from .jacobian import JacobianSource
-from .newton import effective_rtol
-from .registry import Method, MethodInfo, SolveConfig
-from .rowwise import RowwiseField, as_rows
-from .stats import SolveStats
-from .validation import check_numeric_options, check_outputs_finite, gradient_needed, refuse_dtypes
+from ..errors import SolverError
+from ..implicit.jacobian import JacobianSource
+from ..implicit.newton import effective_rtol
+from ..registry import Method, MethodInfo, SolveConfig
+from ..rowwise import RowwiseField, as_rows
+from ..stats import SolveStats
+from ..validation import check_numeric_options, check_outputs_finite, gradient_needed, refuse_dtypes
 
 _METHODS = {  # name: (order, options scipy takes, sparse Jacobians)
     "BDF": (0, ("first_step", "max_step", "jac", "max_nfe"), True),

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .implicit_step import Coefficients, discrete_adjoint, replay
-from .implicit_tableaux import ImplicitTableau
+from .step import Coefficients, discrete_adjoint, replay
+from .tableaux import ImplicitTableau
 from .jacobian import JacobianSource
-from .registry import SolveConfig
-from .rowwise import RowwiseField, as_rows, from_rows
-from .validation import gradient_needed, refuse_dtypes
+from ..registry import SolveConfig
+from ..rowwise import RowwiseField, as_rows, from_rows
+from ..validation import gradient_needed, refuse_dtypes
 
 IMPLICIT_OPTIONS = ("jac", "max_steps")
 

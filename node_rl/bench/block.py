@@ -1,4 +1,4 @@
-"""``LatentODEBlock`` benchmark: ``python -m node_rl.block_bench``.
+"""``LatentODEBlock`` benchmark: ``python -m node_rl.bench block``.
 
 The block's forward pass (batch 64, 16 inputs, latent 16, field hidden 64, 4 rk4
 steps, 64 outputs) against its bare parts run by hand: the encoder, the 16
@@ -15,8 +15,8 @@ import platform
 
 import torch
 
-from .latent_ode import LatentODEBlock
-from .solvers.bench import interleaved_seconds, paired_ratio
+from ..latent_ode import LatentODEBlock
+from .solvers import interleaved_seconds, paired_ratio
 
 BATCH, IN, LATENT, HIDDEN, OUT, STEPS = 64, 16, 16, 64, 64, 4
 

@@ -22,11 +22,11 @@ import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
 from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 
-from .errors import SolverError
-from .registry import Method, MethodInfo, SolveConfig
-from .stats import SolveStats
+from ..errors import SolverError
+from ..registry import Method, MethodInfo, SolveConfig
+from ..stats import SolveStats
 from .torchdiffeq_errors import STIFF_HINT, raise_translated, raised_inside, with_translated_backward
-from .validation import (all_finite, check_adjoint_tolerance, check_derivative, check_numeric_options,
+from ..validation import (all_finite, check_adjoint_tolerance, check_derivative, check_numeric_options,
                          check_outputs_finite, gradient_needed, refuse_dtypes)
 
 # Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
