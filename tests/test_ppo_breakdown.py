@@ -1,4 +1,5 @@
-"""The breakdown of ``ppo_bench --breakdown`` times every part of a real update, and its floor the same work."""
+"""The breakdown of ``python -m node_rl.bench ppo --breakdown`` times every part of a real update, and its
+floor the same work."""
 
 import pytest
 

@@ -26,7 +26,7 @@ run of each compiled network compiles (its time is printed).
 (the batch stays 2048 steps: 8 envs take 256 steps each).
 
 ``--breakdown`` instead prints where one update's time goes and the floor under it, for mlp and
-node-rk4 with 1 and 4 steps (``node_rl/ppo_breakdown.py``), with the target ours / floor <= 1.3
+node-rk4 with 1 and 4 steps (``node_rl/bench/ppo_breakdown.py``), with the target ours / floor <= 1.3
 for mlp.
 """
 

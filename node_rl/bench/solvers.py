@@ -28,7 +28,7 @@ import torchdiffeq
 from torch.profiler import ProfilerActivity, profile
 
 from ..solvers import solve
-from ..solvers.torchdiffeq_api.odeint.odeint import odeint as node_rl_odeint
+from ..solvers.torchdiffeq_api.odeint import odeint as node_rl_odeint
 
 BATCH, DIM, HIDDEN, STEPS = 64, 16, 64, 16
 # torchdiffeq's fixed-grid methods that node_rl.odeint serves in-house, timed against torchdiffeq's own.

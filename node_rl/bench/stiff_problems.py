@@ -1,6 +1,6 @@
 """Stiff test problems of Hairer & Wanner (Solving ODEs II) and the IVP test set of Mazzia and
 Magherini, each as a torch field (working on ``y[..., k]``, so also batched), a numpy field and
-analytic Jacobians (numpy and torch), for ``stiff_bench`` and the tests."""
+analytic Jacobians (numpy and torch), for ``python -m node_rl.bench stiff`` and the tests."""
 
 from __future__ import annotations
 

@@ -5,7 +5,8 @@
     python -m node_rl.compare --runs runs/acrobot --out runs/acrobot     # tabulate runs that already exist
 """
 
-from .grid import GridResult, GridRun, check_grid, plan_grid, run_dir, run_grid, train_grid
+from .grid import run_grid, train_grid
+from .plan import GridResult, GridRun, check_grid, plan_grid, run_dir
 from .models import model_settings
 from .records import RunRecord, find_runs, read_run
 from .table import rows

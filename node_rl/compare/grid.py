@@ -1,143 +1,17 @@
-"""A comparison grid (environments x models x seeds) into ``OUT/<env>/<model>/seed-<s>``: checking it,
-seeing what each run folder already holds, and training what is missing.
-
-A run that already finished with at least the requested steps is read, not redone;
-one that stopped early (Ctrl-C, a crash after a checkpoint, a killed driver) is resumed.
-A run whose summary.json cannot be read (corrupt, truncated, edited by hand) counts as
-unfinished, with a warning: it is resumed from its checkpoint, which rewrites
-summary.json (or trained again when it has no checkpoint, as a run that failed before
-its first one). A run that diverged stays failed, with its reason: training it again
-would diverge again; delete its folder to train it afresh.
-
-The whole grid is checked before anything trains: every environment id, model name and
-seed, and every (environment, model) cell as ``python -m node_rl.ppo`` would check it
-(spaces the networks support, solver settings, budget against the batch), so that a typo
-in the last environment is not found after the first one's runs have trained.
-
-Where the runs train is a pool's business (``pools.py``: here, ``--jobs`` processes, a Ray
-cluster); ``scheduler.py`` hands them out and retries those whose worker died.
+"""Training a comparison grid: the runs that ``plan.py`` planned and found missing, handed to a pool
+(``pools.py``: here, ``--jobs`` processes, a Ray cluster) by ``scheduler.py``, which retries those whose
+worker died.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from ..ppo import BadRequest, PPOConfig, TrainingStopped
-from ..ppo.checkpoint import CHECKPOINT
-from ..ppo.checks import checked
-from ..ppo.envs import check_env_id
-from .models import folder_name, model_settings
-from .records import read_summary
-from .worker import RunTask
-
-
-def run_dir(out: Path, env_id: str, model: str, seed: int) -> Path:
-    return Path(out) / env_id / folder_name(model) / f"seed-{seed}"
-
-
-@dataclass(frozen=True, eq=False)  # each run is itself (a dict key), whatever its config holds
-class GridRun:
-    """One run of the grid, as planned: where it lives, its budget, and the config a new run gets."""
-    env_id: str
-    model: str
-    seed: int
-    config: PPOConfig  # run_dir is the run's folder
-    budget: int  # the steps it trains to (resolved: --total-timesteps, else the paper's or the preset's)
-    budget_given: bool  # --total-timesteps was given
-    overrides: dict  # the grid's settings beyond env, model and seed
-
-    @property
-    def folder(self) -> Path:
-        return Path(self.config.run_dir)
-
-    @property
-    def cell(self) -> str:
-        return f"{self.env_id} {self.model} seed {self.seed}"
-
-    def task(self, attempt: int = 1) -> RunTask:
-        return RunTask(self.config, attempt, self.budget_given, dict(self.overrides))
-
-
-@dataclass
-class GridResult:
-    finished: list  # GridRun, in grid order
-    failed: dict  # GridRun -> the reason
-    interrupted: bool = False  # a stop request ended the grid before every run was done
-
-
-def _new_run(env_id: str, model: str, seed: int, folder: Path, total_timesteps: Optional[int], progress: bool,
-             overrides: Optional[dict]) -> PPOConfig:
-    return PPOConfig(env_id=env_id, seed=seed, total_timesteps=total_timesteps, run_dir=str(folder),
-                     progress=progress, **model_settings(model), **(overrides or {}))
-
-
-def _once_each(flag: str, values) -> None:
-    if not values:
-        raise BadRequest(f"{flag} needs at least one value")
-    repeated = [value for index, value in enumerate(values) if value in values[:index]]
-    if repeated:
-        raise BadRequest(f"{flag} gives {', '.join(map(str, dict.fromkeys(repeated)))} more than once")
-
-
-def check_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None,
-               overrides: Optional[dict] = None) -> dict:
-    """BadRequest for the first problem of any run of the grid; nothing is trained or written.
-    Returns each (environment, model)'s budget in steps."""
-    for flag, values in (("--env-id", env_ids), ("--models", models), ("--seeds", seeds)):
-        _once_each(flag, list(values))
-    if any(isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 for seed in seeds):
-        raise BadRequest(f"--seeds must be non-negative integers; got {list(seeds)}")
-    for model in models:
-        model_settings(model)
-    for env_id in env_ids:
-        check_env_id(env_id)
-    # The device is the workers' to have (a GPU on the cluster's nodes): the driver checks on the CPU.
-    overrides = {**(overrides or {}), "device": "cpu"}
-    budgets = {}
-    for env_id in env_ids:
-        for model in models:  # one seed stands for all: seeds change nothing that is checked
-            try:
-                config, _, _ = checked(_new_run(env_id, model, seeds[0], run_dir(out, env_id, model, seeds[0]),
-                                                total_timesteps, False, overrides))
-            except BadRequest as error:
-                raise BadRequest(f"{env_id} {model}: {error}") from None
-            budgets[env_id, model] = config.total_timesteps
-    return budgets
-
-
-def plan_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
-              overrides: Optional[dict] = None) -> list[GridRun]:
-    """Every run of the grid, in grid order (BadRequest, before anything trains, for one that could not be
-    trained)."""
-    budgets = check_grid(env_ids, models, seeds, out, total_timesteps, overrides)
-    return [GridRun(env_id, model, seed,
-                    _new_run(env_id, model, seed, run_dir(out, env_id, model, seed), total_timesteps, progress,
-                             overrides),
-                    budgets[env_id, model], total_timesteps is not None, dict(overrides or {}))
-            for env_id in env_ids for model in models for seed in seeds]
-
-
-def folder_state(run: GridRun, log) -> tuple[str, Optional[str]]:
-    """What the run's folder holds now: ("finished", None), ("failed", reason) for a run that diverged, or
-    ("to train", None) for one to train or resume."""
-    folder = run.folder
-    if not (folder / "summary.json").exists():
-        return "to train", None
-    try:
-        summary = read_summary(folder)
-    except BadRequest as error:
-        then = ("resuming from its checkpoint, which rewrites it" if (folder / CHECKPOINT).is_file()
-                else "it has no checkpoint, so it is trained again")
-        log(f"{run.cell}: warning: {error}; {then}")
-        return "to train", None
-    if summary["status"] == "finished" and (not run.budget_given or summary.get("planned_timesteps") == run.budget):
-        return "finished", None
-    if summary["status"] == "diverged":
-        reason = summary.get("reason") if isinstance(summary.get("reason"), str) else "the run diverged"
-        return "failed", f"{reason} (delete {folder} to train it again)"
-    return "to train", None
+from ..ppo import TrainingStopped
+from .plan import GridResult, plan_grid
+from .pools import InlinePool
+from .scheduler import Scheduler
 
 
 def train_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
@@ -147,8 +21,6 @@ def train_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int]
     here), retrying up to ``retries`` times a run whose worker died. A run that fails for its own reason
     is reported in the result and the rest go on. BadRequest, before anything trains, for a grid with a
     run that could not be trained."""
-    from .pools import InlinePool
-    from .scheduler import Scheduler
     runs = plan_grid(env_ids, models, seeds, out, total_timesteps, progress, overrides)
     return Scheduler(runs, InlinePool() if make_pool is None else make_pool(), retries, log).run()
 

@@ -13,7 +13,7 @@ from collections import deque
 from ..ppo.checkpoint import is_json_int, read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.interrupt import StopRequests
-from .grid import GridResult, folder_state
+from .plan import GridResult, Held, folder_state
 from .grid_progress import GridProgress
 from .pools import WorkerDied
 from .worker import WORKER_FILE, RunOutcome, checkpoint_step
@@ -33,11 +33,11 @@ class Scheduler:
     def run(self) -> GridResult:
         pending = deque()
         for run in self.runs:
-            state, reason = folder_state(run, self.log)
-            if state == "to train":
+            held, reason = folder_state(run, self.log)
+            if held is Held.TO_TRAIN:
                 pending.append((run, 1))
                 continue
-            self.outcomes[run] = RunOutcome(state, reason)
+            self.outcomes[run] = RunOutcome(held.value, reason)
             self.progress.already_done(run, reason)
         if pending:
             self.progress.overall()

@@ -1,7 +1,7 @@
 """Butcher tableaux of the in-house explicit Runge-Kutta methods.
 
 A method is data: stage nodes ``c``, the strictly lower-triangular stage matrix
-``a`` and the solution weights ``b``. One stepper (``explicit_rk.py``) runs them
+``a`` and the solution weights ``b``. One stepper (``runge_kutta.py``) runs them
 all. To add a method, write its tableau and register it with
 ``node_rl.solvers.register(name, tableau=...)``.
 """

@@ -105,7 +105,7 @@ class AdaptiveImplicitRun:
         self.outputs = [y] + [torch.zeros_like(y) for _ in range(len(self.times) - 1)]
         self.steps = torch.zeros(rows, dtype=torch.long, device=self.device)
         self.rejected = torch.zeros_like(self.steps)
-        # Accepted steps, kept only when a gradient will be taken (see implicit_step).
+        # Accepted steps, kept only when a gradient will be taken (see step.py).
         self.records: list[StepRecord] | None = [] if record else None
 
     def evaluate(self, t, y):

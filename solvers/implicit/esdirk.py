@@ -20,7 +20,7 @@ and row:
   components do not reject steps that the solution allows.
 
 The adaptive loop, controller and output landing are radau5's
-(``adaptive_implicit.py``); gradients come from ``implicit_step`` as for every
+(``adaptive.py``); gradients come from ``step`` as for every
 in-house implicit method.
 """
 

@@ -1,5 +1,5 @@
 """What every in-house implicit method shares: the row layout, Jacobians, and the two
-gradient paths of ``implicit_step`` around a method's graph-free forward solve."""
+gradient paths of ``step`` around a method's graph-free forward solve."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ class ImplicitIntegrator:
 
     ``forward(setup, t, config, record) -> (outputs (T, B, D), records, stats)`` runs
     without a graph and, with ``record``, keeps the accepted steps that gradients are
-    computed from (see ``implicit_step``).
+    computed from (see ``step``).
     """
 
     per_row_time = False

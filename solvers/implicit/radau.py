@@ -2,7 +2,7 @@
 
 The method of Hairer & Wanner's RADAU5 (Solving ODEs II, IV.8), vectorised over a
 batch of independent rows (the loop, controller and output landing are in
-``adaptive_implicit.py``). Per attempt and row:
+``adaptive.py``). Per attempt and row:
 
 - the stage equations are solved by simplified Newton, starting from the previous
   step's collocation polynomial extrapolated forward. As in RADAU5, the
