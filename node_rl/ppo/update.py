@@ -9,7 +9,7 @@ and dtype (the results are the same bits).
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import torch
 from torch import nn
@@ -36,9 +36,18 @@ def clip_gradients(parameters: list[torch.Tensor], max_norm: float) -> torch.Ten
     return total_norm
 
 
-def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config):
-    """PPO's loss on the rows ``index`` of the batch: ``(loss, policy loss, value loss, mean entropy, log ratio,
-    ratio)``. ``per_row`` holds the old log-probabilities, old values, advantages and returns as its rows."""
+class MinibatchLoss(NamedTuple):
+    loss: torch.Tensor  # what the update differentiates: policy - ent_coef * entropy + vf_coef * value
+    policy_loss: torch.Tensor
+    value_loss: torch.Tensor
+    entropy: torch.Tensor  # mean over the rows
+    log_ratio: torch.Tensor  # per row: log(new probability / old)
+    ratio: torch.Tensor  # per row
+
+
+def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config) -> MinibatchLoss:
+    """PPO's loss on the rows ``index`` of the batch. ``per_row`` holds the old log-probabilities, old values,
+    advantages and returns as its rows."""
     old_log_probs, old_values, advantages, target = per_row[:, index].unbind()
     _, log_prob, entropy, value = agent.get_action_and_value(obs[index], actions[index])
     log_ratio = log_prob - old_log_probs
@@ -57,7 +66,7 @@ def minibatch_loss(agent: nn.Module, obs, actions, per_row, index, config):
         value_loss = 0.5 * ((value - target) ** 2).mean()
     entropy_mean = entropy.mean()
     loss = policy_loss - config.ent_coef * entropy_mean + config.vf_coef * value_loss
-    return loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio
+    return MinibatchLoss(loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio)
 
 
 def loss_function(compile: bool) -> Callable:
@@ -81,12 +90,12 @@ def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions,
         order = torch.randperm(batch_size, device=obs.device)
         for start in range(0, batch_size, minibatch_size):
             index = order[start:start + minibatch_size]
-            loss, policy_loss, value_loss, entropy_mean, log_ratio, ratio = loss_of(agent, obs, actions, per_row,
-                                                                                 index, config)
-            ratios.append(ratio.detach())
+            losses = loss_of(agent, obs, actions, per_row, index, config)
+            loss = losses.loss
+            ratios.append(losses.ratio.detach())
             if not torch.isfinite(loss):
-                raise NonFiniteLoss(f"the PPO loss became {loss.item()} (policy {policy_loss.item():.4g}, "
-                                    f"value {value_loss.item():.4g}, entropy {entropy_mean.item():.4g})")
+                raise NonFiniteLoss(f"the PPO loss became {loss.item()} (policy {losses.policy_loss.item():.4g}, "
+                                    f"value {losses.value_loss.item():.4g}, entropy {losses.entropy.item():.4g})")
 
             for parameter in parameters:  # optimizer.zero_grad(set_to_none=True), without its profiler wrapper
                 parameter.grad = None
@@ -96,17 +105,17 @@ def ppo_update(agent: nn.Module, optimizer: torch.optim.Optimizer, obs, actions,
                 raise NonFiniteLoss(f"the gradient norm became {grad_norm.item()} (loss {loss.item():.4g})")
             optimizer.step()
         with torch.no_grad():  # of the epoch's last minibatch
-            old_approx_kl = (-log_ratio).mean()
-            approx_kl = ((ratio - 1) - log_ratio).mean()  # the low-variance estimator of KL(old || new)
+            old_approx_kl = (-losses.log_ratio).mean()
+            approx_kl = ((losses.ratio - 1) - losses.log_ratio).mean()  # the low-variance estimator of KL(old || new)
         if config.target_kl is not None and approx_kl > config.target_kl:
             break
 
     # Minibatches are equal in size (the batch divides into them), so this is the mean of their clip fractions.
     clip_fraction = ((torch.cat(ratios) - 1.0).abs() > config.clip_coef).float().mean()
     return {
-        "losses/value_loss": value_loss.item(),
-        "losses/policy_loss": policy_loss.item(),
-        "losses/entropy": entropy_mean.item(),
+        "losses/value_loss": losses.value_loss.item(),
+        "losses/policy_loss": losses.policy_loss.item(),
+        "losses/entropy": losses.entropy.item(),
         "losses/old_approx_kl": old_approx_kl.item(),
         "losses/approx_kl": approx_kl.item(),
         "losses/clipfrac": clip_fraction.item(),
