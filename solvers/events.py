@@ -34,6 +34,7 @@ import torch
 
 from .explicit.runge_kutta import budgeted_steps
 from .registry import Method, SolveConfig
+from .run import run_checked
 from .torchdiffeq_api.grid import step_size_grid
 
 # Options measured in units of t, meaningless on the bracket's [0, 1]; and the user
@@ -118,11 +119,11 @@ def check_event_request(config: SolveConfig, t: torch.Tensor) -> None:
         raise ValueError("event= gives gradients through the event times, not through t: pass t.detach()")
 
 
-def solve_with_event(method: Method, run, func, y0, t, config: SolveConfig, adjoint, params, event: Event):
-    """``(ys, stats)`` with ``stats.event`` an :class:`EventRecord`; ``run`` is ``solve.run_checked``."""
+def solve_with_event(method: Method, func, y0, t, config: SolveConfig, adjoint, params, event: Event):
+    """``(ys, stats)`` with ``stats.event`` an :class:`EventRecord`."""
     rows = Rows(y0)
     scan_t, outputs, scan_config = scan_grid(method, t, config, event.scan)
-    ys_scan, stats = run(method, func, y0, scan_t, scan_config, adjoint, params)
+    ys_scan, stats = run_checked(method, func, y0, scan_t, scan_config, adjoint, params)
     ys = ys_scan[outputs]
     with torch.no_grad():
         g = torch.stack([rows.event_values(event.fn, time, y) for time, y in zip(scan_t, ys_scan)])
@@ -136,7 +137,7 @@ def solve_with_event(method: Method, run, func, y0, t, config: SolveConfig, adjo
         record = EventRecord(times=torch.full((rows.count,), math.nan, **nothing), fired=fired, states=start,
                              crossings=crossing.sum(0), bracket=torch.zeros(rows.count, **nothing), nfe=0)
         return ys, replace(stats, event=record)
-    mapped = MappedBracket(method, run, func, rows, scan_t[first], bracket_config(method, config))
+    mapped = MappedBracket(method, func, rows, scan_t[first], bracket_config(method, config))
     with torch.no_grad():
         times, width, nfe = locate(mapped, event, start.detach(), scan_t, first, fired, g, t)
     state, nfe_last = mapped.state_at(start, times, adjoint, params)
@@ -229,8 +230,8 @@ class MappedBracket:
 
     The field in ``s`` is ``(tau_r - a_r) f(a_r + s (tau_r - a_r), z)`` on ``s`` in [0, 1]."""
 
-    def __init__(self, method: Method, run, func, rows: Rows, starts: torch.Tensor, config: SolveConfig):
-        self.method, self.run, self.func, self.rows, self.config = method, run, func, rows, config
+    def __init__(self, method: Method, func, rows: Rows, starts: torch.Tensor, config: SolveConfig):
+        self.method, self.func, self.rows, self.config = method, func, rows, config
         self.starts = starts
         self.unit = torch.tensor([0.0, 1.0], dtype=starts.dtype, device=starts.device)
 
@@ -243,7 +244,7 @@ class MappedBracket:
         def mapped(s, z):
             return func(a + s * span, z) * span
 
-        y, stats = self.run(self.method, mapped, start_state, self.unit, self.config, adjoint, params)
+        y, stats = run_checked(self.method, mapped, start_state, self.unit, self.config, adjoint, params)
         return y[-1], stats.nfe
 
 

@@ -7,11 +7,9 @@ from typing import Callable, Iterable, Optional
 import torch
 
 from . import registry
-from .adjoint import backsolve, checkpointed
-from .diagnosis import explained
-from .errors import SolverError
 from .events import as_event, check_event_request, solve_with_event
-from .registry import Method, SolveConfig
+from .registry import SolveConfig
+from .run import run_checked, run_final  # noqa: F401 -- run_final: the block's entry, here since the start
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
 
@@ -80,41 +78,7 @@ def solve(
     if event is not None:
         event = as_event(event)
         check_event_request(config, t)
-        ys, stats = solve_with_event(chosen, run_checked, func, y0, t, config, adjoint, params, event)
+        ys, stats = solve_with_event(chosen, func, y0, t, config, adjoint, params, event)
     else:
         ys, stats = run_checked(chosen, func, y0, t, config, adjoint, params)
     return (ys, stats) if return_stats else ys
-
-
-def run_final(method: Method, func, y0, t, config: SolveConfig, adjoint, params):
-    """Like ``run_checked``, but only the state at ``t[-1]``: ``(y, stats)``."""
-    if adjoint is None and method.final is not None:
-        try:
-            return method.final(func, y0, t, config)
-        except SolverError as error:
-            _raise_explained(error, method, func, y0, t, config)
-    ys, stats = run_checked(method, func, y0, t, config, adjoint, params)
-    return ys[-1], stats
-
-
-def run_checked(method: Method, func, y0, t, config: SolveConfig, adjoint, params):
-    """The solve itself, for a request already checked; ``(ys, stats)``.
-
-    Callers that check once and solve many times (``LatentODEBlock``) come in here.
-    A failure caused by ``func`` returning nan or inf is named as such (``diagnosis``).
-    """
-    try:
-        if adjoint == "backsolve":
-            return backsolve(method, func, y0, t, config, params)
-        if adjoint == "checkpoint":
-            return checkpointed(method, func, y0, t, config)
-        return method.integrate(func, y0, t, config)
-    except SolverError as error:
-        _raise_explained(error, method, func, y0, t, config)
-
-
-def _raise_explained(error: SolverError, method: Method, func, y0, t, config: SolveConfig):
-    better = explained(error, method.integrate, func, y0, t, config)
-    if better is error:
-        raise error
-    raise better from error
