@@ -64,6 +64,33 @@ def test_a_backward_step_size_underflow_is_a_solver_error():
     assert caught.value.finite and not caught.value.budget
 
 
+class Push(torch.nn.Module):
+    """dy/dt = s c with s = 0: the forward solve stays at y0, but the gradient of s accumulates
+    -c per unit of time in the backward solve, which overflows it with every step accepted
+    (a constant derivative has no error estimate to speak of)."""
+
+    def __init__(self, c=1e307):
+        super().__init__()
+        self.c = c
+        self.s = torch.nn.Parameter(torch.tensor(0.0, dtype=F64))
+
+    def forward(self, t, y):
+        return self.s * self.c * torch.ones_like(y)
+
+
+def test_a_backward_adjoint_state_that_became_non_finite_is_a_solver_error():
+    y0 = torch.zeros(1, dtype=F64, requires_grad=True)
+    # first_step: torchdiffeq's own first-step selection makes the step nan on this field (an underflow instead).
+    ys = node_rl.solve(Push(), y0, torch.tensor([0.0, 100.0], dtype=F64), "dopri5", adjoint="backsolve",
+                       options={"first_step": 0.5})
+    with pytest.raises(SolverError) as caught:
+        ys[-1].sum().backward()
+    error = caught.value
+    assert error.cause == "the adjoint state became non-finite (nan or inf) in the backward (adjoint) solve"
+    assert not error.finite and not error.budget and 0.0 < error.t < 100.0
+    assert isinstance(error.__cause__, AssertionError) and "non-finite values in state" in str(error.__cause__)
+
+
 def test_node_rl_odeint_adjoint_keeps_torchdiffeq_s_own_backward_error():
     y0 = torch.zeros(3, dtype=F64, requires_grad=True)
     ys = node_rl.odeint_adjoint(Decay(), y0, T, method="dopri5", options={"max_num_steps": 20})

@@ -11,7 +11,7 @@ import torch
 import node_rl
 from node_rl import solvers
 from node_rl.solvers import SolverError
-from node_rl.solvers.backends import scipy_backend, torchdiffeq_backend, torchode_backend
+from node_rl.solvers.backends import scipy_backend, torchdiffeq_backend, torchdiffeq_options, torchode_backend
 from node_rl.solvers.implicit import radau
 
 F64 = torch.float64
@@ -25,9 +25,9 @@ def stiff(t, y):
 
 STIFF_T = torch.linspace(0, 1, 3)
 
-# Where each backend keeps the default of its budget option.
+# Where each backend reads the default of its budget option during a solve.
 DEFAULT_BUDGETS = {
-    "torchdiffeq": (torchdiffeq_backend, "DEFAULT_MAX_NUM_STEPS"),
+    "torchdiffeq": (torchdiffeq_options, "DEFAULT_MAX_NUM_STEPS"),
     "torchode": (torchode_backend, "DEFAULT_MAX_STEPS"),
 }
 ADAPTIVE = [name for name in solvers.available() if solvers.info(name).adaptive]
@@ -52,6 +52,7 @@ def _small_default_budget(monkeypatch, name, value):
     """Lowers the default budget of ``name``'s backend, so that running into it takes a moment."""
     backend = solvers.info(name).backend
     if name == "torchdiffeq:scipy_solver":
+        # Defined in torchdiffeq_options, but the backend's _run applies it (an imported name of its own).
         monkeypatch.setattr(torchdiffeq_backend, "DEFAULT_MAX_NFE", value)
     elif backend in DEFAULT_BUDGETS:
         module, constant = DEFAULT_BUDGETS[backend]

@@ -10,211 +10,35 @@ Two defaults differ from odeint's, so that no solve runs unbounded: adaptive met
 get ``max_num_steps=100000`` (torchdiffeq's own option, which counts attempted steps
 per output interval; its own default is 2**31 - 1), and ``scipy_solver`` gets
 ``max_nfe=200000``, a bound on evaluations of ``func`` (solve_ivp has none).
+
+This module is the dispatch: one registry Method per torchdiffeq solver, each running
+``odeint`` or ``odeint_adjoint`` through ``_run``. The rest lives beside it:
+``torchdiffeq_options`` (the options each kind of solver takes, those defaults, their checks),
+``torchdiffeq_observer`` (the observer of ``func``) and ``torchdiffeq_errors`` (torchdiffeq's
+failures as SolverErrors).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import torch
 import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
-from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 
 from ..errors import SolverError
 from ..registry import Method, MethodInfo, SolveConfig
 from ..stats import SolveStats
+from ..validation import check_adjoint_tolerance, check_outputs_finite, gradient_needed, refuse_dtypes
 from .torchdiffeq_errors import STIFF_HINT, raise_translated, raised_inside, with_translated_backward
-from ..validation import (all_finite, check_adjoint_tolerance, check_derivative, check_numeric_options,
-                         check_outputs_finite, gradient_needed, refuse_dtypes)
-
-# Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
-_ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
-                     "safety", "ifactor", "dfactor", "max_num_steps", "dtype")
-_FIXED_OPTIONS = ("grid_constructor", "interp", "perturb")
-_ADAMS_OPTIONS = _FIXED_OPTIONS + ("implicit", "max_iters", "max_order")
-# explicit_adams fixes implicit=False itself (passing it again is a TypeError in torchdiffeq).
-_EXPLICIT_ADAMS_OPTIONS = _FIXED_OPTIONS + ("max_iters", "max_order")
-_SCIPY_OPTIONS = ("min_step", "max_step", "solver", "max_nfe")
-
-# torchdiffeq's max_num_steps defaults to 2**31 - 1, which lets a stiff problem run for
-# hours: this bound (attempted steps per output interval, as torchdiffeq counts them)
-# stops it in about a minute, far above what a non-stiff problem needs at tight
-# tolerances (adaptive_heun, order 2, at rtol 1e-7 on t in [0, 10] takes ~63000).
-DEFAULT_MAX_NUM_STEPS = 100_000
-# scipy_solver goes through solve_ivp, which has no step budget: a bound on evaluations
-# of func stands in for one (as for the scipy:* methods).
-DEFAULT_MAX_NFE = 200_000
+from .torchdiffeq_observer import (MAX_NON_FINITE_EVALUATIONS, _BudgetExhausted, _NonFiniteAgain, _ObservedAdaptive,
+                                   _ObservedFixedGrid, _ObservedFunc)
+from .torchdiffeq_options import (_ADAMS_OPTIONS, _ADAPTIVE_OPTIONS, _EXPLICIT_ADAMS_OPTIONS, _FIXED_OPTIONS,
+                                  _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, _check_options, _kind,
+                                  _torchdiffeq_kwargs)
 
 # Plain names that mean the torchdiffeq implementation (the design's list).
 PLAIN_NAMES = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
-
-
-class _BudgetExhausted(Exception):
-    """Raised inside the solve when scipy_solver has used up its evaluations of func."""
-
-
-# scipy_solver: solve_ivp shrinks its step when func returns nan/inf (LSODA even carries on
-# with a non-finite state), so a field that keeps doing so makes it crawl until the
-# evaluation budget; this many non-finite evaluations end the solve instead.
-MAX_NON_FINITE_EVALUATIONS = 1000
-
-
-class _NonFiniteAgain(Exception):
-    """Raised inside the solve when scipy_solver's func has returned nan/inf too often."""
-
-
-class _ObservedFunc:
-    """Wraps ``func`` for torchdiffeq: counts calls, tracks time, checks the first output.
-
-    A plain class, not an nn.Module, to keep the per-evaluation cost to one
-    Python call; parameters reach the adjoint through ``adjoint_params``.
-    """
-
-    def __init__(self, func, method: str, direction: float, start: float, max_nfe=None, attach=False):
-        self.func = func
-        self.method = method
-        self.attach = attach
-        self.direction = direction
-        self.start = start
-        self.max_nfe = max_nfe
-        self.accepted_t = None
-        self.non_finite = 0
-        self.nfe = 0
-        self.steps = 0
-        self.rejected = 0
-        self.last_t = None
-        self._checked = False
-
-    def __call__(self, t, y):
-        self.nfe += 1
-        if self.max_nfe is not None and self.nfe > self.max_nfe:
-            raise _BudgetExhausted()
-        self.last_t = t
-        dy = self.func(t, y)
-        if not self._checked:
-            check_derivative(dy, y, self.method)
-            self._checked = True
-        if self.max_nfe is not None and not all_finite(dy):
-            self.non_finite += 1
-            if self.non_finite > MAX_NON_FINITE_EVALUATIONS:
-                raise _NonFiniteAgain()
-        if self.attach and not dy.requires_grad and y.requires_grad:
-            # odeint_adjoint differentiates dy by y: a field that depends on neither y nor
-            # a parameter (a function of t, a constant) would have no graph to go through.
-            dy = dy + 0 * y
-        return dy
-
-    def time_reached(self):
-        """The end of the last accepted step where known, else the last (finite) time evaluated.
-
-        A nan step size makes torchdiffeq evaluate at t=nan before it gives up: that is no time reached.
-        """
-        if self.accepted_t is not None:
-            return self.accepted_t
-        last = None if self.last_t is None else float(self.last_t.detach())
-        return last if last is not None and math.isfinite(last) else self.start
-
-    def begin_backward(self):
-        """odeint_adjoint's backward solve begins (with_translated_backward says so)."""
-
-    def backward_time_reached(self):
-        """How far the backward solve got: unknown, except for the adaptive methods."""
-        return None
-
-
-class _ObservedFixedGrid(_ObservedFunc):
-    def callback_step(self, t0, y0, dt):
-        self.steps += 1
-
-
-class _ObservedAdaptive(_ObservedFunc):
-    def time_reached(self):
-        """The end of the last accepted step; the start while none was accepted."""
-        return self.start if self.accepted_t is None else self.accepted_t
-
-    def callback_accept_step(self, t0, y0, dt):
-        # torchdiffeq hands over the real t0 but dt of its (possibly negated) time axis.
-        self.steps += 1
-        self.accepted_t = float(t0.detach()) + self.direction * float(dt.detach())
-
-    def callback_reject_step(self, t0, y0, dt):
-        self.rejected += 1
-
-    def begin_backward(self):
-        self.backward_t = None
-
-    def backward_time_reached(self):
-        """The end of the backward solve's last accepted step; before one, its start (the forward's end)."""
-        return self.accepted_t if self.backward_t is None else self.backward_t
-
-    def callback_accept_step_adjoint(self, t0, y0, dt):
-        # The backward solve runs against the forward direction, on its own (negated) time axis.
-        self.backward_t = float(t0.detach()) - self.direction * float(dt.detach())
-
-
-def _check_options(config: SolveConfig) -> None:
-    options = config.options
-    check_numeric_options(config.method, options, positive=("first_step", "max_step", "safety", "ifactor", "dfactor"),
-                          non_negative=("min_step",))
-    for key in ("max_num_steps", "max_nfe"):
-        if key in options:
-            value = options[key]
-            # torchdiffeq keeps max_num_steps as an int32 tensor.
-            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value < 2 ** 31:
-                raise ValueError(f"{config.method}: options[{key!r}] must be a positive int below 2**31, "
-                                 f"got {value!r}")
-    # Values torchdiffeq accepts but cannot work with: a step that never shrinks after a
-    # rejection (dfactor >= 1) or never grows (ifactor <= 1), or a safety factor of 1 or
-    # more (rejected steps shrink ever less, approaching an error ratio of 1 from above),
-    # retries or crawls until the budget; max_order 1 leaves the Adams history empty (an
-    # IndexError inside).
-    limits = {"safety": (lambda v: v < 1, "below 1"), "ifactor": (lambda v: v > 1, "above 1"),
-              "dfactor": (lambda v: v < 1, "below 1")}
-    for key, (within, allowed) in limits.items():
-        if key in options and not within(options[key]):
-            raise ValueError(f"{config.method}: options[{key!r}] must be {allowed}, got {options[key]!r}")
-    for key, low, high in (("max_order", 2, 12), ("max_iters", 1, None)):
-        value = options.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low
-                                  or (high is not None and value > high)):
-            allowed = f"an int from {low} to {high}" if high is not None else f"an int >= {low}"
-            raise ValueError(f"{config.method}: options[{key!r}] must be {allowed}, got {value!r}")
-    for key in ("norm", "grid_constructor"):
-        if key in options and not callable(options[key]):
-            raise TypeError(f"{config.method}: options[{key!r}] must be callable, got {type(options[key]).__name__}")
-
-
-def _kind(solver_class) -> str:
-    if solver_class.__name__ == "ScipyWrapperODESolver":
-        return "scipy"
-    if issubclass(solver_class, AdaptiveStepsizeODESolver):
-        return "adaptive"
-    return "fixed"
-
-
-def _checked_norm(norm, method: str):
-    """A user norm, held to returning a real number (torchdiffeq fails obscurely otherwise)."""
-    def checked(tensor):
-        value = norm(tensor)
-        if not isinstance(value, torch.Tensor) or value.numel() != 1 or value.is_complex():
-            raise TypeError(f"{method}: options['norm'] must return a real 0-d tensor, got "
-                            f"{type(value).__name__ if not isinstance(value, torch.Tensor) else tuple(value.shape)}")
-        return value.reshape(())
-    return checked
-
-
-def _torchdiffeq_kwargs(config: SolveConfig, kind: str) -> dict:
-    options = dict(config.options)
-    options.pop("max_nfe", None)  # ours (scipy_solver), not torchdiffeq's
-    if "norm" in options:
-        options["norm"] = _checked_norm(options["norm"], config.method)
-    if kind == "adaptive":
-        options.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
-    if config.step_size is not None:
-        options["step_size"] = config.step_size
-    return dict(rtol=config.rtol, atol=config.atol, method=config.method.split(":")[-1], options=options or None)
 
 
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):

@@ -2,7 +2,8 @@
 
 torchdiffeq reports a solve it cannot finish with a bare AssertionError ("max_num_steps
 exceeded", "underflow in dt", "non-finite values in state"). ``raise_translated`` turns
-it into the SolverError the design promises, naming the cause and the time reached.
+it into the SolverError the design promises, naming the cause and the time reached, by
+one table (``TRANSLATIONS``) of those messages, pinned to torchdiffeq 0.2.5.
 
 odeint_adjoint runs a second solve, of the adjoint ODE, inside ``loss.backward()``, where
 no ``try`` around the forward call can see it fail. ``with_translated_backward`` puts
@@ -25,30 +26,52 @@ from ..errors import SolverError
 STIFF_HINT = "if the problem is stiff, an implicit method (radau5, scipy:BDF) needs far fewer steps"
 
 
+def _underflow(message: str, backward: bool) -> tuple[str, dict]:
+    return f"step size underflow{_where(backward)} ({message})", {"finite": _finite_step(message)}
+
+
+def _step_budget(message: str, backward: bool) -> tuple[str, dict]:
+    # odeint_adjoint's backward solve takes the forward's options, its budget included.
+    shared = " (the backward solve has the same budget)" if backward else ""
+    return (f"step budget exhausted{_where(backward)} ({message}: torchdiffeq counts attempted steps per output "
+            f"interval); raise options['max_num_steps']{shared}, or {STIFF_HINT}", {"budget": True})
+
+
+def _non_finite_state(message: str, backward: bool) -> tuple[str, dict]:
+    state = "the adjoint state" if backward else "the state"
+    return f"{state} became non-finite (nan or inf){_where(backward)}", {}
+
+
+def _where(backward: bool) -> str:
+    return " in the backward (adjoint) solve" if backward else ""
+
+
+# torchdiffeq 0.2.5's assertions that mean a solve could not finish (all three in rk_common.py,
+# RKAdaptiveStepsizeODESolver), as (a text in the message, its translation): the first found wins.
+# A torchdiffeq that rewords one would turn it into "rejected the request": each row is triggered for
+# real in tests/test_torchdiffeq_errors.py (forward) and tests/test_backsolve_errors.py (backward).
+TRANSLATIONS: tuple[tuple[str, Callable[[str, bool], tuple[str, dict]]], ...] = (
+    ("underflow", _underflow),  # 'underflow in dt {dt}'
+    ("max_num_steps", _step_budget),  # 'max_num_steps exceeded ({n_steps}>={max_num_steps})'
+    ("non-finite", _non_finite_state),  # 'non-finite values in state `y`: {y0}'
+)
+
+
 def raise_translated(error: AssertionError, method: str, t_reached: Optional[float], *,
                      backward: bool = False) -> NoReturn:
     """Raises the SolverError (or ValueError) for one of torchdiffeq's AssertionErrors.
 
-    An assertion that is not torchdiffeq's (the user's own, inside func) is raised unchanged.
+    An assertion that is not torchdiffeq's (the user's own, inside func) is raised unchanged;
+    one of torchdiffeq's that is not in TRANSLATIONS (its checks of the arguments) is a ValueError.
     ``backward``: the assertion came from odeint_adjoint's backward (adjoint) solve.
     """
     if not raised_inside(error, ("torchdiffeq",)):
         raise error
     message = str(error)
-    where = " in the backward (adjoint) solve" if backward else ""
-    if "underflow" in message:
-        raise SolverError(method, t_reached, f"step size underflow{where} ({message})",
-                          finite=_finite_step(message)) from error
-    if "max_num_steps" in message:
-        # odeint_adjoint's backward solve takes the forward's options, its budget included.
-        shared = " (the backward solve has the same budget)" if backward else ""
-        raise SolverError(method, t_reached,
-                          f"step budget exhausted{where} ({message}: torchdiffeq counts attempted steps per output "
-                          f"interval); raise options['max_num_steps']{shared}, or {STIFF_HINT}",
-                          budget=True) from error
-    if "non-finite" in message:
-        state = "the adjoint state" if backward else "the state"
-        raise SolverError(method, t_reached, f"{state} became non-finite (nan or inf){where}") from error
+    for pattern, translate in TRANSLATIONS:
+        if pattern in message:
+            cause, flags = translate(message, backward)
+            raise SolverError(method, t_reached, cause, **flags) from error
     raise ValueError(f"{method}: torchdiffeq rejected the request: {message}") from error
 
 
