@@ -213,3 +213,20 @@ def test_the_bound_block_is_the_block_to_the_bit_and_reports_a_diverged_state_as
         block.bound()(x)
     adaptive = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="dopri5")
     assert adaptive.bound() is adaptive  # only in-house fixed-grid methods are bound
+
+
+def test_the_bound_layers_are_their_forwards_to_the_bit():
+    """The speed layer (node_rl.fast_paths) changes no number: each ``bound()`` is its module's forward."""
+    from node_rl.latent_ode import LinearTanh, TimeDependentField
+
+    torch.manual_seed(0)
+    field, layer = TimeDependentField(4, 8), LinearTanh(5, 4)
+    block = LatentODEBlock(5, 3, latent_dim=4, hidden=8, method="rk4", steps=3)
+    x, h = torch.randn(6, 5), torch.randn(6, 4)
+    with torch.no_grad():
+        assert torch.equal(block.bound()(x), block(x))
+        for t in (torch.tensor(0.3), torch.rand(6, 1)):  # one time, or one per row
+            assert torch.equal(field.bound()(t, h), field(t, h))
+            assert torch.equal(field.bound()(t, h[None]), field(t, h[None]))  # not 2-d: the forward itself
+        assert torch.equal(layer.bound()(x), layer(x)) and torch.equal(layer.bound()(x[None]), layer(x[None]))
+        assert torch.equal(layer(x), layer[1](layer[0](x)))  # the functional ops are the children's
