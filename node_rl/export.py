@@ -60,9 +60,9 @@ class UnrolledBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.encoder(x)
-        times = iter(self.stage_times.unbind(0))
-        for plans in self.plans:
-            h = self.stepper.step(self.field, h, times, *plans)
+        times, stages = self.stage_times.unbind(0), self.stepper.stages
+        for step, plans in enumerate(self.plans):
+            h = self.stepper.step(self.field, h, times[step * stages:(step + 1) * stages], *plans)
         return self.decoder(h)
 
 

@@ -24,7 +24,7 @@ from .latent_checks import check_rows, check_sizes, solve_config
 from .latent_layers import LinearTanh, TimeDependentField
 from .latent_runtime import restore_runtime_state, time_span, without_runtime_state
 from .solvers import SolverError, SolveStats
-from .solvers.solve import run_final
+from .solvers.run import run_final
 from .solvers.validation import all_finite
 
 __all__ = ["LatentODEBlock", "LinearTanh", "TimeDependentField", "check_rows", "has_hooks"]

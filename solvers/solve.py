@@ -9,7 +9,7 @@ import torch
 from . import registry
 from .events import as_event, check_event_request, solve_with_event
 from .registry import SolveConfig
-from .run import run_checked, run_final  # noqa: F401 -- run_final: the block's entry, here since the start
+from .run import run_checked
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
 

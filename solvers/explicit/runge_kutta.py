@@ -142,21 +142,27 @@ class FixedGridRK:
 
     def _steps(self, func, y, n, grid, check_first, method):
         stage_times, later_stages, weights = grid
-        times = iter(stage_times)
+        stages = self.stages
         for step in range(n):
+            times = stage_times[step * stages:(step + 1) * stages]
             k0 = None
             if check_first and step == 0:
-                k0 = func(next(times), y)
+                k0 = func(times[0], y)
                 check_derivative(k0, y, method)
             y = self.step(func, y, times, later_stages, weights, k0)
         return y
 
     def step(self, func, y, times, later_stages, weights, k0=None):
-        """One step from ``y``: ``times`` yields the stages' times (the first one only when
-        ``k0``, the slope at ``y``, is not given); the plans come from ``scaled_plans``."""
-        k = [func(next(times), y) if k0 is None else k0]
-        for plan in later_stages:
-            k.append(func(next(times), _combine(y, k, plan)))
+        """One step of the tableau from ``y``, with ``h`` the step size and ``t`` its start::
+
+            k_0 = f(t_0, y),   k_i = f(t_i, y + sum_j h a_ij k_j),   y_next = y + sum_j h b_j k_j
+
+        ``times`` are the step's stage times ``t_i = t + c_i h``; ``later_stages`` (the rows of ``h a`` from
+        the second) and ``weights`` (``h b``) hold only the non-zero terms, as ``scaled_plans`` gives them.
+        ``k0`` is the slope at ``y`` when the caller has it already."""
+        k = [func(times[0], y) if k0 is None else k0]
+        for time, plan in zip(times[1:], later_stages):
+            k.append(func(time, _combine(y, k, plan)))
         return _combine(y, k, weights)
 
     def scaled_plans(self, h: float) -> tuple:

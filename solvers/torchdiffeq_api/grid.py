@@ -196,9 +196,9 @@ def integrate(request: GridRequest, plan_: Schedule):
     """The solution at every ``t``, torchdiffeq's layout (a tuple for a tuple state)."""
     stepper, func = request.stepper, request.func
     solution = [request.y0]
-    y0, times = request.y0, iter(plan_.stage_times)
-    for scaled, reached in zip(plan_.plans, plan_.outputs):
-        y1 = stepper.step(func, y0, times, *scaled)
+    y0, times, stages = request.y0, plan_.stage_times, stepper.stages
+    for step, (scaled, reached) in enumerate(zip(plan_.plans, plan_.outputs)):
+        y1 = stepper.step(func, y0, times[step * stages:(step + 1) * stages], *scaled)
         for where in reached:
             solution.append(y0 if where == "start" else y1 if where == "end" else y0 + where * (y1 - y0))
         y0 = y1
