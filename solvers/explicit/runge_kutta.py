@@ -118,15 +118,11 @@ class FixedGridRK:
 
     def _plan_and_stats(self, times, config):
         """Steps per interval and the (known in advance) statistics, kept per request."""
-        key = (tuple(times), config.step_size, config.options.get("steps"), config.options.get("max_steps"))
-        plan = self._plans.get(key)
-        if plan is None:
+        def plan():
             counts = budgeted_steps(times, config)
-            plan = counts, SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
-            if len(self._plans) >= 64:
-                self._plans.clear()
-            self._plans[key] = plan
-        return plan
+            return counts, SolveStats(nfe=self.stages * sum(counts), steps=sum(counts), rejected=0)
+        key = (tuple(times), config.step_size, config.options.get("steps"), config.options.get("max_steps"))
+        return _cached(self._plans, key, plan)
 
     def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
@@ -172,15 +168,9 @@ class FixedGridRK:
     def _grid(self, ta, tb, n, dtype, device):
         """Stage times and step-scaled coefficients of one interval, kept for the next solve
         of the same grid (a neural ODE solves the same one on every forward pass)."""
-        key = (ta, tb, n, dtype, device)
-        grid = self._grids.get(key)
-        if grid is None:
-            # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
-            grid = (_stage_times(ta, tb, n, self._nodes, dtype, device), *self.scaled_plans((tb - ta) / n))
-            if len(self._grids) >= 64:
-                self._grids.clear()
-            self._grids[key] = grid
-        return grid
+        # Row 0 of an explicit tableau is empty: the first stage is evaluated at y itself.
+        return _cached(self._grids, (ta, tb, n, dtype, device),
+                       lambda: (_stage_times(ta, tb, n, self._nodes, dtype, device), *self.scaled_plans((tb - ta) / n)))
 
     def _raise_non_finite(self, func, y, ta, tb, n, like, method):
         h = (tb - ta) / n
@@ -194,7 +184,21 @@ class FixedGridRK:
         raise SolverError(method, tb, "the state became non-finite (nan or inf)")
 
 
-@functools.lru_cache(maxsize=64)
+CACHE_SIZE = 64  # grids (and plans) kept per stepper: a neural ODE asks for the same one at every forward pass
+
+
+def _cached(cache: dict, key, make):
+    """``cache[key]``, made by ``make()`` on a miss. A full cache is emptied rather than evicted entry by entry:
+    the few keys a program uses come back at once, and a dict lookup is all a hit costs."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= CACHE_SIZE:
+            cache.clear()
+        value = cache[key] = make()
+    return value
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
 def _stage_times(ta: float, tb: float, n: int, nodes: tuple, dtype: torch.dtype, device: torch.device) -> tuple:
     """The time of every stage of every step, as 0-d tensors for ``func``.
 
