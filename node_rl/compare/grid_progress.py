@@ -16,6 +16,7 @@ from typing import Optional
 from ..ppo.checkpoint import is_json_number, read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.progress import clock_time
+from .worker import Ended
 
 OVERALL_EVERY_S = 60.0  # between overall lines when no event comes; events print one at once
 
@@ -77,12 +78,12 @@ class GridProgress:
 
     def ended(self, run, outcome) -> None:
         self.running.discard(run)
-        if outcome.status == "finished":
+        if outcome.status is Ended.FINISHED:
             self.done.add(run)
             self.steps[run], self.sps[run] = run.budget, _summary_numbers(run.folder)[1]
             shown = "-" if outcome.final_return is None else f"{outcome.final_return:.2f}"
             self.event(run, f"finished, return {shown}")
-        elif outcome.status == "failed":
+        elif outcome.status is Ended.FAILED:
             self.done.add(run)
             self.failed.add(run)
             self.event(run, f"failed: {outcome.reason}")

@@ -26,6 +26,7 @@ from ..ppo import BadRequest, PPOConfig
 from ..ppo.checkpoint import CHECKPOINT
 from ..ppo.checks import checked
 from ..ppo.envs import check_env_id
+from ..ppo.status import RunStatus
 from .models import folder_name, model_settings
 from .records import read_summary
 from .worker import RunTask
@@ -142,9 +143,10 @@ def folder_state(run: GridRun, log) -> FolderState:
                 else "it has no checkpoint, so it is trained again")
         log(f"{run.cell}: warning: {error}; {then}")
         return FolderState(Held.TO_TRAIN)
-    if summary["status"] == "finished" and (not run.budget_given or summary.get("planned_timesteps") == run.budget):
+    budget_met = not run.budget_given or summary.get("planned_timesteps") == run.budget
+    if summary["status"] == RunStatus.FINISHED and budget_met:
         return FolderState(Held.FINISHED)
-    if summary["status"] == "diverged":
+    if summary["status"] == RunStatus.DIVERGED:
         reason = summary.get("reason") if isinstance(summary.get("reason"), str) else "the run diverged"
         return FolderState(Held.FAILED, f"{reason} (delete {folder} to train it again)")
     return FolderState(Held.TO_TRAIN)

@@ -18,7 +18,7 @@ import threading
 
 from ..ppo.errors import BadRequest
 from .pools import WorkerDied
-from .worker import RunOutcome, RunTask, train_run
+from .worker import Ended, RunOutcome, RunTask, train_run
 
 ADDRESS_FORMS = "'auto' (the cluster this machine belongs to), 'local' (start one here) or HOST:PORT of a head node"
 EXTRA = "pip install 'node-rl[ray]'"
@@ -98,9 +98,9 @@ class RayPool:
             try:
                 result = ray.get(ref)
             except ray.exceptions.TaskCancelledError:
-                result = RunOutcome("interrupted")
+                result = RunOutcome(Ended.INTERRUPTED)
             except ray.exceptions.RayTaskError as error:  # the run raised: its own failure
-                result = RunOutcome("failed", _reason(error.cause if error.cause is not None else error))
+                result = RunOutcome(Ended.FAILED, _reason(error.cause if error.cause is not None else error))
             except ray.exceptions.RayError as error:  # its worker or node died
                 result = WorkerDied(f"its Ray worker died ({type(error).__name__}: {_reason(error)})")
             done.append((run, result))

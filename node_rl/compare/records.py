@@ -17,6 +17,7 @@ from ..ppo import provenance
 from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
 from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
+from ..ppo.status import RunStatus
 from .episode_record import episode_series
 from .models import model_of
 
@@ -155,7 +156,7 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
     # The table's aggregates make the environment: a module:EnvId imports only with the user's say-so.
     check_import_allowed(summary["env_id"], folder / "config.json")
     model = model_of(config)
-    if summary["status"] != "finished":
+    if summary["status"] != RunStatus.FINISHED:
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
     steps = summary["total_timesteps"]
     eval_return = _evaluation(folder, steps)["mean_return"] if evaluate else float("nan")

@@ -16,7 +16,7 @@ from ..ppo.interrupt import StopRequests
 from .plan import GridResult, Held, folder_state
 from .grid_progress import GridProgress
 from .pools import WorkerDied
-from .worker import WORKER_FILE, RunOutcome, checkpoint_step
+from .worker import WORKER_FILE, Ended, RunOutcome, checkpoint_step
 
 POLL_S = 1.0  # how long the loop waits for a run to end before it looks at the running runs' files
 
@@ -37,7 +37,7 @@ class Scheduler:
             if held is Held.TO_TRAIN:
                 pending.append((run, 1))
                 continue
-            self.outcomes[run] = RunOutcome(held.value, reason)
+            self.outcomes[run] = RunOutcome(Ended(held.value), reason)
             self.progress.already_done(run, reason)
         if pending:
             self.progress.overall()
@@ -51,14 +51,14 @@ class Scheduler:
                         self._ended(run, result, pending, stopping)
                     self._announce_starts()
                     self.progress.poll()
-                    interrupted = any(outcome.status == "interrupted" for outcome in self.outcomes.values())
+                    interrupted = any(outcome.status is Ended.INTERRUPTED for outcome in self.outcomes.values())
                     if (stop.requested or interrupted) and not stopping:
                         stopping = True
                         self.pool.stop()
         finally:
             self.pool.close()
-        finished = [run for run in self.runs if self.outcomes.get(run, RunOutcome("")).status == "finished"]
-        failed = {run: o.reason for run, o in self.outcomes.items() if o.status == "failed"}
+        finished = [run for run in self.runs if run in self.outcomes and self.outcomes[run].status is Ended.FINISHED]
+        failed = {run: o.reason for run, o in self.outcomes.items() if o.status is Ended.FAILED}
         return GridResult(finished, failed, interrupted=stopping)
 
     def _submit(self, run, attempt: int) -> None:
@@ -91,13 +91,13 @@ class Scheduler:
         self.announced.discard(run)
         if isinstance(result, WorkerDied):
             if stopping:  # killed while stopping (before it could checkpoint): the rerun resumes it
-                result = RunOutcome("interrupted")
+                result = RunOutcome(Ended.INTERRUPTED)
             elif attempt <= self.retries:
                 self.progress.retried(run, attempt, self.retries, result.reason)
                 pending.appendleft((run, attempt + 1))
                 return
             else:
-                result = RunOutcome("failed", f"{result.reason} ({attempt} times: --retries {self.retries} "
+                result = RunOutcome(Ended.FAILED, f"{result.reason} ({attempt} times: --retries {self.retries} "
                                               "used up)")
         self.outcomes[run] = result
         self.progress.ended(run, result)

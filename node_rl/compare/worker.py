@@ -14,6 +14,7 @@ import socket
 import time
 import uuid
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -22,6 +23,7 @@ import torch
 from ..ppo import BadRequest, PPOConfig, TrainingStopped, resumed_config, train
 from ..ppo.checkpoint import CHECKPOINT, is_json_int, load_checkpoint, write_json
 from ..ppo.run_folder import FolderInUse
+from ..ppo.status import RunStatus
 
 WORKER_FILE = "worker.json"  # who trains the run now: task, attempt, host and pid (the driver's "started" event)
 # A worker that died on a node that left keeps the folder's lock until its filesystem lease ends
@@ -53,9 +55,19 @@ class RunTask:
         return {**overrides, "total_timesteps": self.config.total_timesteps} if self.budget_given else overrides
 
 
+class Ended(str, Enum):
+    """How an attempt at a run ended (a str, so that it prints as its word)."""
+    FINISHED = "finished"
+    FAILED = "failed"  # for its own reason (a BadRequest, a diverged run): reported, never retried
+    INTERRUPTED = "interrupted"  # a stop request: it kept its last checkpoint, and the same command resumes it
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass(frozen=True)
 class RunOutcome:
-    status: str  # "finished", "failed" (its own reason: not retried) or "interrupted" (a stop request)
+    status: Ended
     reason: Optional[str] = None  # why it failed
     final_return: Optional[float] = None
     resumed: bool = False  # this attempt continued from a checkpoint
@@ -82,12 +94,12 @@ def train_run(task: RunTask) -> RunOutcome:
                     raise
                 time.sleep(1.0)
     except (BadRequest, TrainingStopped) as error:
-        return RunOutcome("failed", " ".join(str(error).split()), resumed=resumed)
+        return RunOutcome(Ended.FAILED, " ".join(str(error).split()), resumed=resumed)
     except KeyboardInterrupt:  # a second Ctrl-C, or a cancelled Ray task: the last checkpoint stays
-        return RunOutcome("interrupted", resumed=resumed)
-    if summary["status"] != "finished":
-        return RunOutcome("interrupted", resumed=resumed)
-    return RunOutcome("finished", final_return=summary["final_return"], resumed=resumed)
+        return RunOutcome(Ended.INTERRUPTED, resumed=resumed)
+    if summary["status"] != RunStatus.FINISHED:
+        return RunOutcome(Ended.INTERRUPTED, resumed=resumed)
+    return RunOutcome(Ended.FINISHED, final_return=summary["final_return"], resumed=resumed)
 
 
 def checkpoint_step(folder: Path) -> Optional[int]:

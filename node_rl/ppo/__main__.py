@@ -8,6 +8,7 @@ from ..dataclass_cli import build_parser, parse_given, write_error
 from .checks import resumed_config
 from .config import PRESETS, PPOConfig
 from .errors import BadRequest, TrainingStopped
+from .status import RunStatus
 from .trainer import train
 
 PROG = "python -m node_rl.ppo"
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     print(f"{summary['status']}: {summary['total_timesteps']:,} steps in {summary['elapsed_s']:.1f} s "
           f"({summary['sps']:,.0f} SPS); mean return of the last episodes {summary['final_return']:.2f}, "
           f"length {summary['final_ep_len']:.1f}; run folder {summary['run_dir']}")
-    return 130 if summary["status"] == "interrupted" else 0
+    return 130 if summary["status"] == RunStatus.INTERRUPTED else 0
 
 
 if __name__ == "__main__":

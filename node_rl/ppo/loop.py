@@ -24,6 +24,7 @@ from .errors import TrainingStopped
 from .interrupt import StopRequests
 from .progress import Progress
 from .session import TrainingSession
+from .status import RunStatus
 from .update import NonFiniteLoss, ppo_update
 
 
@@ -59,18 +60,18 @@ def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -
                 if last or stopping or session.iteration % config.checkpoint_every == 0:
                     session.checkpoint()
                 if stopping and not last:
-                    session.status = "interrupted"
+                    session.status = RunStatus.INTERRUPTED
                     break
             else:
-                session.status = "finished"
+                session.status = RunStatus.FINISHED
     except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
-        session.status = "interrupted"
+        session.status = RunStatus.INTERRUPTED
         raise
     except (NonFiniteLoss, NonFiniteData, SolverError) as error:
-        session.status = "diverged"
+        session.status = RunStatus.DIVERGED
         raise TrainingStopped(session.record_divergence(error)) from error
     except BaseException as error:
-        session.status, session.stop_reason = "failed", f"{type(error).__name__}: {error}"
+        session.status, session.stop_reason = RunStatus.FAILED, f"{type(error).__name__}: {error}"
         raise
     finally:
         session.folder.write_summary(session.final_summary())

@@ -28,6 +28,7 @@ from .normalization import ObservationNormalizer, RewardScaler
 from .provenance import PROVENANCE_FILE
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
+from .status import RunStatus
 from .update import loss_function
 
 
@@ -54,7 +55,7 @@ class TrainingSession:
         self.global_step = 0
         self.elapsed_before = 0.0  # training seconds of earlier sessions of this run
         self.ode_nfe = float("nan")
-        self.status = "running"
+        self.status = RunStatus.RUNNING
         self.stop_reason: Optional[str] = None  # why a diverged or failed run stopped (summary.json's "reason")
         self.resumes: list[int] = []  # the step each later session of this run resumed from (summary.json)
         # the steps from which a segment ran on another machine or versions than the one before (provenance.json)

@@ -22,6 +22,7 @@ from .config import PPOConfig
 from .errors import BadRequest, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
 from .session import TrainingSession
+from .status import RunStatus
 
 __all__ = ["BadRequest", "TrainingStopped", "make_optimizer", "train"]
 
@@ -79,7 +80,7 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
                 session.load_state_dict(state)
                 folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
         except NonFiniteData as error:  # the very first observation: nothing has been trained
-            session.status, session.stop_reason = "diverged", f"training could not start: {error}"
+            session.status, session.stop_reason = RunStatus.DIVERGED, f"training could not start: {error}"
             folder.write_summary(session.summary())
             raise TrainingStopped(session.stop_reason) from error
         if on_session is not None:
