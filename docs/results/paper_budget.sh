@@ -7,6 +7,7 @@
 #   bash docs/results/paper_budget.sh stop     # SIGINT: every run checkpoints after its current update
 #   bash docs/results/paper_budget.sh record   # add each run's episode-record chunk (commit these, not events)
 #   bash docs/results/paper_budget.sh status   # the grid's last progress lines
+#   bash docs/results/paper_budget.sh progress # each run's steps (from its checkpoint) and the grid's total
 #
 # start resumes what is there: finished runs are read, stopped ones resumed, from the same pinned commit.
 # The first start records the commit in results/paper-budget/pinned-commit and the venv's packages in
@@ -84,7 +85,23 @@ case "${1:-}" in
   status)
     grep -E "^grid:|: (started|resumed|finished|failed)" "$LOG" | tail -n 8
     ;;
+  progress)
+    python - "$OUT" <<'PY'
+import sys
+from pathlib import Path
+from node_rl.compare.worker import checkpoint_step
+
+out, budget, done = Path(sys.argv[1]), 14_999_552, 0  # 15M steps as whole updates of 2,048
+for env in ("Humanoid-v5", "HalfCheetah-v5"):
+    for model in ("ppo", "node-rk4"):
+        for seed in (1, 2, 3):
+            steps = checkpoint_step(out / env / model / f"seed-{seed}") or 0
+            done += steps
+            print(f"{env:<15} {model:<9} seed {seed}: {steps:>10,} of {budget:,} steps")
+print(f"grid: {done:,} of {12 * budget:,} steps ({100 * done / (12 * budget):.1f}%)")
+PY
+    ;;
   *)
-    sed -n 2,18p "$0"; exit 2
+    sed -n 2,19p "$0"; exit 2
     ;;
 esac
