@@ -5,13 +5,15 @@
     >>> solvers.info("rk4")          # what it is: order, adaptive, implicit, per_sample, ...
 
 The core is this folder: ``solve`` (the entry), ``registry``, ``validation``, ``stats``, ``errors``,
-``custom`` (``register``), ``events``, ``adjoint``, ``rowwise`` and ``diagnosis``. The methods live in
-families: ``explicit/`` (Runge-Kutta tableaux and their stepper), ``implicit/`` (Newton, Jacobians,
+``custom`` (``register``), ``events``, ``adjoint``, ``rowwise``, ``diagnosis`` and ``adaptive_methods`` (the
+in-house dopri5, bosh3 and tsit5, and what they leave to torchdiffeq). The methods live in
+families: ``explicit/`` (Runge-Kutta tableaux, the fixed-grid and adaptive steppers), ``implicit/`` (Newton, Jacobians,
 Krylov and the stiff methods), ``backends/`` (torchdiffeq, torchode, scipy) and ``torchdiffeq_api/``
 (``node_rl.odeint``). docs/architecture.md draws the layers. Nothing here imports the RL side of
 node_rl (an import-linter contract in pyproject.toml).
 """
 
+from . import adaptive_methods
 from . import registry as _registry
 from .backends import scipy_backend as _scipy_backend
 from .backends import torchdiffeq_backend as _torchdiffeq_backend
@@ -48,6 +50,10 @@ def _register_builtin_methods() -> None:
     for method in (_torchdiffeq_backend.methods() + _torchode_backend.methods() + _implicit_methods()
                    + _scipy_backend.methods()):
         _registry.add(method)
+    # The adaptive pairs, each with torchdiffeq's own method (if it has one) for what the stepper does not serve.
+    for name in adaptive_methods.PAIRS:
+        fallback = _registry.get(f"torchdiffeq:{name}") if f"torchdiffeq:{name}" in _registry.available() else None
+        _registry.add(adaptive_methods.in_house_method(name, fallback))
 
 
 def _implicit_methods() -> list:

@@ -39,8 +39,9 @@ def test_torchdiffeq_methods_equal_odeint_exactly(name, decreasing):
     assert torch.equal(got, want)
 
 
-@pytest.mark.parametrize("name", ["dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun"])
+@pytest.mark.parametrize("name", ["dopri8", "fehlberg2", "adaptive_heun"])
 def test_plain_names_are_the_torchdiffeq_methods(name):
+    # dopri5 and bosh3 are in-house (test_adaptive_rk.py compares them with torchdiffeq's).
     y0 = torch.tensor([1.0, 0.0])
     t = torch.linspace(0.0, 1.0, 3)
     assert torch.equal(node_rl.solve(_field, y0, t, name), torchdiffeq.odeint(_field, y0, t, method=name))
@@ -51,9 +52,9 @@ def test_torchdiffeq_options_pass_through():
     y0 = torch.tensor([1.0, 0.0], dtype=torch.float64)
     t = torch.linspace(0.0, 1.0, 3, dtype=torch.float64)
     options = {"first_step": 0.01, "max_step": 0.05}
-    got = node_rl.solve(_field, y0, t, "dopri5", rtol=1e-5, atol=1e-7, options=options)
+    got = node_rl.solve(_field, y0, t, "torchdiffeq:dopri5", rtol=1e-5, atol=1e-7, options=options)
     assert torch.equal(got, torchdiffeq.odeint(_field, y0, t, method="dopri5", rtol=1e-5, atol=1e-7, options=options))
-    _, stats = node_rl.solve(_field, y0, t, "dopri5", options=options, return_stats=True)
+    _, stats = node_rl.solve(_field, y0, t, "torchdiffeq:dopri5", options=options, return_stats=True)
     assert stats.steps >= 20  # max_step=0.05 over [0, 1]
 
 
@@ -67,7 +68,7 @@ def test_torchdiffeq_stats_count_evaluations_and_steps():
     y0 = torch.tensor([0.0], dtype=torch.float64)
     t = torch.tensor([0.0, 1.0], dtype=torch.float64)
     # A first step far too large forces rejections.
-    _, stats = node_rl.solve(counted, y0, t, "dopri5", rtol=1e-6, atol=1e-8, options={"first_step": 0.5},
+    _, stats = node_rl.solve(counted, y0, t, "torchdiffeq:dopri5", rtol=1e-6, atol=1e-8, options={"first_step": 0.5},
                              return_stats=True)
     assert stats.nfe == len(calls)
     assert stats.rejected >= 1 and stats.steps >= 1

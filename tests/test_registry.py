@@ -41,7 +41,8 @@ def test_info_of_the_main_families():
     assert [solvers.info(n).order for n in ("euler", "midpoint", "rk4")] == [1, 2, 4]
     assert all(solvers.info(n).backend == "node_rl" and not solvers.info(n).adaptive
                for n in ("euler", "midpoint", "rk4"))
-    assert solvers.info("dopri5").backend == "torchdiffeq" and solvers.info("dopri5").adaptive
+    assert all(solvers.info(n).backend == "node_rl" and solvers.info(n).adaptive for n in ("dopri5", "bosh3", "tsit5"))
+    assert all(solvers.info(n).backend == "torchdiffeq" for n in ("torchdiffeq:dopri5", "dopri8"))
     assert solvers.info("torchode:tsit5").per_sample and not solvers.info("dopri5").per_sample
 
 

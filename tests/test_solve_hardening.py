@@ -10,7 +10,7 @@ import torch
 
 import node_rl
 from node_rl import solvers
-from node_rl.solvers import SolverError
+from node_rl.solvers import SolverError, adaptive_methods
 from node_rl.solvers.backends import scipy_backend, torchdiffeq_backend, torchdiffeq_options, torchode_backend
 from node_rl.solvers.implicit import radau
 
@@ -28,6 +28,7 @@ STIFF_T = torch.linspace(0, 1, 3)
 # Where each backend reads the default of its budget option during a solve.
 DEFAULT_BUDGETS = {
     "torchdiffeq": (torchdiffeq_options, "DEFAULT_MAX_NUM_STEPS"),
+    "node_rl": (adaptive_methods, "DEFAULT_MAX_NUM_STEPS"),  # the in-house explicit pairs
     "torchode": (torchode_backend, "DEFAULT_MAX_STEPS"),
 }
 ADAPTIVE = [name for name in solvers.available() if solvers.info(name).adaptive]

@@ -26,7 +26,8 @@ def test_every_row_of_the_table_has_a_trigger_below():
 def test_a_step_size_underflow():
     # y' = y^2 blows up at t = 1: the step shrinks to nothing just past it.
     with pytest.raises(SolverError) as caught:
-        node_rl.solve(lambda t, y: y * y, torch.ones(1, dtype=F64), torch.tensor([0.0, 2.0], dtype=F64), "dopri5")
+        node_rl.solve(lambda t, y: y * y, torch.ones(1, dtype=F64), torch.tensor([0.0, 2.0], dtype=F64),
+                      "torchdiffeq:dopri5")
     error = caught.value
     assert re.fullmatch(r"step size underflow \(underflow in dt [0-9.e+-]+\)", error.cause), error.cause
     assert error.finite and not error.budget and error.t == pytest.approx(1.0, abs=1e-6)
@@ -35,7 +36,7 @@ def test_a_step_size_underflow():
 
 def test_a_step_budget_exhausted():
     with pytest.raises(SolverError) as caught:
-        node_rl.solve(lambda t, y: -y, torch.ones(1), torch.tensor([0.0, 100.0]), "dopri5",
+        node_rl.solve(lambda t, y: -y, torch.ones(1), torch.tensor([0.0, 100.0]), "torchdiffeq:dopri5",
                       options={"max_num_steps": 3})
     error = caught.value
     assert error.cause == ("step budget exhausted (max_num_steps exceeded (3>=3): torchdiffeq counts attempted steps "
@@ -48,7 +49,7 @@ def test_a_state_that_became_non_finite():
     # state is accepted, and torchdiffeq's check of the next step's state fails.
     with pytest.raises(SolverError) as caught:
         node_rl.solve(lambda t, y: torch.full_like(y, 1e308), torch.full((1,), 1e308, dtype=F64),
-                      torch.tensor([0.0, 10.0], dtype=F64), "dopri5")
+                      torch.tensor([0.0, 10.0], dtype=F64), "torchdiffeq:dopri5")
     error = caught.value
     assert error.cause == "the state became non-finite (nan or inf)"
     assert not error.finite and not error.budget and 0.0 < error.t < 10.0
@@ -69,4 +70,4 @@ def test_the_user_s_own_assertion_in_the_forward_solve_is_not_rewritten():
         return -y
 
     with pytest.raises(AssertionError, match="my model invariant broke"):
-        node_rl.solve(checked, torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "dopri5")
+        node_rl.solve(checked, torch.ones(1, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "torchdiffeq:dopri5")

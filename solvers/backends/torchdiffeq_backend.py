@@ -37,8 +37,9 @@ from .torchdiffeq_options import (_ADAMS_OPTIONS, _ADAPTIVE_OPTIONS, _EXPLICIT_A
                                   _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, _check_options, _kind,
                                   _torchdiffeq_kwargs)
 
-# Plain names that mean the torchdiffeq implementation (the design's list).
-PLAIN_NAMES = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+# Plain names that mean the torchdiffeq implementation. dopri5 and bosh3 are in-house
+# (explicit/adaptive_methods), with torchdiffeq's under their torchdiffeq: names.
+PLAIN_NAMES = ("dopri8", "fehlberg2", "adaptive_heun")
 
 
 def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):

@@ -1,0 +1,92 @@
+"""dopri5, bosh3 and tsit5 behind the registry: the in-house adaptive stepper (``explicit/adaptive_rk``), with
+torchdiffeq's options and defaults, and torchdiffeq itself for the requests the stepper does not serve.
+
+Served in-house: a real floating-point state (float32 or float64), times without a gradient, and the
+options ``norm``, ``first_step``, ``min_step``, ``max_step``, ``safety``, ``ifactor``, ``dfactor`` and
+``max_num_steps`` (attempted steps per output interval, default 100000 as for the torchdiffeq methods).
+dopri5 and bosh3 hand the rest to ``torchdiffeq:dopri5`` / ``torchdiffeq:bosh3`` unchanged: ``step_t``,
+``jump_t``, a time ``dtype`` other than float64, a complex state, gradients with respect to ``t``, and
+(until the in-house adjoint lands) ``adjoint="backsolve"``. tsit5 has no torchdiffeq counterpart and
+refuses what it cannot do.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .backends import torchdiffeq_options
+from .backends.torchdiffeq_options import _ADAPTIVE_OPTIONS, _check_options, _checked_norm
+from .registry import Method, MethodInfo, SolveConfig
+from .validation import refuse_dtypes
+from .explicit.adaptive_rk import AdaptiveRK
+from .explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
+from .explicit.step_control import StepControl
+
+# The budget the torchdiffeq methods have (torchdiffeq_options explains the figure).
+DEFAULT_MAX_NUM_STEPS = torchdiffeq_options.DEFAULT_MAX_NUM_STEPS
+IN_HOUSE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "safety", "ifactor", "dfactor", "max_num_steps")
+_STEPPED_AS_GIVEN = ("first_step", "min_step", "max_step", "safety", "ifactor", "dfactor", "max_num_steps")
+
+PAIRS = {"dopri5": (DOPRI5, "Dormand-Prince 5(4), torchdiffeq's rules and steps, run in-house"),
+         "bosh3": (BOSH3, "Bogacki-Shampine 3(2), torchdiffeq's rules and steps, run in-house"),
+         "tsit5": (TSIT5, "Tsitouras 5(4), with torchdiffeq's step-size rules, run in-house")}
+
+
+def control_of(config: SolveConfig) -> StepControl:
+    """The controller for a checked request: its tolerances and options, the step budget defaulted."""
+    options = config.options
+    settings = {key: options[key] for key in _STEPPED_AS_GIVEN if key in options}
+    settings.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
+    norm = _checked_norm(options["norm"], config.method) if "norm" in options else None
+    return StepControl(rtol=float(config.rtol), atol=float(config.atol), norm=norm, **settings)
+
+
+def served_in_house(y0: torch.Tensor, t: torch.Tensor, config: SolveConfig) -> bool:
+    """Whether the in-house stepper serves this request exactly as torchdiffeq's rules say."""
+    if y0.is_complex() or (t.requires_grad and torch.is_grad_enabled()):
+        return False
+    if isinstance(config.rtol, torch.Tensor) or isinstance(config.atol, torch.Tensor):
+        return False
+    options = config.options
+    return not ("step_t" in options or "jump_t" in options
+                or options.get("dtype", torch.float64) != torch.float64)
+
+
+def in_house_method(name: str, fallback: Method | None) -> Method:
+    """The registry Method of one pair; ``fallback`` (torchdiffeq's own) serves what the stepper does not."""
+    pair, description = PAIRS[name]
+    stepper = AdaptiveRK(pair)
+
+    def check(y0, config):
+        _check_options(config)
+        refuse_dtypes(config.method, y0, (torch.float16, torch.bfloat16),
+                      "its step-size control underflows in float16 and crawls in bfloat16, whose values cannot "
+                      "meet its tolerances")
+        if fallback is None:
+            refuse_dtypes(config.method, y0, ("complex",), "the in-house stepper has no complex arithmetic")
+
+    def solved(func, y0, t, config, keep_outputs):
+        check(y0, config)
+        return stepper.solve(func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
+                             method=config.method)
+
+    def integrate(func, y0, t, config):
+        if fallback is not None and not served_in_house(y0, t, config):
+            return fallback.integrate(func, y0, t, config)
+        outputs, stats = solved(func, y0, t, config, keep_outputs=True)
+        return torch.stack(outputs), stats
+
+    def final(func, y0, t, config):
+        if fallback is not None and not served_in_house(y0, t, config):
+            ys, stats = fallback.integrate(func, y0, t, config)
+            return ys[-1], stats
+        outputs, stats = solved(func, y0, t, config, keep_outputs=False)
+        return outputs[-1], stats
+
+    info = MethodInfo(
+        name=name, backend="node_rl", order=pair.tableau.order, adaptive=True,
+        options=_ADAPTIVE_OPTIONS if fallback is not None else IN_HOUSE_OPTIONS,
+        time_gradient_modes=fallback.info.time_gradient_modes if fallback is not None else (),
+        description=description, budget=("max_num_steps", DEFAULT_MAX_NUM_STEPS))
+    return Method(info=info, integrate=integrate, final=final,
+                  backsolve=fallback.backsolve if fallback is not None else None)

@@ -1,0 +1,180 @@
+"""The in-house adaptive explicit Runge-Kutta stepper: any FSAL embedded pair (``embedded_tableaux``),
+torchdiffeq's step-size control (``step_control``), dense output at the requested times.
+
+One step, with ``h`` signed (negative for a decreasing solve) and ``t_i = t0 + c_i h``::
+
+    k_0 = f(t0, y0)  (the last step's last stage: FSAL)
+    k_i = f(t_i, y0 + h sum_j a_ij k_j)                 i = 1 .. s-1; the last input is y1
+    err = h sum_i e_i k_i,  ratio = norm(err / (atol + rtol max(|y0|, |y1|)))
+
+The step is accepted when ``ratio <= 1``; the outputs it covers are
+``y0 + h sum_i w_i(theta) k_i`` (``y1`` itself at its end). Stages at ``c_i = 1`` are evaluated
+one float below the step's end (toward its start), as torchdiffeq does, so that a field with a
+jump there sees the side the step came from.
+
+Why this is written here rather than handed to torchdiffeq, which has the same rules: its step is
+about a hundred small tensor operations (tensor time arithmetic and comparisons, a stacked stage
+buffer, an interpolant fitted at every step, finiteness checks that sync); here each non-zero
+tableau coefficient costs one fused operation, the time arithmetic is on floats, the step's one
+sync is the error ratio, and the interpolant is built only for steps that hold an output.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..errors import SolverError
+from ..stats import SolveStats
+from ..validation import all_finite, check_derivative
+from .embedded_tableaux import EmbeddedTableau
+from .step_control import StepControl
+
+STIFF_HINT = "if the problem is stiff, an implicit method (radau5, kvaerno5, scipy:BDF) needs far fewer steps"
+
+
+class AdaptiveRK:
+    """Integrates with an FSAL embedded pair, torchdiffeq's controller and its dense output."""
+
+    def __init__(self, pair: EmbeddedTableau):
+        self.pair = pair
+        self.order = pair.order
+        self.stages = pair.stages
+        tableau = pair.tableau
+        self._nodes = tuple(float(c) for c in tableau.c)
+        self._stage_terms = [_terms(row) for row in tableau.a[1:]]  # row 0 is empty: k_0 is f(t0, y0)
+        self._error_terms = _terms(pair.error)
+        # Per stage with a non-zero interpolant: (stage, coefficients of theta**1 .. theta**P).
+        self._dense = [(i, tuple(float(w) for w in row)) for i, row in enumerate(pair.dense) if any(row)]
+
+    def solve(self, func, y0: torch.Tensor, times: list, control: StepControl, *, keep_outputs: bool = True,
+              method: str = "") -> tuple[list, SolveStats]:
+        """``y`` at every time in ``times`` (floats, strictly monotonic), or only at the last one.
+
+        Returns the list of states and the statistics. Raises SolverError for a step-size
+        underflow, a non-finite state or an exhausted budget.
+        """
+        dtype, device = y0.dtype, y0.device
+        if len(times) < 2:
+            return [y0], SolveStats(nfe=0, steps=0, rejected=0)
+        direction = 1.0 if times[-1] > times[0] else -1.0
+        clock = _Clock(dtype, self._nodes[1:])
+        t0 = times[0]
+        start = torch.tensor(t0, dtype=dtype, device=device)
+        f0 = func(start, y0)
+        check_derivative(f0, y0, method)
+        if not all_finite(f0):
+            raise SolverError(method, t0, "the derivative at the initial state is nan or inf")
+        nfe = 1
+        if control.first_step is None:
+            dt = clock.rounded(control.initial_step(func, start, y0, f0, self.order, direction))
+            nfe += 1
+        else:
+            dt = control.first_step
+        outputs = [y0] if keep_outputs else []
+        y, index, attempts, accepted, rejected = y0, 1, 0, 0, 0
+        last = len(times)
+        while index < last:
+            dt = control.clamp(dt)
+            if attempts >= control.max_num_steps:
+                raise SolverError(method, t0, f"step budget exhausted: {control.max_num_steps} attempted steps "
+                                  f"toward the output at t={times[index]:.10g}; raise options['max_num_steps'], "
+                                  f"or {STIFF_HINT}", budget=True)
+            h = direction * dt
+            t1 = t0 + h
+            if t1 == t0:
+                raise SolverError(method, t0, f"step size underflow (dt={dt:.3g}); {STIFF_HINT}", finite=True)
+            k = self._stages(func, y, f0, h, clock.stage_times(t0, h, t1))
+            y1 = k.pop()  # the last stage's input: FSAL
+            ratio = self._error_ratio(k, h, y, y1, control)
+            attempts += 1
+            if math.isnan(ratio):
+                raise _non_finite(method, t0, t1)
+            if ratio <= 1 or dt <= control.min_step:
+                accepted += 1
+                # An overflowing state can pass the error test (inf / inf scale = nan, but a derivative that does
+                # not depend on y gives a zero error): one check per step that holds an output catches it.
+                if (times[index] - t1) * direction <= 0 and not all_finite(y1):
+                    raise _non_finite(method, t0, t1)
+                while index < last and (times[index] - t1) * direction <= 0:
+                    if keep_outputs or index == last - 1:
+                        at = times[index]
+                        outputs.append(y1 if at == t1 else self._dense_output(y, k, h, (at - t0) / h))
+                    index += 1
+                    attempts = 0
+                y, f0, t0 = y1, k[-1], t1
+            else:
+                rejected += 1
+            dt = control.next_step(dt, ratio, self.order)
+        nfe += (accepted + rejected) * (self.stages - 1)
+        return outputs, SolveStats(nfe=nfe, steps=accepted, rejected=rejected)
+
+    def _stages(self, func, y, f0, h: float, stage_times: list) -> list:
+        """``[k_0, ..., k_{s-1}, y1]`` of one step."""
+        times = torch.tensor(stage_times, dtype=y.dtype, device=y.device).unbind(0)
+        k = [f0]
+        y_stage = y
+        for time, (j, coef, rest) in zip(times, self._stage_terms):
+            y_stage = y.add(k[j], alpha=coef * h)
+            for j, coef in rest:
+                y_stage.add_(k[j], alpha=coef * h)
+            k.append(func(time, y_stage))
+        k.append(y_stage)
+        return k
+
+    def _error_ratio(self, k: list, h: float, y0, y1, control: StepControl) -> float:
+        with torch.no_grad():  # the controller's input only: no graph
+            j, coef, rest = self._error_terms
+            error = k[j].mul(coef * h)
+            for j, coef in rest:
+                error.add_(k[j], alpha=coef * h)
+            return control.error_ratio(error, y0, y1)
+
+    def _dense_output(self, y0, k: list, h: float, theta: float) -> torch.Tensor:
+        """``y0 + h sum_i w_i(theta) k_i`` inside the step just accepted."""
+        out = y0
+        for i, powers in self._dense:
+            weight, power = 0.0, 1.0
+            for coef in powers:
+                power *= theta
+                weight += coef * power
+            out = out.add(k[i], alpha=h * weight) if out is y0 else out.add_(k[i], alpha=h * weight)
+        return out
+
+
+def _non_finite(method: str, t0: float, t1: float) -> SolverError:
+    return SolverError(method, t0, f"the state became non-finite (nan or inf) in the step from t={t0:.10g} "
+                       f"to t={t1:.10g}")
+
+
+def _terms(weights) -> tuple:
+    """``(first index, first weight, [(index, weight), ...])`` of the non-zero weights, as floats."""
+    (j, coef), *rest = [(j, float(w)) for j, w in enumerate(weights) if w != 0]
+    return j, coef, rest
+
+
+class _Clock:
+    """The stage times of a step, computed as torchdiffeq computes them, so that a time-dependent field
+    sees the same times: in the state's dtype (``t0 + c h`` rounded at each operation, for float32), and
+    one float below the step's end for the stages at ``c = 1`` (torchdiffeq's ``Perturb.PREV``)."""
+
+    def __init__(self, dtype: torch.dtype, nodes: tuple):
+        self.nodes = nodes
+        self.scalar = {torch.float32: np.float32, torch.float16: np.float16}.get(dtype)
+        if self.scalar is not None:
+            self.nodes_in_dtype = tuple(self.scalar(c) for c in nodes)
+
+    def rounded(self, value: float) -> float:
+        """``value`` as the state's dtype holds it (torchdiffeq's first step is computed in that dtype)."""
+        return value if self.scalar is None else float(self.scalar(value))
+
+    def stage_times(self, t0: float, h: float, t1: float) -> list:
+        """``t_i = t0 + c_i h`` for the stages after the first; ``t1`` is ``t0 + h`` in float64."""
+        if self.scalar is None:  # float64 (and bfloat16, which numpy lacks: computed in float64, no nudge)
+            end = math.nextafter(t1, t0)
+            return [end if c == 1.0 else t0 + c * h for c in self.nodes]
+        t0_, h_ = self.scalar(t0), self.scalar(h)
+        end = float(np.nextafter(self.scalar(t1), t0_))
+        return [end if c == 1.0 else float(t0_ + c_ * h_) for c, c_ in zip(self.nodes, self.nodes_in_dtype)]
