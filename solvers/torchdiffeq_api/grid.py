@@ -20,17 +20,16 @@ from dataclasses import dataclass
 from typing import Callable, Optional
 
 import torch
-from torchdiffeq._impl.misc import _all_adjoint_callback_names, _all_callback_names
 
 from ..explicit.runge_kutta import FixedGridRK
 from ..explicit.tableaux import EULER, HEUN2, HEUN3, MIDPOINT, RK4_THREE_EIGHTHS
+from .plain_request import as_odeint_returns, flattened, plain_call
 
 # torchdiffeq's fixed-grid method names and the tableaux that step as they do.
 STEPPERS = {name: FixedGridRK(tableau) for name, tableau in
             (("euler", EULER), ("midpoint", MIDPOINT), ("rk4", RK4_THREE_EIGHTHS),
              ("heun2", HEUN2), ("heun3", HEUN3))}
 SERVED_OPTIONS = ("step_size", "grid_constructor", "interp", "perturb")
-_CALLBACKS = tuple(_all_callback_names) + tuple(_all_adjoint_callback_names)
 
 
 @dataclass
@@ -50,23 +49,10 @@ def plan(func, y0, t, method, options, event_fn) -> Optional[GridRequest]:
     """The request if the in-house stepper can serve it exactly, else None (torchdiffeq serves it)."""
     if event_fn is not None or method not in STEPPERS or not _plain_options(options):
         return None
-    if any(hasattr(func, name) for name in _CALLBACKS):
+    if not plain_call(func, y0, t, complex_ok=True):
         return None
-    if not (isinstance(t, torch.Tensor) and t.dim() == 1 and t.is_floating_point() and not t.requires_grad):
-        return None
-    states = y0 if isinstance(y0, tuple) else (y0,)
-    if not states or not all(isinstance(s, torch.Tensor) and (s.is_floating_point() or s.is_complex())
-                             and s.device == t.device for s in states):
-        return None
-    if len(t) > 1:
-        steps = t[1:] - t[:-1]
-        if not (bool((steps > 0).all()) or bool((steps < 0).all())):
-            return None  # torchdiffeq's own assertion names the problem
     options = options or {}
-    shapes = None
-    if isinstance(y0, tuple):
-        shapes = [s.shape for s in y0]
-        func, y0 = _flat_func(func, shapes), torch.cat([s.reshape(-1) for s in y0])
+    func, y0, shapes = flattened(func, y0)
     return GridRequest(STEPPERS[method], func, y0, t, shapes, options.get("step_size"),
                        options.get("grid_constructor"))
 
@@ -80,22 +66,6 @@ def _plain_options(options) -> bool:
         return False
     # Both at once is torchdiffeq's ValueError.
     return options.get("step_size") is None or options.get("grid_constructor") is None
-
-
-def _flat_func(func, shapes):
-    """``func`` on torchdiffeq's flat state: the tuple is split, and the slopes joined again."""
-    def flat(t, y):
-        return torch.cat([slope.reshape(-1) for slope in func(t, _split(y, (), shapes))])
-    return flat
-
-
-def _split(flat: torch.Tensor, leading: tuple, shapes) -> tuple:
-    out, start = [], 0
-    for shape in shapes:
-        end = start + shape.numel()
-        out.append(flat[..., start:end].view((*leading, *shape)))
-        start = end
-    return tuple(out)
 
 
 def time_grid(request: GridRequest) -> Optional[torch.Tensor]:
@@ -202,5 +172,4 @@ def integrate(request: GridRequest, plan_: Schedule):
         for where in reached:
             solution.append(y0 if where == "start" else y1 if where == "end" else y0 + where * (y1 - y0))
         y0 = y1
-    ys = torch.stack(solution)
-    return ys if request.shapes is None else _split(ys, (len(request.t),), request.shapes)
+    return as_odeint_returns(torch.stack(solution), request.t, request.shapes)

@@ -1,10 +1,11 @@
 """``odeint``, ``odeint_adjoint`` and ``odeint_event``: torchdiffeq 0.2.5's API, a one-line switch.
 
-The signatures, defaults, method names and results are torchdiffeq's. Where the
-in-house stepper gives the same result, it serves the call: the fixed-grid methods
-(``euler``, ``midpoint``, ``rk4`` as torchdiffeq's 3/8 rule, ``heun2``, ``heun3``) on
-their grid, with ``step_size`` or ``grid_constructor`` (see ``grid``).
-Every other call (adaptive methods, adjoints, events, perturbed or cubic grids, scipy)
+The signatures, defaults, method names and results are torchdiffeq's. Where an in-house
+stepper gives the same result, it serves the call: the fixed-grid methods (``euler``,
+``midpoint``, ``rk4`` as torchdiffeq's 3/8 rule, ``heun2``, ``heun3``) on their grid, with
+``step_size`` or ``grid_constructor`` (see ``grid``), and the adaptive ``dopri5`` (the default),
+``bosh3`` and ``tsit5`` with torchdiffeq's steps (see ``adaptive``).
+Every other call (other methods, adjoints, events, perturbed or cubic grids, scipy)
 goes to torchdiffeq itself, unchanged, so its semantics and its errors are kept
 exactly. ``node_rl.solve`` is the library's own API and is unaffected.
 """
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 import torchdiffeq
 
-from . import grid
+from . import adaptive, grid
 
 
 def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
@@ -28,6 +29,9 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
         schedule = grid.schedule(request)
         if schedule is not None:
             return grid.integrate(request, schedule)
+    adaptive_request = adaptive.plan(func, y0, t, rtol, atol, method, options, event_fn)
+    if adaptive_request is not None:
+        return adaptive.integrate(adaptive_request)
     return torchdiffeq.odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn)
 
 

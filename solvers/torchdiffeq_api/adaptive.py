@@ -1,0 +1,106 @@
+"""torchdiffeq's dopri5 and bosh3 (and tsit5, which torchdiffeq 0.2.5 lacks) run by the in-house
+adaptive stepper, for ``node_rl.odeint``.
+
+The stepper follows torchdiffeq's step-size rules (``explicit/step_control``), so a served call takes
+torchdiffeq's steps; its arithmetic is what makes it faster (``explicit/adaptive_rk``). A tuple state
+is joined into one tensor as torchdiffeq joins it, with torchdiffeq's default norm for it (the
+largest of the parts' RMS norms) or the user's ``norm`` given the tuple.
+
+``plan`` serves a call only when every option is one the stepper has, with a value torchdiffeq
+would work with; anything else (``step_t``, ``jump_t``, a time ``dtype``, tensor or tuple
+tolerances, a complex state, events, callbacks, gradients through ``t``) goes to torchdiffeq.
+A failure of a served solve is torchdiffeq's kind of failure, an AssertionError, carrying our
+message (``SolverError``'s) as its cause.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+
+from ..errors import SolverError
+from ..explicit.adaptive_rk import AdaptiveRK
+from ..explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
+from ..explicit.step_control import StepControl
+from .plain_request import as_odeint_returns, flattened, plain_call, split
+
+STEPPERS = {"dopri5": AdaptiveRK(DOPRI5), "bosh3": AdaptiveRK(BOSH3), "tsit5": AdaptiveRK(TSIT5)}
+_POSITIVE = ("first_step", "max_step", "safety", "ifactor", "dfactor")
+SERVED_OPTIONS = ("norm", "min_step", "max_num_steps", "dtype") + _POSITIVE
+
+
+@dataclass
+class AdaptiveRequest:
+    """A plain adaptive odeint call, flattened as torchdiffeq flattens it."""
+
+    stepper: AdaptiveRK
+    method: str
+    func: Callable
+    y0: torch.Tensor
+    t: torch.Tensor
+    shapes: Optional[list]
+    control: StepControl
+
+
+def plan(func, y0, t, rtol, atol, method, options, event_fn) -> Optional[AdaptiveRequest]:
+    """The request if the in-house stepper serves it, else None (torchdiffeq serves it)."""
+    method = "dopri5" if method is None else method  # torchdiffeq's default
+    if event_fn is not None or method not in STEPPERS or not plain_call(func, y0, t, complex_ok=False):
+        return None
+    if len(t) < 2 or not (_number(rtol) and _number(atol) and rtol >= 0 and atol >= 0 and rtol + atol > 0):
+        return None
+    options = dict(options or {})
+    if not _served_options(options):
+        return None
+    states = y0 if isinstance(y0, tuple) else (y0,)
+    if len({s.dtype for s in states}) != 1 or states[0].dtype not in (torch.float32, torch.float64):
+        return None
+    func, flat_y0, shapes = flattened(func, y0)
+    norm = options.pop("norm", None)
+    if shapes is not None:
+        norm = _tuple_norm(norm, shapes)
+    options.pop("dtype", None)
+    control = StepControl(rtol=float(rtol), atol=float(atol), norm=norm, **options)
+    return AdaptiveRequest(STEPPERS[method], method, func, flat_y0, t, shapes, control)
+
+
+def integrate(request: AdaptiveRequest):
+    """The solution at every ``t``, in torchdiffeq's layout."""
+    try:
+        outputs, _ = request.stepper.solve(request.func, request.y0, request.t.tolist(), request.control,
+                                           method=request.method)
+    except SolverError as error:
+        raise AssertionError(str(error)) from error
+    return as_odeint_returns(torch.stack(outputs), request.t, request.shapes)
+
+
+def _served_options(options: dict) -> bool:
+    if any(key not in SERVED_OPTIONS for key in options):
+        return False
+    if options.get("dtype", torch.float64) is not torch.float64:
+        return False
+    if "norm" in options and not callable(options["norm"]):
+        return False
+    if any(key in options and not (_number(options[key]) and options[key] > 0) for key in _POSITIVE):
+        return False
+    if "min_step" in options and not (_number(options["min_step"]) and options["min_step"] >= 0):
+        return False
+    steps = options.get("max_num_steps", 1)
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        return False
+    # Values torchdiffeq runs with but that never end or never shrink: left to torchdiffeq as they are.
+    return options.get("safety", 0.9) < 1 and options.get("dfactor", 0.2) < 1 and options.get("ifactor", 10.0) > 1
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _tuple_norm(norm, shapes):
+    """torchdiffeq's norm of a tuple state: the user's, given the tuple, or the largest RMS of the parts."""
+    if norm is None:
+        return lambda flat: max(part.abs().pow(2).mean().sqrt() for part in split(flat, (), shapes))
+    return lambda flat: norm(split(flat, (), shapes))
