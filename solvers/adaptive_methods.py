@@ -5,19 +5,23 @@ Served in-house: a real floating-point state (float32 or float64), times without
 options ``norm``, ``first_step``, ``min_step``, ``max_step``, ``safety``, ``ifactor``, ``dfactor`` and
 ``max_num_steps`` (attempted steps per output interval, default 100000 as for the torchdiffeq methods).
 dopri5 and bosh3 hand the rest to ``torchdiffeq:dopri5`` / ``torchdiffeq:bosh3`` unchanged: ``step_t``,
-``jump_t``, a time ``dtype`` other than float64, a complex state, gradients with respect to ``t``, and
-(until the in-house adjoint lands) ``adjoint="backsolve"``. tsit5 has no torchdiffeq counterpart and
-refuses what it cannot do.
+``jump_t``, a time ``dtype`` other than float64, a complex state and gradients with respect to ``t``.
+tsit5 has no torchdiffeq counterpart and refuses what it cannot do. ``adjoint="backsolve"`` is the
+in-house adjoint (``explicit/adaptive_adjoint``), with torchdiffeq's default adjoint norm.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import torch
 
 from .backends import torchdiffeq_options
 from .backends.torchdiffeq_options import _ADAPTIVE_OPTIONS, _check_options, _checked_norm
 from .registry import Method, MethodInfo, SolveConfig
-from .validation import refuse_dtypes
+from .validation import check_adjoint_tolerance, refuse_dtypes
+from .explicit.adaptive_adjoint import AdjointSolve, adjoint_norm
+from .explicit.adaptive_adjoint import backsolve as adaptive_backsolve
 from .explicit.adaptive_rk import AdaptiveRK
 from .explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from .explicit.step_control import StepControl
@@ -83,10 +87,19 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
         outputs, stats = solved(func, y0, t, config, keep_outputs=False)
         return outputs[-1], stats
 
+    def backsolve(func, y0, t, config, params):
+        if fallback is not None and not served_in_house(y0, t, config):
+            return fallback.backsolve(func, y0, t, config, params)
+        check(y0, config)
+        check_adjoint_tolerance(config)
+        control = control_of(config)
+        norm = adjoint_norm(control.norm, y0.numel(), params, None)
+        solve = AdjointSolve(stepper, control, stepper, replace(control, norm=norm), config.method)
+        return adaptive_backsolve(solve, func, y0, t.tolist(), params)
+
     info = MethodInfo(
         name=name, backend="node_rl", order=pair.tableau.order, adaptive=True,
         options=_ADAPTIVE_OPTIONS if fallback is not None else IN_HOUSE_OPTIONS,
         time_gradient_modes=fallback.info.time_gradient_modes if fallback is not None else (),
         description=description, budget=("max_num_steps", DEFAULT_MAX_NUM_STEPS))
-    return Method(info=info, integrate=integrate, final=final,
-                  backsolve=fallback.backsolve if fallback is not None else None)
+    return Method(info=info, integrate=integrate, final=final, backsolve=backsolve)

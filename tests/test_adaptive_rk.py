@@ -190,3 +190,22 @@ def test_failures_are_solver_errors_that_say_what_happened(name):
 def test_the_registry_says_which_are_in_house():
     assert all(solvers.info(name).backend == "node_rl" for name in PAIRS)
     assert solvers.info("dopri5").options == solvers.info("torchdiffeq:dopri5").options
+
+
+@pytest.mark.parametrize("name", PAIRS)
+def test_solve_s_backsolve_is_in_house_and_matches_the_other_gradient_modes(name):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2)).double()
+    field = lambda t, y: net(y)  # noqa: E731
+    y0 = torch.randn(3, 2, dtype=F64, requires_grad=True)
+    times = torch.linspace(0, 2, 4, dtype=F64)
+    grads = {}
+    for method, adjoint in ((name, None), (name, "backsolve"), ("torchdiffeq:dopri5", "backsolve")):
+        ys = node_rl.solve(field, y0, times, method, adjoint=adjoint, adjoint_params=tuple(net.parameters()),
+                           rtol=1e-8, atol=1e-10)
+        grads[method, adjoint] = torch.autograd.grad(ys.square().sum(), (y0, *net.parameters()))
+    for a, b in zip(grads[name, "backsolve"], grads[name, None]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    if name == "dopri5":  # torchdiffeq's odeint_adjoint, step for step
+        for a, b in zip(grads[name, "backsolve"], grads["torchdiffeq:dopri5", "backsolve"]):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)

@@ -130,3 +130,91 @@ def test_a_failed_served_solve_is_an_assertion_error_as_in_torchdiffeq():
     assert isinstance(caught.value.__cause__, node_rl.solvers.SolverError)
     with pytest.raises(AssertionError, match="max_num_steps exceeded"):
         torchdiffeq.odeint(lambda t, y: -y, torch.ones(1), torch.tensor([0.0, 100.0]), options={"max_num_steps": 3})
+
+
+class Spiral(torch.nn.Module):
+    """torchdiffeq's ode_demo field: f(y) = MLP(y**3)."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(1)
+        self.net = torch.nn.Sequential(torch.nn.Linear(2, 50), torch.nn.Tanh(), torch.nn.Linear(50, 2)).double()
+        self.calls = 0
+
+    def forward(self, t, y):
+        self.calls += 1
+        return self.net(y ** 3)
+
+
+def _adjoint_gradients(odeint_adjoint, module, y0, t, **kwargs):
+    module.zero_grad()
+    y0 = y0.detach().clone().requires_grad_(True)
+    module.calls = 0
+    odeint_adjoint(module, y0, t, rtol=1e-7, atol=1e-9, **kwargs).square().sum().backward()
+    return torch.cat([y0.grad.reshape(-1)] + [p.grad.reshape(-1) for p in module.parameters()]), module.calls
+
+
+ADJOINT_CASES = {
+    "defaults": {},
+    "seminorm": {"adjoint_options": {"norm": "seminorm"}},
+    "adjoint tolerances": {"adjoint_rtol": 1e-5, "adjoint_atol": 1e-7},
+    "bosh3 backward": {"adjoint_method": "bosh3"},
+    "a callable adjoint norm": {"adjoint_options": {"norm": lambda parts: max(p.abs().max() for p in parts)}},
+    "bosh3 both ways": {"method": "bosh3"},
+}
+
+
+@pytest.mark.parametrize("kwargs", ADJOINT_CASES.values(), ids=ADJOINT_CASES.keys())
+def test_odeint_adjoint_is_served_in_house_with_torchdiffeq_s_gradients(monkeypatch, kwargs):
+    module, t = Spiral(), torch.linspace(0, 1.5, 10, dtype=F64)
+    y0 = torch.tensor([[2.0, 0.0]], dtype=F64)
+    want, their_calls = _adjoint_gradients(torchdiffeq.odeint_adjoint, module, y0, t, **kwargs)
+    monkeypatch.setattr(torchdiffeq, "odeint_adjoint", None)  # would fail if reached
+    monkeypatch.setattr(torchdiffeq, "odeint", None)
+    got, our_calls = _adjoint_gradients(node_rl.odeint_adjoint, module, y0, t, **kwargs)
+    assert our_calls == their_calls  # the same steps forward and backward
+    if "bosh3" not in (kwargs.get("method"), kwargs.get("adjoint_method")):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+    else:  # bosh3's outputs inside a step come from a better interpolant: no further from the true gradient
+        monkeypatch.undo()
+        exact, _ = _adjoint_gradients(torchdiffeq.odeint_adjoint, module, y0, t, method="dopri8", adjoint_rtol=1e-12,
+                                      adjoint_atol=1e-12)
+        assert float((got - exact).abs().max()) <= float((want - exact).abs().max())
+
+
+def test_the_seminorm_takes_fewer_backward_steps():
+    module, t = Spiral(), torch.linspace(0, 1.5, 10, dtype=F64)
+    y0 = torch.tensor([[2.0, 0.0]], dtype=F64)
+    _, full = _adjoint_gradients(node_rl.odeint_adjoint, module, y0, t)
+    _, semi = _adjoint_gradients(node_rl.odeint_adjoint, module, y0, t, adjoint_options={"norm": "seminorm"})
+    assert semi < full
+
+
+def test_odeint_adjoint_of_a_tuple_state_with_explicit_adjoint_params():
+    weight = torch.tensor([[0.0, 1.0], [-1.0, -0.2]], dtype=F64, requires_grad=True)
+
+    def rotate(t, state):
+        x, v = state
+        return torch.tanh(v @ weight), -x
+
+    state = (torch.ones(2, dtype=F64, requires_grad=True), torch.zeros(2, dtype=F64, requires_grad=True))
+    t = torch.linspace(0, 2, 5, dtype=F64)
+    grads = []
+    for odeint_adjoint in (torchdiffeq.odeint_adjoint, node_rl.odeint_adjoint):
+        out = odeint_adjoint(rotate, state, t, adjoint_params=(weight,))
+        grads.append(torch.autograd.grad(sum(part.square().sum() for part in out), (*state, weight)))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_odeint_adjoint_leaves_to_torchdiffeq_what_it_does_not_serve(monkeypatch):
+    module = Spiral()
+    called = []
+    real = torchdiffeq.odeint_adjoint
+    monkeypatch.setattr(torchdiffeq, "odeint_adjoint", lambda *a, **k: (called.append(k), real(*a, **k))[1])
+    y0, t = torch.tensor([[2.0, 0.0]], dtype=F64), torch.linspace(0, 1.5, 4, dtype=F64)
+    node_rl.odeint_adjoint(module, y0, t, adjoint_method="rk4", adjoint_options={"step_size": 0.1})
+    node_rl.odeint_adjoint(module, y0, t.clone().requires_grad_(True))
+    assert len(called) == 2
+    with pytest.raises(ValueError, match="func must be an instance of nn.Module"):
+        node_rl.odeint_adjoint(lambda t, y: -y, y0, t)

@@ -16,12 +16,13 @@ message (``SolverError``'s) as its cause.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
 import torch
 
 from ..errors import SolverError
+from ..explicit.adaptive_adjoint import AdjointSolve, adjoint_norm, backsolve
 from ..explicit.adaptive_rk import AdaptiveRK
 from ..explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from ..explicit.step_control import StepControl
@@ -75,6 +76,50 @@ def integrate(request: AdaptiveRequest):
     except SolverError as error:
         raise AssertionError(str(error)) from error
     return as_odeint_returns(torch.stack(outputs), request.t, request.shapes)
+
+
+def plan_adjoint(func, y0, t, rtol, atol, method, options, event_fn, adjoint_rtol, adjoint_atol, adjoint_method,
+                 adjoint_options, adjoint_params) -> Optional[tuple]:
+    """``(request, AdjointSolve, params)`` if the in-house stepper serves this ``odeint_adjoint`` call both ways,
+    else None. torchdiffeq's defaults: the adjoint takes the forward tolerances and method, and the forward
+    options without ``norm``; its norm is torchdiffeq's default adjoint norm, the seminorm or the user's."""
+    forward = plan(func, y0, t, rtol, atol, method, options, event_fn)
+    if forward is None or (adjoint_params is None and not isinstance(func, torch.nn.Module)):
+        return None  # torchdiffeq serves it, or says what is wrong
+    method = "dopri5" if method is None else method
+    adjoint_method = method if adjoint_method is None else adjoint_method
+    if adjoint_method != method and options is not None and adjoint_options is None:
+        return None  # torchdiffeq's ValueError: adjoint_options cannot be inferred
+    adjoint_rtol = rtol if adjoint_rtol is None else adjoint_rtol
+    adjoint_atol = atol if adjoint_atol is None else adjoint_atol
+    if adjoint_options is None:
+        adjoint_options = {k: v for k, v in (options or {}).items() if k != "norm"}
+    adjoint_options = dict(adjoint_options)
+    user_norm = adjoint_options.pop("norm", None)
+    backward = plan(func, y0, t, adjoint_rtol, adjoint_atol, adjoint_method, adjoint_options, None)
+    if backward is None or not (user_norm in (None, "seminorm") or callable(user_norm)):
+        return None
+    params = tuple(adjoint_params) if adjoint_params is not None else tuple(func.parameters())
+    wanted = tuple(p for p in params if p.requires_grad)
+    if len(wanted) != len(params) and callable(user_norm):
+        return None  # torchdiffeq warns that the norm sees fewer tensors
+    if any(p.dtype != forward.y0.dtype or p.is_complex() for p in wanted):
+        return None
+    n = forward.y0.numel()
+    split_state = None if forward.shapes is None else (lambda flat: split(flat, (), forward.shapes))
+    norm = adjoint_norm(forward.control.norm, n, wanted, user_norm, split_state=split_state)
+    solve = AdjointSolve(forward.stepper, forward.control, backward.stepper, replace(backward.control, norm=norm),
+                         method)
+    return forward, solve, wanted
+
+
+def integrate_adjoint(request: AdaptiveRequest, solve: AdjointSolve, params: tuple):
+    """``odeint_adjoint``'s solution at every ``t``, in torchdiffeq's layout; gradients from the adjoint pass."""
+    try:
+        ys, _ = backsolve(solve, request.func, request.y0, request.t.tolist(), params)
+    except SolverError as error:
+        raise AssertionError(str(error)) from error
+    return as_odeint_returns(ys, request.t, request.shapes)
 
 
 def _served_options(options: dict) -> bool:

@@ -39,7 +39,12 @@ def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=No
                    adjoint_rtol=None, adjoint_atol=None, adjoint_method=None, adjoint_options=None,
                    adjoint_params=None):
     """``torchdiffeq.odeint_adjoint``: ``odeint`` whose gradients come from the adjoint ODE solved
-    backwards, in memory independent of the step count. Served by torchdiffeq."""
+    backwards, in memory independent of the step count. dopri5, bosh3 and tsit5, forward and backward,
+    are served in-house (``adaptive.plan_adjoint`` says when); everything else by torchdiffeq."""
+    served = adaptive.plan_adjoint(func, y0, t, rtol, atol, method, options, event_fn, adjoint_rtol, adjoint_atol,
+                                   adjoint_method, adjoint_options, adjoint_params)
+    if served is not None:
+        return adaptive.integrate_adjoint(*served)
     return torchdiffeq.odeint_adjoint(
         func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn,
         adjoint_rtol=adjoint_rtol, adjoint_atol=adjoint_atol, adjoint_method=adjoint_method,

@@ -1,0 +1,140 @@
+"""The adjoint of the in-house adaptive pairs: torchdiffeq's ``odeint_adjoint``, run by ``AdaptiveRK``.
+
+The forward solve keeps no graph. The backward pass integrates, from each output time to the one
+before, the augmented state ``z = [y, a, g]`` (one flat tensor)::
+
+    dy/dt = f(t, y),   da/dt = -a^T df/dy,   dg/dt = -a^T df/dtheta
+
+then re-anchors ``y`` to the stored forward state and adds the output's incoming gradient to ``a``,
+as torchdiffeq 0.2.5 does. Its error norm is torchdiffeq's too: the largest of ``norm(y)``,
+``norm(a)`` (the forward solve's norm) and the parameters' RMS norms; the seminorm leaves the
+parameters out, so that their adjoint, which nothing downstream of a step reads, cannot shrink the
+steps (Kidger et al., "Hey, that's not an ODE", 2021). torchdiffeq's augmented state also holds
+the time's adjoint; with no gradient wanted for ``t`` it is zero and changes no norm, so it is left
+out here (a gradient through ``t`` is torchdiffeq's to serve).
+
+Why written here: torchdiffeq's backward is its own forward solver on a tuple state (with its
+wrappers and per-step tensor bookkeeping); this is the in-house stepper on one flat tensor, one
+``torch.cat`` per evaluation to join the vector-Jacobian products.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+
+from .adaptive_rk import AdaptiveRK
+from .step_control import StepControl
+
+
+@dataclass(frozen=True)
+class AdjointSolve:
+    """How one ``odeint_adjoint`` call solves forward and backward."""
+
+    forward: AdaptiveRK
+    forward_control: StepControl
+    backward: AdaptiveRK
+    backward_control: StepControl  # its norm is made per call (``adjoint_norm``), over the augmented state
+    method: str
+
+
+class _AugmentedDynamics:
+    """``z = [y, a, g...]`` of the backward pass: ``[f(t, y), -a^T df/dy, -a^T df/dtheta...]``."""
+
+    def __init__(self, func: Callable, shape: torch.Size, params: tuple):
+        self.func, self.shape, self.params = func, shape, params
+        self.n = shape.numel()
+
+    def __call__(self, t, z):
+        n = self.n
+        a = z[n:2 * n].view(self.shape)
+        with torch.enable_grad():
+            y = z[:n].view(self.shape).detach().requires_grad_(True)
+            slope = self.func(t, y)
+            inputs = (y, *self.params)
+            vjps = (torch.autograd.grad(slope, inputs, -a, allow_unused=True) if slope.requires_grad
+                    else (None,) * len(inputs))
+        pieces = [slope.detach().reshape(-1)]
+        pieces += [(torch.zeros_like(like) if vjp is None else vjp).reshape(-1) for vjp, like in zip(vjps, inputs)]
+        return torch.cat(pieces)
+
+
+def adjoint_norm(state_norm: Optional[Callable], n: int, params: tuple, user_norm, *, split_state=None):
+    """torchdiffeq's norm of the augmented state, on our flat ``z = [y, a, g...]``.
+
+    ``state_norm`` is the forward solve's (None: RMS); ``user_norm`` is ``adjoint_options["norm"]``:
+    None (the default: all parts), ``"seminorm"`` (the parameters left out) or a callable, which is
+    given torchdiffeq's tuple ``(t, y, a, *g)`` (with ``y`` and ``a`` as tuples of parts, spread, for a
+    tuple state: ``split_state`` splits them)."""
+    sizes = [p.numel() for p in params]
+
+    def pieces(z):
+        out, start = [], 2 * n
+        for size in sizes:
+            out.append(z[start:start + size])
+            start += size
+        return z[:n], z[n:2 * n], out
+
+    def rms(x):
+        return torch.linalg.vector_norm(x) / math.sqrt(max(x.numel(), 1))
+
+    measure = state_norm if state_norm is not None else rms
+    if callable(user_norm):
+        def norm(z):
+            y, a, g = pieces(z)
+            zero = torch.zeros((), dtype=z.dtype, device=z.device)
+            if split_state is not None:
+                return user_norm((zero, *split_state(y), *split_state(a), *g))
+            return user_norm((zero, y, a, *g))
+        return norm
+    with_params = user_norm != "seminorm"
+
+    def norm(z):
+        y, a, g = pieces(z)
+        parts = [measure(y), measure(a)] + ([rms(p) for p in g] if with_params else [])
+        return torch.stack([torch.as_tensor(p, dtype=z.dtype, device=z.device).reshape(()) for p in parts]).max()
+    return norm
+
+
+class _Backsolve(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, solve: AdjointSolve, func, times: list, stats_out: list, y0, *params):
+        with torch.no_grad():
+            outputs, stats = solve.forward.solve(func, y0, times, solve.forward_control, method=solve.method)
+        ys = torch.stack(outputs)
+        stats_out.append(stats)
+        ctx.solve, ctx.func, ctx.times = solve, func, times
+        ctx.save_for_backward(ys, *params)
+        return ys
+
+    @staticmethod
+    def backward(ctx, grad_ys):
+        ys, *params = ctx.saved_tensors
+        solve, times = ctx.solve, ctx.times
+        shape = ys.shape[1:]
+        n = shape.numel()
+        dynamics = _AugmentedDynamics(ctx.func, shape, tuple(params))
+        adj_y = grad_ys[-1].reshape(-1)
+        adj_params = [torch.zeros(p.numel(), dtype=ys.dtype, device=ys.device) for p in params]
+        with torch.no_grad():
+            for i in range(len(times) - 1, 0, -1):
+                z = torch.cat([ys[i].reshape(-1), adj_y, *adj_params])
+                (z_end,), _ = solve.backward.solve(dynamics, z, [times[i], times[i - 1]], solve.backward_control,
+                                                   keep_outputs=False, method=solve.method)
+                adj_y = z_end[n:2 * n] + grad_ys[i - 1].reshape(-1)  # y itself restarts from ys[i - 1]
+                offset = 2 * n
+                for k, p in enumerate(params):
+                    adj_params[k] = z_end[offset:offset + p.numel()]
+                    offset += p.numel()
+        grads = [g.view_as(p).to(p.dtype) for g, p in zip(adj_params, params)]
+        return (None, None, None, None, adj_y.view(shape), *grads)
+
+
+def backsolve(solve: AdjointSolve, func, y0: torch.Tensor, times: list, params: tuple):
+    """``(ys, forward stats)``, with gradients for ``y0`` and ``params`` from the adjoint pass."""
+    stats_out: list = []
+    ys = _Backsolve.apply(solve, func, times, stats_out, y0, *params)
+    return ys, stats_out[0]
