@@ -13,7 +13,8 @@
 # The first start records the commit in results/paper-budget/pinned-commit and the venv's packages in
 # results/paper-budget/frozen-requirements.txt (commit both); a later start, on any machine, takes the commit
 # from there and builds its venv to the same versions, so that only the CPU can make a segment's bits differ.
-# Every run trains with --compile (issue 26 measured 20% fewer machine hours; docs/results.md).
+# No run trains with --compile: three measurements of its saving gave 20%, 7% and -2% (docs/results.md),
+# below the 15% that would have made it worth a setting of its own.
 # The order is the issue's: seed 1 of the four cells first (Humanoid before HalfCheetah), then seeds 2 and 3:
 # one compare command per seed stage, the next starting when the one before has finished.
 set -euo pipefail
@@ -67,7 +68,7 @@ case "${1:-}" in
       for seeds in "${stages[@]}"; do
         "$@" --seeds $seeds || exit
       done' paper-budget "$stages" "$VENV/bin/python" -m node_rl.compare --env-id Humanoid-v5 HalfCheetah-v5 \
-      --models ppo node-rk4 --total-timesteps 15000000 --jobs 2 --compile --out "$OUT" --no-eval >> "$LOG" 2>&1 &
+      --models ppo node-rk4 --total-timesteps 15000000 --jobs 2 --out "$OUT" --no-eval >> "$LOG" 2>&1 &
     echo $! > "$PID_FILE"
     echo "training seed stages '$stages' from $(git -C "$WORKTREE" rev-parse --short HEAD) (pid $!); log: $LOG"
     ;;

@@ -3,8 +3,9 @@
 # ppo and node-rk4, seed 1) for 20,480 steps, as the trainer runs by default and with --compile, one run at a
 # time. Prints each run's SPS over the whole run (compiling included) and after its first two updates (the
 # steady rate a 15M-step run sees), and the hours the grid's 12 runs of 15M steps would take at the steady
-# rate with two runs at once. Run it alone on the machine. About 10 minutes on 2 cores. OUT defaults to a
-# new temporary folder.
+# rate with two runs at once, as the markdown docs/results.md quotes (docs/results/paper_budget_sps.md holds
+# the last run's output). Run it alone on the machine. About 4 minutes on 2 cores. OUT defaults to a new
+# temporary folder.
 set -euo pipefail
 OUT=${1:-$(mktemp -d)}
 for env_id in Humanoid-v5 HalfCheetah-v5; do
@@ -27,17 +28,21 @@ from node_rl.compare.events import event_series
 
 out = Path(sys.argv[1])
 GRID_STEPS, RUNS_AT_ONCE = 15_000_000 * 3, 2  # per cell: 3 seeds
-print(f"{'env':<15} {'torso':<5} {'mode':<8} {'SPS':>7} {'steady':>7}")
+print("| env | torso | default SPS | default steady | compile SPS | compile steady |")
+print("|---|---|---:|---:|---:|---:|")
 steady_by_mode = {"default": [], "compile": []}
 for env in ("Humanoid-v5", "HalfCheetah-v5"):
     for policy in ("mlp", "node"):
+        cells = []
         for mode in ("default", "compile"):
             run = out / env / f"{policy}-{mode}"
             sps = json.loads((run / "summary.json").read_text())["sps"]
             steps, elapsed = event_series(run, "charts/elapsed_time")
             steady = (steps[-1] - steps[1]) / (elapsed[-1] - elapsed[1])  # after the first two updates
             steady_by_mode[mode].append(steady)
-            print(f"{env:<15} {policy:<5} {mode:<8} {sps:7.0f} {steady:7.0f}")
+            cells += [f"{sps:,.0f}", f"{steady:,.0f}"]
+        print(f"| {env} | {policy} | " + " | ".join(cells) + " |")
+print()
 for mode, rates in steady_by_mode.items():
     hours = sum(GRID_STEPS / rate for rate in rates) / 3600 / RUNS_AT_ONCE
     print(f"{mode}: the 12 runs at these steady rates, two at a time: {hours:.1f} hours "

@@ -4,7 +4,8 @@ Every ratio is measured side by side in this one run, on the CPU with one
 thread, for a 2-layer tanh MLP vector field (batch 64, dim 16, hidden 64) and 16
 rk4 steps over [0, 1] (64 evaluations). ``node_rl.odeint`` is timed against
 ``torchdiffeq.odeint`` on the same field, with the same call: rk4, euler and
-midpoint with ``step_size`` 1/16, and dopri5. Timings interleave the contenders and
+midpoint with ``step_size`` 1/16; the adaptive pairs' measures (the spiral neural ODE,
+dopri5 forward and through ``odeint_adjoint``) are ``adaptive``'s. Timings interleave the contenders and
 report the median over rounds of the ratio within each round, so a noisy
 machine moves both sides alike.
 Peak memory comes from the PyTorch profiler's allocation events (real CPU
@@ -28,6 +29,7 @@ import torchdiffeq
 from torch.profiler import ProfilerActivity, profile
 
 from ..solvers import solve
+from . import adaptive
 from ..solvers.torchdiffeq_api.odeint import odeint as node_rl_odeint
 
 BATCH, DIM, HIDDEN, STEPS = 64, 16, 64, 16
@@ -124,7 +126,7 @@ def hand_unrolled_rk4(field, y0, eval_times, h):
     return y
 
 
-def run(repeats: int, inner: int):
+def run(repeats: int, inner: int, spiral_iterations: int):
     torch.manual_seed(0)
     field = MLPField()
     y0 = torch.randn(BATCH, DIM)
@@ -149,19 +151,12 @@ def run(repeats: int, inner: int):
             "hand_rk4": lambda: hand_unrolled_rk4(field, y0, eval_times, h),
             "torchdiffeq_rk4": lambda: torchdiffeq.odeint(field, y0, t, method="rk4", options={"step_size": h}),
         }, repeats, inner)
-        dopri5 = interleaved_seconds({
-            "raw": lambda: torchdiffeq.odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8),
-            "ours": lambda: solve(field, y0, t, "dopri5", rtol=1e-6, atol=1e-8),
-        }, repeats, inner)
         # node_rl.odeint against torchdiffeq.odeint, same call, same method names.
         odeint_calls = {}
         for method in ODEINT_FIXED:
             for name, odeint in (("node_rl", node_rl_odeint), ("torchdiffeq", torchdiffeq.odeint)):
                 odeint_calls[f"{name}_{method}"] = (lambda odeint=odeint, method=method:
                                                     odeint(field, y0, t, method=method, options={"step_size": h}))
-        for name, odeint in (("node_rl", node_rl_odeint), ("torchdiffeq", torchdiffeq.odeint)):
-            odeint_calls[f"{name}_dopri5"] = (lambda odeint=odeint:
-                                              odeint(field, y0, t, method="dopri5", rtol=1e-6, atol=1e-8))
         odeint_seconds = interleaved_seconds(odeint_calls, repeats, inner)
 
     y0_grad = y0.clone().requires_grad_(True)
@@ -189,17 +184,16 @@ def run(repeats: int, inner: int):
         row("rk4 fwd+bwd / 64 bare f-evals fwd+bwd", paired_ratio(backward, "rk4", "bare"), "<= 1.30"),
         row("  (reference) hand-unrolled rk4 fwd+bwd / bare", paired_ratio(backward, "hand_rk4", "bare")),
         row("torchdiffeq:rk4 / in-house rk4 (forward)", paired_ratio(forward, "torchdiffeq_rk4", "rk4"), ">= 1.5"),
-        row("dopri5 via node_rl.solve / raw torchdiffeq.odeint", paired_ratio(dopri5, "ours", "raw"), "<= 1.05"),
         *(row(f"torchdiffeq.odeint / node_rl.odeint, {method} (step_size)",
               paired_ratio(odeint_seconds, f"torchdiffeq_{method}", f"node_rl_{method}"), ">= 1.5")
           for method in ODEINT_FIXED),
-        row("node_rl.odeint / torchdiffeq.odeint, dopri5",
-            paired_ratio(odeint_seconds, "node_rl_dopri5", "torchdiffeq_dopri5"), "<= 1.05"),
         row("backsolve gradient peak memory, 1000 / 10 steps", backsolve_memory, "<= 1.2"),
         row("  (control) backprop gradient peak memory, 1000 / 10", backprop_memory),
+        *adaptive.mlp_rows(field, y0, t, interleaved_seconds, paired_ratio, repeats, inner, row),
+        *(adaptive.spiral_rows(spiral_iterations, row) if spiral_iterations else []),
     ]
     medians = {f"{group}:{name}": statistics.median(values) for group, table in
-               (("fwd", forward), ("dopri5", dopri5), ("odeint", odeint_seconds), ("fwd+bwd", backward))
+               (("fwd", forward), ("odeint", odeint_seconds), ("fwd+bwd", backward))
                for name, values in table.items()}
     return rows, medians
 
@@ -208,9 +202,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=40, help="interleaved timing rounds (medians are reported)")
     parser.add_argument("--inner", type=int, default=5, help="calls per contender per round")
+    parser.add_argument("--spiral-iterations", type=int, default=100,
+                        help="Adam iterations of the spiral neural ODE per contender (0 leaves it out)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    rows, medians = run(args.repeats, args.inner)
+    rows, medians = run(args.repeats, args.inner, args.spiral_iterations)
     print(f"machine: {platform.machine()} {platform.system()}, {os.cpu_count()} cores, python "
           f"{platform.python_version()}, torch {torch.__version__}, torchdiffeq {torchdiffeq.__version__}, "
           f"threads {torch.get_num_threads()}")
