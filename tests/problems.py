@@ -50,3 +50,19 @@ PROBLEMS = [
 
 def exact_path(problem: Problem, times, t0, y0) -> np.ndarray:
     return np.stack([problem.exact(float(t), t0, y0) for t in times])
+
+
+class Counted:
+    """``func`` that counts its calls (``calls``): how many evaluations a solve made."""
+
+    def __init__(self, func):
+        self.func, self.calls = func, 0
+
+    def __call__(self, t, y):
+        self.calls += 1
+        return self.func(t, y)
+
+
+def van_der_pol_mu2(t, y):
+    """Van der Pol at mu = 2, a batch of rows ``(x, v)``: non-stiff, with sharp turns for an adaptive step."""
+    return torch.stack([y[..., 1], 2 * (1 - y[..., 0] ** 2) * y[..., 1] - y[..., 0]], -1)

@@ -10,23 +10,11 @@ import torchdiffeq
 import node_rl
 from node_rl import solvers
 from node_rl.solvers import SolverError
+from problems import Counted, van_der_pol_mu2
 
 F64 = torch.float64
 PAIRS = ("dopri5", "bosh3", "tsit5")
 ORDERS = {"dopri5": 5, "bosh3": 3, "tsit5": 5}
-
-
-class Counted:
-    def __init__(self, field):
-        self.field, self.calls = field, 0
-
-    def __call__(self, t, y):
-        self.calls += 1
-        return self.field(t, y)
-
-
-def van_der_pol(t, y):
-    return torch.stack([y[..., 1], 2 * (1 - y[..., 0] ** 2) * y[..., 1] - y[..., 0]], -1)
 
 
 def forced(t, y):
@@ -37,7 +25,7 @@ torch.manual_seed(0)
 _NET = torch.nn.Sequential(torch.nn.Linear(4, 32), torch.nn.Tanh(), torch.nn.Linear(32, 4)).double()
 
 CASES = {
-    "van der pol": (van_der_pol, torch.tensor([[2.0, 0.0], [1.0, 0.5]], dtype=F64)),
+    "van der pol": (van_der_pol_mu2, torch.tensor([[2.0, 0.0], [1.0, 0.5]], dtype=F64)),
     "forced, time-dependent": (forced, torch.randn(3, 4, dtype=F64)),
     "mlp": (lambda t, y: _NET(y), torch.randn(5, 4, dtype=F64)),
 }
@@ -68,7 +56,7 @@ def test_the_steps_are_torchdiffeq_s(name, case, times, options):
 @pytest.mark.parametrize("name", ["dopri5", "bosh3"])
 def test_float32_steps_are_torchdiffeq_s_where_the_tolerance_is_above_rounding(name):
     net = torch.nn.Sequential(torch.nn.Linear(4, 32), torch.nn.Tanh(), torch.nn.Linear(32, 4))
-    cases = [(van_der_pol, CASES["van der pol"][1]), (forced, CASES["forced, time-dependent"][1]),
+    cases = [(van_der_pol_mu2, CASES["van der pol"][1]), (forced, CASES["forced, time-dependent"][1]),
              (lambda t, y: net(y), CASES["mlp"][1])]
     for field, y0 in cases:
         theirs, ours = Counted(field), Counted(field)

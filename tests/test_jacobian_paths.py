@@ -6,6 +6,7 @@ import torch
 
 import node_rl
 from node_rl.solvers.implicit.jacobian import REVERSE_PASSES, TORCH_FUNC, USER, func_row_jacobians, row_jacobians
+from problems import Counted
 from stiff_problems import VAN_DER_POL_Y0, van_der_pol
 
 F64 = torch.float64
@@ -89,17 +90,8 @@ def test_a_user_jac_is_reported():
     torch.testing.assert_close(with_jac, autograd, rtol=1e-8, atol=1e-10)
 
 
-class _CountingField:
-    def __init__(self, func):
-        self.func, self.calls = func, 0
-
-    def __call__(self, t, y):
-        self.calls += 1
-        return self.func(t, y)
-
-
 def test_radau5_evaluates_its_three_stages_in_one_call_where_func_broadcasts():
-    field = _CountingField(van_der_pol(100.0))
+    field = Counted(van_der_pol(100.0))
     _, stats = node_rl.solve(field, torch.tensor(VAN_DER_POL_Y0, dtype=F64), torch.tensor([0.0, 50.0], dtype=F64),
                              "radau5", rtol=1e-6, atol=1e-8, return_stats=True)
     # nfe counts stage evaluations; most of them came three to a call.
@@ -108,7 +100,7 @@ def test_radau5_evaluates_its_three_stages_in_one_call_where_func_broadcasts():
 
 def test_a_func_that_mixes_a_leading_dimension_is_evaluated_stage_by_stage():
     # -sum(y) y on a 1-D state: stacking the stages would sum over all of them at once.
-    field = _CountingField(lambda t, y: -y.sum() * y)
+    field = Counted(lambda t, y: -y.sum() * y)
     ys, stats = node_rl.solve(field, torch.ones(2, dtype=F64), torch.tensor([0.0, 1.0], dtype=F64), "radau5",
                               rtol=1e-9, atol=1e-12, return_stats=True)
     # s = y1 + y2 obeys s' = -s^2, s(0) = 2: y1 = y2 = 1 / (1 + 2t).

@@ -6,17 +6,9 @@ import torch
 import torchdiffeq
 
 import node_rl
+from problems import Counted, van_der_pol_mu2
 
 F64 = torch.float64
-
-
-class Counted:
-    def __init__(self, field):
-        self.field, self.calls = field, 0
-
-    def __call__(self, t, y):
-        self.calls += 1
-        return self.field(t, y)
 
 
 def spring(t, state):
@@ -24,8 +16,7 @@ def spring(t, state):
     return v, -4.0 * x - 0.3 * v + torch.sin(t)
 
 
-def field(t, y):
-    return torch.stack([y[..., 1], 2 * (1 - y[..., 0] ** 2) * y[..., 1] - y[..., 0]], -1)
+field = van_der_pol_mu2
 
 
 def _served_by(monkeypatch, call) -> str:
