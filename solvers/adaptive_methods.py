@@ -23,12 +23,14 @@ from .validation import check_adjoint_tolerance, refuse_dtypes
 from .explicit.adaptive_adjoint import AdjointSolve, adjoint_norm
 from .explicit.adaptive_adjoint import backsolve as adaptive_backsolve
 from .explicit.adaptive_rk import AdaptiveRK
+from .explicit.per_row_rk import solve_per_row
 from .explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from .explicit.step_control import StepControl
 
 # The budget the torchdiffeq methods have (torchdiffeq_options explains the figure).
 DEFAULT_MAX_NUM_STEPS = torchdiffeq_options.DEFAULT_MAX_NUM_STEPS
-IN_HOUSE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "safety", "ifactor", "dfactor", "max_num_steps")
+IN_HOUSE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "safety", "ifactor", "dfactor", "max_num_steps",
+                    "per_row")
 _STEPPED_AS_GIVEN = ("first_step", "min_step", "max_step", "safety", "ifactor", "dfactor", "max_num_steps")
 
 PAIRS = {"dopri5": (DOPRI5, "Dormand-Prince 5(4), torchdiffeq's rules and steps, run in-house"),
@@ -39,7 +41,7 @@ PAIRS = {"dopri5": (DOPRI5, "Dormand-Prince 5(4), torchdiffeq's rules and steps,
 def control_of(config: SolveConfig) -> StepControl:
     """The controller for a checked request: its tolerances and options, the step budget defaulted."""
     options = config.options
-    settings = {key: options[key] for key in _STEPPED_AS_GIVEN if key in options}
+    settings = {key: options[key] for key in _STEPPED_AS_GIVEN if key in options}  # not per_row: the loop's choice
     settings.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
     norm = _checked_norm(options["norm"], config.method) if "norm" in options else None
     return StepControl(rtol=float(config.rtol), atol=float(config.atol), norm=norm, **settings)
@@ -56,12 +58,36 @@ def served_in_house(y0: torch.Tensor, t: torch.Tensor, config: SolveConfig) -> b
                 or options.get("dtype", torch.float64) != torch.float64)
 
 
+def for_torchdiffeq(config: SolveConfig) -> SolveConfig:
+    """The request as torchdiffeq's method takes it: ``per_row`` is in-house only."""
+    if config.options.get("per_row"):
+        raise ValueError(f"{config.method}: options['per_row'] is served by the in-house stepper only, which does not "
+                         "serve step_t, jump_t, a time dtype, tensor tolerances, a complex state or gradients "
+                         "through t")
+    return replace(config, options={k: v for k, v in config.options.items() if k != "per_row"})
+
+
+def _check_per_row(y0: torch.Tensor, config: SolveConfig) -> None:
+    options = config.options
+    if "per_row" not in options:
+        return
+    if not isinstance(options["per_row"], bool):
+        raise TypeError(f"{config.method}: options['per_row'] must be True or False, got {options['per_row']!r}")
+    if options["per_row"] and y0.dim() == 0:
+        raise ValueError(f"{config.method}: options['per_row'] steps each row of y0 (its first dimension) on its own; "
+                         "y0 is 0-d")
+    if options["per_row"] and "norm" in options:
+        raise ValueError(f"{config.method}: options['per_row'] measures each row with the RMS norm; it takes no "
+                         "options['norm']")
+
+
 def in_house_method(name: str, fallback: Method | None) -> Method:
     """The registry Method of one pair; ``fallback`` (torchdiffeq's own) serves what the stepper does not."""
     pair, description = PAIRS[name]
     stepper = AdaptiveRK(pair)
 
     def check(y0, config):
+        _check_per_row(y0, config)
         _check_options(config)
         refuse_dtypes(config.method, y0, (torch.float16, torch.bfloat16),
                       "its step-size control underflows in float16 and crawls in bfloat16, whose values cannot "
@@ -71,26 +97,30 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
 
     def solved(func, y0, t, config, keep_outputs):
         check(y0, config)
-        return stepper.solve(func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
-                             method=config.method)
+        solver = solve_per_row if config.options.get("per_row") else AdaptiveRK.solve
+        return solver(stepper, func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
+                      method=config.method)
 
     def integrate(func, y0, t, config):
         if fallback is not None and not served_in_house(y0, t, config):
-            return fallback.integrate(func, y0, t, config)
+            return fallback.integrate(func, y0, t, for_torchdiffeq(config))
         outputs, stats = solved(func, y0, t, config, keep_outputs=True)
         return torch.stack(outputs), stats
 
     def final(func, y0, t, config):
         if fallback is not None and not served_in_house(y0, t, config):
-            ys, stats = fallback.integrate(func, y0, t, config)
+            ys, stats = fallback.integrate(func, y0, t, for_torchdiffeq(config))
             return ys[-1], stats
         outputs, stats = solved(func, y0, t, config, keep_outputs=False)
         return outputs[-1], stats
 
     def backsolve(func, y0, t, config, params):
         if fallback is not None and not served_in_house(y0, t, config):
-            return fallback.backsolve(func, y0, t, config, params)
+            return fallback.backsolve(func, y0, t, for_torchdiffeq(config), params)
         check(y0, config)
+        if config.options.get("per_row"):
+            raise ValueError(f"{config.method}: options['per_row'] works with adjoint=None and adjoint='checkpoint', "
+                             "not with 'backsolve' (whose backward pass is one solve of the whole batch)")
         check_adjoint_tolerance(config)
         control = control_of(config)
         norm = adjoint_norm(control.norm, y0.numel(), params, None)
@@ -99,7 +129,7 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
 
     info = MethodInfo(
         name=name, backend="node_rl", order=pair.tableau.order, adaptive=True,
-        options=_ADAPTIVE_OPTIONS if fallback is not None else IN_HOUSE_OPTIONS,
+        options=_ADAPTIVE_OPTIONS + ("per_row",) if fallback is not None else IN_HOUSE_OPTIONS,
         time_gradient_modes=fallback.info.time_gradient_modes if fallback is not None else (),
         description=description, budget=("max_num_steps", DEFAULT_MAX_NUM_STEPS))
     return Method(info=info, integrate=integrate, final=final, backsolve=backsolve)

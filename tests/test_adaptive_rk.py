@@ -177,7 +177,8 @@ def test_failures_are_solver_errors_that_say_what_happened(name):
 
 def test_the_registry_says_which_are_in_house():
     assert all(solvers.info(name).backend == "node_rl" for name in PAIRS)
-    assert solvers.info("dopri5").options == solvers.info("torchdiffeq:dopri5").options
+    # torchdiffeq's options, and the in-house per_row
+    assert solvers.info("dopri5").options == solvers.info("torchdiffeq:dopri5").options + ("per_row",)
 
 
 @pytest.mark.parametrize("name", PAIRS)
@@ -197,3 +198,67 @@ def test_solve_s_backsolve_is_in_house_and_matches_the_other_gradient_modes(name
     if name == "dopri5":  # torchdiffeq's odeint_adjoint, step for step
         for a, b in zip(grads[name, "backsolve"], grads["torchdiffeq:dopri5", "backsolve"]):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def _rows_of_different_stiffness(sign=-1.0):
+    """Rows of y' = sign lam (y - cos t), lam from 1 to 100: the steps are set by accuracy, not by stability
+    (where a step's rounding decides between acceptance and rejection, a row's steps can differ with it);
+    sign +1 is the stable direction for a decreasing solve."""
+    lam = sign * torch.logspace(0, 2, 6, dtype=F64)
+    return lam, (lambda t, y: lam[:, None] * (y - torch.cos(t))), torch.zeros(6, 2, dtype=F64)
+
+
+@pytest.mark.parametrize("times", [torch.linspace(0, 2, 9, dtype=F64), torch.linspace(2, -1, 4, dtype=F64)],
+                         ids=["increasing, outputs closer than steps", "decreasing"])
+@pytest.mark.parametrize("name", PAIRS)
+def test_per_row_steps_are_each_row_s_own(name, times):
+    lam, field, y0 = _rows_of_different_stiffness(sign=-1.0 if times[-1] > times[0] else 1.0)
+    y0 = y0 + torch.arange(6, dtype=F64)[:, None] / 10
+    ys, stats = node_rl.solve(field, y0, times, name, rtol=1e-6, atol=1e-9, options={"per_row": True},
+                              return_stats=True)
+    assert stats.steps.shape == (6,) and bool((stats.steps[1:] >= stats.steps[:-1]).all())  # faster rows step more
+    for i in range(6):
+        alone, alone_stats = node_rl.solve(lambda t, y, i=i: lam[i] * (y - torch.cos(t)), y0[i:i + 1], times, name,
+                                           rtol=1e-6, atol=1e-9, return_stats=True)
+        assert (int(stats.steps[i]), int(stats.rejected[i]), int(stats.nfe[i])) == (
+            alone_stats.steps, alone_stats.rejected, alone_stats.nfe)
+        torch.testing.assert_close(ys[:, i], alone[:, 0], rtol=1e-10, atol=1e-10)
+
+
+def test_per_row_steps_cost_fewer_evaluations_than_shared_ones():
+    _, field, y0 = _rows_of_different_stiffness()
+    times = torch.linspace(0, 2, 3, dtype=F64)
+    _, per_row = node_rl.solve(field, y0, times, "dopri5", options={"per_row": True}, return_stats=True)
+    _, shared = node_rl.solve(field, y0, times, "dopri5", return_stats=True)
+    assert int(per_row.nfe.sum()) < shared.nfe * len(y0)
+
+
+def test_per_row_gradients_are_each_row_s_own():
+    lam, _, y0 = _rows_of_different_stiffness()
+    scale = torch.ones(6, dtype=F64, requires_grad=True)
+    times = torch.linspace(0, 1, 3, dtype=F64)
+    ys = node_rl.solve(lambda t, y: (scale * lam)[:, None] * (y - torch.cos(t)), y0, times, "tsit5",
+                       options={"per_row": True})
+    (grad,) = torch.autograd.grad(ys[-1].sum(), scale)
+    for i in (0, 5):
+        s = torch.ones((), dtype=F64, requires_grad=True)
+        alone = node_rl.solve(lambda t, y, i=i, s=s: (s * lam[i]) * (y - torch.cos(t)), y0[i:i + 1], times, "tsit5")
+        torch.testing.assert_close(torch.autograd.grad(alone[-1].sum(), s)[0], grad[i], rtol=1e-10, atol=1e-12)
+    checkpointed = node_rl.solve(lambda t, y: (scale * lam)[:, None] * (y - torch.cos(t)), y0, times, "tsit5",
+                                 options={"per_row": True}, adjoint="checkpoint")
+    torch.testing.assert_close(torch.autograd.grad(checkpointed[-1].sum(), scale)[0], grad, rtol=1e-5, atol=1e-8)
+
+
+def test_per_row_requests_it_cannot_serve_are_refused():
+    _, field, y0 = _rows_of_different_stiffness()
+    times = torch.linspace(0, 1, 3, dtype=F64)
+    with pytest.raises(ValueError, match="per_row'\\] works with adjoint=None and adjoint='checkpoint'"):
+        node_rl.solve(field, y0, times, "dopri5", options={"per_row": True}, adjoint="backsolve", adjoint_params=())
+    with pytest.raises(ValueError, match="takes no options\\['norm'\\]"):
+        node_rl.solve(field, y0, times, "dopri5", options={"per_row": True, "norm": lambda x: x.abs().max()})
+    with pytest.raises(ValueError, match="served by the in-house stepper only"):
+        node_rl.solve(field, y0, times, "dopri5", options={"per_row": True, "step_t": torch.tensor([0.5], dtype=F64)})
+    with pytest.raises(TypeError, match="must be True or False"):
+        node_rl.solve(field, y0, times, "dopri5", options={"per_row": 1})
+    with pytest.raises(SolverError, match="step budget exhausted"):
+        node_rl.solve(field, y0, times, "dopri5", options={"per_row": True, "max_num_steps": 5})

@@ -9,6 +9,9 @@
     ``"checkpoint"``, and ``node_rl.odeint_adjoint``).
 (b) ``odeint`` dopri5 forward on the solver bench's MLP field.
 (c) ``odeint_adjoint`` dopri5, forward and backward, on the same field.
+(d) A batch of 256 rows whose stiffness differs by row (``y' = -lam (y - cos t)``, ``lam`` from 1 to
+    1000), dopri5 with per-row steps (``options={"per_row": True}``) and with one step for the batch,
+    against torchode's per-sample dopri5: evaluations (summed over rows) and wall time.
 
 The floors are the same evaluations of the field (and, for a backward pass, their
 vector-Jacobian products) in a bare loop, so ``ours / floor`` is what the solver adds.
@@ -189,4 +192,34 @@ def mlp_rows(field, y0, t, interleaved_seconds, paired_ratio, repeats, inner, ro
         row("(c) odeint_adjoint dopri5 fwd+bwd: torchdiffeq / ours", paired_ratio(adjoint, "torchdiffeq", "ours"),
             ">= 1.5"),
         row("  (c) ours / its floor (the best of each)", min(adjoint["ours"]) / adjoint_floor_s),
+    ]
+
+
+PER_ROW_BATCH, PER_ROW_DIM = 256, 4
+
+
+def per_row_rows(interleaved_seconds, paired_ratio, repeats, row) -> list:
+    """(d): per-row steps against one step for the batch, and against torchode's per-sample dopri5."""
+    lam = torch.logspace(0, 3, PER_ROW_BATCH, dtype=torch.float64)[:, None]
+    field = lambda t, y: -lam * (y - torch.cos(t))  # noqa: E731
+    y0 = torch.zeros(PER_ROW_BATCH, PER_ROW_DIM, dtype=torch.float64)
+    t = torch.linspace(0.0, 2.0, 3, dtype=torch.float64)
+    tolerances = dict(rtol=1e-6, atol=1e-9)
+    calls = {
+        "per_row": lambda: solve(field, y0, t, "dopri5", options={"per_row": True}, return_stats=True, **tolerances),
+        "shared": lambda: solve(field, y0, t, "dopri5", return_stats=True, **tolerances),
+        "torchode": lambda: solve(field, y0, t, "torchode:dopri5", return_stats=True, **tolerances),
+    }
+    with torch.no_grad():
+        evaluations = {name: call()[1].nfe for name, call in calls.items()}
+        seconds = interleaved_seconds(calls, max(3, repeats // 8), 1)
+    total = {name: int(nfe.sum()) if isinstance(nfe, torch.Tensor) else int(nfe) * PER_ROW_BATCH
+             for name, nfe in evaluations.items()}
+    print(f"  (d) {PER_ROW_BATCH} rows, lam 1 to 1000: evaluations summed over rows: per-row {total['per_row']:,}, "
+          f"shared {total['shared']:,}, torchode {total['torchode']:,}; best seconds: "
+          + ", ".join(f"{name} {min(values):.3f}" for name, values in seconds.items()))
+    return [
+        row("(d) per-row evaluations / shared-step evaluations", total["per_row"] / total["shared"], "<= 1.0"),
+        row("(d) torchode:dopri5 wall / ours per-row", paired_ratio(seconds, "torchode", "per_row"), ">= 1.0"),
+        row("  (d) shared-step wall / per-row wall", paired_ratio(seconds, "shared", "per_row")),
     ]

@@ -190,6 +190,7 @@ def run(repeats: int, inner: int, spiral_iterations: int):
         row("backsolve gradient peak memory, 1000 / 10 steps", backsolve_memory, "<= 1.2"),
         row("  (control) backprop gradient peak memory, 1000 / 10", backprop_memory),
         *adaptive.mlp_rows(field, y0, t, interleaved_seconds, paired_ratio, repeats, inner, row),
+        *adaptive.per_row_rows(interleaved_seconds, paired_ratio, repeats, row),
         *(adaptive.spiral_rows(spiral_iterations, row) if spiral_iterations else []),
     ]
     medians = {f"{group}:{name}": statistics.median(values) for group, table in
