@@ -39,7 +39,9 @@ FAMILIES = [
     ("euler", dict(step_size=1e-3), 1e-3),                    # in-house fixed grid, first order
     ("rk4", dict(step_size=0.05), 1e-9),                      # in-house fixed grid
     ("torchdiffeq:rk4", dict(step_size=0.05), 1e-9),          # torchdiffeq fixed grid
-    ("dopri5", {}, 1e-9),                                     # torchdiffeq adaptive
+    ("dopri5", {}, 1e-9),                                     # in-house adaptive
+    ("tsit5", dict(options={"per_row": True}), 1e-9),         # in-house adaptive, per-row steps
+    ("torchdiffeq:dopri5", {}, 1e-9),                         # torchdiffeq adaptive
     ("torchode:dopri5", {}, 1e-9),                            # per-sample adaptive
     ("backward_euler", dict(step_size=1e-3), 1e-3),           # implicit fixed step
     ("radau5", {}, 1e-9),                                     # implicit adaptive, per-row

@@ -47,9 +47,11 @@ def _gradients(name, mode, controls):
     return torch.cat([g.flatten() for g in grads])
 
 
-# Plain names (dopri5, ...) are the torchdiffeq:<name> methods themselves; testing both adds nothing.
+# Plain torchdiffeq names (dopri8, ...) are the torchdiffeq:<name> methods themselves; testing both adds nothing.
+# The in-house dopri5, bosh3 and tsit5 are methods of their own.
 GRADIENT_METHODS = [n for n in solvers.available() if "checkpoint" in solvers.info(n).adjoint_modes
-                    and n != "torchdiffeq:explicit_adams" and f"torchdiffeq:{n}" not in solvers.available()]
+                    and n != "torchdiffeq:explicit_adams"
+                    and not (solvers.info(n).backend == "torchdiffeq" and f"torchdiffeq:{n}" in solvers.available())]
 
 
 def _gradient_bound(name):
