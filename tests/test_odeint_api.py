@@ -95,8 +95,9 @@ def test_gradients_through_the_in_house_path_match_torchdiffeqs():
 @pytest.mark.parametrize("kwargs", [
     dict(method="rk4", options={"step_size": 0.1, "perturb": True}),
     dict(method="midpoint", options={"step_size": 0.1, "interp": "cubic"}),
-    dict(method="dopri5"),
+    dict(method="dopri8"),
     dict(method="adaptive_heun", rtol=1e-6, atol=1e-8),
+    dict(method="dopri5", options={"jump_t": torch.tensor([0.5], dtype=torch.float64)}),
 ])
 def test_other_calls_go_to_torchdiffeq_unchanged(kwargs):
     y0 = torch.tensor([1.0, 2.0], dtype=torch.float64)
@@ -139,14 +140,17 @@ def test_bad_input_gets_torchdiffeqs_own_errors():
 
 
 def test_adjoint_and_event_go_through_torchdiffeq():
+    # odeint_adjoint with a method the in-house stepper lacks (dopri8); the in-house ones: test_odeint_adaptive.py
     y0 = torch.tensor([2.0], dtype=torch.float64, requires_grad=True)
     decay = torch.nn.Linear(1, 1, bias=False).double()
     with torch.no_grad():
         decay.weight.fill_(-1.0)
     func = lambda t, y: decay(y)  # noqa: E731
     t = torch.tensor([0.0, 1.0], dtype=torch.float64)
-    ours = node_rl.odeint_adjoint(func, y0, t, adjoint_params=tuple(decay.parameters()), rtol=1e-9, atol=1e-11)
-    theirs = torchdiffeq.odeint_adjoint(func, y0, t, adjoint_params=tuple(decay.parameters()), rtol=1e-9, atol=1e-11)
+    ours = node_rl.odeint_adjoint(func, y0, t, adjoint_params=tuple(decay.parameters()), rtol=1e-9, atol=1e-11,
+                                  method="dopri8")
+    theirs = torchdiffeq.odeint_adjoint(func, y0, t, adjoint_params=tuple(decay.parameters()), rtol=1e-9, atol=1e-11,
+                                        method="dopri8")
     assert torch.equal(ours, theirs)
     events = [odeint_event(func, y0, torch.tensor(0.0, dtype=torch.float64), event_fn=lambda t, y: y[0] - 1.0,
                            method="rk4", options={"step_size": 0.01}, atol=1e-10)

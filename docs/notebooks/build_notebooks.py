@@ -77,8 +77,9 @@ def timed(call, repeats=3):
 TORCHDIFFEQ_FIXED = ["torchdiffeq:euler", "torchdiffeq:midpoint", "torchdiffeq:rk4", "torchdiffeq:heun2",
                      "torchdiffeq:heun3", "torchdiffeq:explicit_adams", "torchdiffeq:implicit_adams",
                      "torchdiffeq:fixed_adams"]
-# dopri5 ... adaptive_heun are torchdiffeq's (the torchdiffeq:<name> spellings are the same code).
-ADAPTIVE = ["dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "torchode:dopri5", "torchode:tsit5",
+# dopri5, bosh3 and tsit5 are in-house (with torchdiffeq's steps); dopri8, fehlberg2 and adaptive_heun are
+# torchdiffeq's (the torchdiffeq:<name> spellings are the same code).
+ADAPTIVE = ["dopri5", "tsit5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "torchode:dopri5", "torchode:tsit5",
             "torchdiffeq:scipy_solver"]
 STEPS = [8, 32] if SMALL else [8, 16, 32, 64, 128, 256, 512, 1024]
 RTOLS = [1e-4, 1e-6] if SMALL else [1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10]
@@ -86,9 +87,11 @@ LOW_ORDER = {"bosh3", "fehlberg2", "adaptive_heun"}  # orders 2-3: tight toleran
 LOW_ORDER_RTOLS = RTOLS if SMALL else [r for r in RTOLS if r >= 1e-7]
 non_stiff = [m for m in solvers.available() if not solvers.info(m).implicit and solvers.info(m).backend != "scipy"]
 covered = set(FIXED + TORCHDIFFEQ_FIXED + ADAPTIVE)
-same_code = {f"torchdiffeq:{name}" for name in ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")}
+same_code = {f"torchdiffeq:{name}" for name in ("dopri8", "fehlberg2", "adaptive_heun")}
+# torchdiffeq's own dopri5 is the raw odeint curve below; its bosh3 takes the steps of the in-house one.
+same_code |= {"torchdiffeq:dopri5", "torchdiffeq:bosh3"}
 print("non-stiff methods:", non_stiff)
-print("not drawn separately (the same code as the plain name):", sorted(set(non_stiff) - covered))
+print("not drawn separately (the same code or the same steps as a drawn one):", sorted(set(non_stiff) - covered))
 assert set(non_stiff) - covered <= same_code
 
 results = {}  # (problem, label) -> list of (nfe, seconds, error)
@@ -148,8 +151,9 @@ axes[0, 0].legend(fontsize=6, ncol=3)
 figure.tight_layout()'''),
     ("markdown", """**Reading it.** At equal error, higher order wins: `rk4` beats `midpoint` and `euler` by orders
 of magnitude per evaluation, and `dopri8` / `dopri5` / `tsit5` beat the low-order adaptive pairs
-(`bosh3`, `fehlberg2`, `adaptive_heun`) once the tolerance is tight. Our `dopri5` is torchdiffeq's
-and lies on top of the raw `odeint` curve in evaluations and, within noise, in time. The torchode
+(`bosh3`, `fehlberg2`, `adaptive_heun`) once the tolerance is tight. Our `dopri5` is in-house with
+torchdiffeq's steps: it lies on the raw `odeint` curve in evaluations, and each step costs less
+(`python -m node_rl.bench solvers` measures how much). The torchode
 methods step every row on its own, so their evaluations are a per-row mean and their wall time
 includes torchode's per-row bookkeeping; for a batch like this one, whose rows are equally easy,
 the shared step of torchdiffeq is cheaper. The raw torchdiffeq count divides the batch-wide calls

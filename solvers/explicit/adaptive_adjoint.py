@@ -26,6 +26,7 @@ from typing import Callable, Optional
 
 import torch
 
+from ..errors import SolverError
 from .adaptive_rk import AdaptiveRK
 from .step_control import StepControl
 
@@ -39,6 +40,7 @@ class AdjointSolve:
     backward: AdaptiveRK
     backward_control: StepControl  # its norm is made per call (``adjoint_norm``), over the augmented state
     method: str
+    assertion_errors: bool = False  # odeint_adjoint's: a failed backward solve is an AssertionError, as torchdiffeq's
 
 
 class _AugmentedDynamics:
@@ -119,18 +121,31 @@ class _Backsolve(torch.autograd.Function):
         dynamics = _AugmentedDynamics(ctx.func, shape, tuple(params))
         adj_y = grad_ys[-1].reshape(-1)
         adj_params = [torch.zeros(p.numel(), dtype=ys.dtype, device=ys.device) for p in params]
-        with torch.no_grad():
-            for i in range(len(times) - 1, 0, -1):
-                z = torch.cat([ys[i].reshape(-1), adj_y, *adj_params])
-                (z_end,), _ = solve.backward.solve(dynamics, z, [times[i], times[i - 1]], solve.backward_control,
-                                                   keep_outputs=False, method=solve.method)
-                adj_y = z_end[n:2 * n] + grad_ys[i - 1].reshape(-1)  # y itself restarts from ys[i - 1]
-                offset = 2 * n
-                for k, p in enumerate(params):
-                    adj_params[k] = z_end[offset:offset + p.numel()]
-                    offset += p.numel()
+        try:
+            adj_y, adj_params = _backward_pass(solve, dynamics, ys, grad_ys, times, adj_y, adj_params, n, params)
+        except SolverError as error:
+            failed = SolverError(error.method, error.t, f"in the backward (adjoint) solve: {error.cause}",
+                                 budget=error.budget, finite=error.finite)
+            if solve.assertion_errors:
+                raise AssertionError(str(failed)) from failed
+            raise failed from error
         grads = [g.view_as(p).to(p.dtype) for g, p in zip(adj_params, params)]
         return (None, None, None, None, adj_y.view(shape), *grads)
+
+
+def _backward_pass(solve: AdjointSolve, dynamics, ys, grad_ys, times, adj_y, adj_params, n, params):
+    """From the last output time to the first: ``(a, g)`` at ``t[0]``."""
+    with torch.no_grad():
+        for i in range(len(times) - 1, 0, -1):
+            z = torch.cat([ys[i].reshape(-1), adj_y, *adj_params])
+            (z_end,), _ = solve.backward.solve(dynamics, z, [times[i], times[i - 1]], solve.backward_control,
+                                               keep_outputs=False, method=solve.method)
+            adj_y = z_end[n:2 * n] + grad_ys[i - 1].reshape(-1)  # y itself restarts from ys[i - 1]
+            offset = 2 * n
+            for k, p in enumerate(params):
+                adj_params[k] = z_end[offset:offset + p.numel()]
+                offset += p.numel()
+    return adj_y, adj_params
 
 
 def backsolve(solve: AdjointSolve, func, y0: torch.Tensor, times: list, params: tuple):

@@ -109,7 +109,7 @@ def plan_adjoint(func, y0, t, rtol, atol, method, options, event_fn, adjoint_rto
     split_state = None if forward.shapes is None else (lambda flat: split(flat, (), forward.shapes))
     norm = adjoint_norm(forward.control.norm, n, wanted, user_norm, split_state=split_state)
     solve = AdjointSolve(forward.stepper, forward.control, backward.stepper, replace(backward.control, norm=norm),
-                         method)
+                         method, assertion_errors=True)
     return forward, solve, wanted
 
 
