@@ -13,8 +13,10 @@
     1000), dopri5 with per-row steps (``options={"per_row": True}``) and with one step for the batch,
     against torchode's per-sample dopri5: evaluations (summed over rows) and wall time.
 
-The floors are the same evaluations of the field (and, for a backward pass, their
-vector-Jacobian products) in a bare loop, so ``ours / floor`` is what the solver adds.
+The floors of (b) and (c) are the same evaluations of the field (and, for the backward pass, their
+vector-Jacobian products) in a bare loop, so ``ours / floor`` is what the solver adds. (a) prints
+none: an Euler-chained replay of its evaluations over the training came out slower than the solve
+itself, so it measured something else; docs/solvers.md gives a single-solve floor measured apart.
 """
 
 from __future__ import annotations
@@ -76,8 +78,7 @@ def train_spiral(contenders: dict, iterations: int) -> dict:
     for name in contenders:
         torch.manual_seed(0)
         field = SpiralField()
-        runs[name] = {"field": field, "optimizer": torch.optim.Adam(field.parameters(), lr=SPIRAL_LR), "seconds": 0.0,
-                      "nfe_per_iteration": []}
+        runs[name] = {"field": field, "optimizer": torch.optim.Adam(field.parameters(), lr=SPIRAL_LR), "seconds": 0.0}
     for _ in range(iterations):
         for name, predict in contenders.items():
             run, field = runs[name], runs[name]["field"]
@@ -86,7 +87,6 @@ def train_spiral(contenders: dict, iterations: int) -> dict:
             field.calls = 0
             loss = (predict(field, y0, t) - target).square().mean()
             run["forward_nfe"] = field.calls
-            run["nfe_per_iteration"].append(field.calls)
             loss.backward()
             run["optimizer"].step()
             run["seconds"] += time.perf_counter() - start
@@ -96,22 +96,6 @@ def train_spiral(contenders: dict, iterations: int) -> dict:
             run["steps"] = solve(run.pop("field"), y0, t, "dopri5", return_stats=True)[1].steps
         del run["optimizer"]
     return runs
-
-
-def spiral_floor(nfe_per_iteration: list) -> float:
-    """Seconds for as many evaluations of the spiral field as each training iteration made, chained as Euler
-    steps (one add each, so the state stays on the spiral's scale), with their backward."""
-    y0, t, _ = spiral_data()
-    torch.manual_seed(0)
-    field = SpiralField()
-    start = time.perf_counter()
-    for nfe in nfe_per_iteration:
-        h = SPIRAL_T1 / nfe
-        y = y0
-        for _ in range(nfe):
-            y = y + h * field(t[0], y)
-        y.sum().backward()
-    return time.perf_counter() - start
 
 
 def adjoint_floor(field, y0, t, forward_nfe: int, backward_nfe: int) -> float:
@@ -140,14 +124,11 @@ def spiral_rows(iterations: int, row) -> list:
     theirs = min(runs["torchdiffeq odeint"]["seconds"], runs["torchdiffeq odeint_adjoint"]["seconds"])
     ours_name = min((n for n in runs if n.startswith("ours")), key=lambda n: runs[n]["seconds"])
     ours = runs[ours_name]
-    floor = spiral_floor(ours["nfe_per_iteration"])
     their_loss = min(runs["torchdiffeq odeint"]["loss"], runs["torchdiffeq odeint_adjoint"]["loss"])
-    print(f"  (a) fastest of ours: {ours_name}; the floor (its evaluations chained, with backward) {floor:.2f} s")
+    print(f"  (a) fastest of ours: {ours_name}")
     return [
         row("(a) spiral: fastest torchdiffeq / fastest ours", theirs / ours["seconds"], ">= 2.5"),
         row("  (a) final loss, ours / torchdiffeq's", ours["loss"] / their_loss, "<= 1.5"),
-        row("  (a) fastest ours / its floor", ours["seconds"] / floor),
-        row("  (a) fastest torchdiffeq / that floor (the most any solver could reach)", theirs / floor),
         row("(a') spiral: torchdiffeq odeint_adjoint / our backsolve",
             runs["torchdiffeq odeint_adjoint"]["seconds"] / runs["ours solve, backsolve"]["seconds"], ">= 2.0"),
         row("(a') spiral: torchdiffeq odeint_adjoint / node_rl.odeint_adjoint",
