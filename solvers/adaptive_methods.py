@@ -123,7 +123,7 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
                              "not with 'backsolve' (whose backward pass is one solve of the whole batch)")
         check_adjoint_tolerance(config)
         control = control_of(config)
-        norm = adjoint_norm(control.norm, y0.numel(), params, None)
+        norm = adjoint_norm(control.norm, y0.shape, params, None)
         solve = AdjointSolve(stepper, control, stepper, replace(control, norm=norm), config.method)
         return adaptive_backsolve(solve, func, y0, t.tolist(), params)
 

@@ -64,41 +64,55 @@ class _AugmentedDynamics:
         return torch.cat(pieces)
 
 
-def adjoint_norm(state_norm: Optional[Callable], n: int, params: tuple, user_norm, *, split_state=None):
-    """torchdiffeq's norm of the augmented state, on our flat ``z = [y, a, g...]``.
+class AdjointNorm:
+    """The backward solve's error norm on our flat ``z = [y, a, g...]``, computed by a norm in torchdiffeq's
+    form, over the tuple ``(t, y, a, *g)`` (``t`` the time's adjoint, zero here; ``y`` and ``a`` in the
+    state's shape; each ``g`` in its parameter's shape).
 
-    ``state_norm`` is the forward solve's (None: RMS); ``user_norm`` is ``adjoint_options["norm"]``:
-    None (the default: all parts), ``"seminorm"`` (the parameters left out) or a callable, which is
-    given torchdiffeq's tuple ``(t, y, a, *g)`` (with ``y`` and ``a`` as tuples of parts, spread, for a
-    tuple state: ``split_state`` splits them)."""
-    sizes = [p.numel() for p in params]
+    That norm sits in ``options["norm"]``, the dict torchdiffeq's backward node exposes as
+    ``adjoint_options`` (the output's ``grad_fn.adjoint_options``): code that reads or replaces it there,
+    as torchdiffeq's own tests do, sees and changes the norm the backward solve uses."""
 
-    def pieces(z):
-        out, start = [], 2 * n
-        for size in sizes:
-            out.append(z[start:start + size])
-            start += size
-        return z[:n], z[n:2 * n], out
+    def __init__(self, tuple_norm: Callable, shape: torch.Size, params: tuple):
+        self.options = {"norm": tuple_norm}
+        self.shape, self.n = shape, shape.numel()
+        self.param_shapes = [p.shape for p in params]
+
+    def __call__(self, z):
+        n = self.n
+        parts = [torch.zeros((), dtype=z.dtype, device=z.device), z[:n].view(self.shape), z[n:2 * n].view(self.shape)]
+        start = 2 * n
+        for shape in self.param_shapes:
+            parts.append(z[start:start + shape.numel()].view(shape))
+            start += shape.numel()
+        return self.options["norm"](tuple(parts))
+
+
+def adjoint_norm(state_norm: Optional[Callable], shape: torch.Size, params: tuple, user_norm, *,
+                 split_state=None) -> AdjointNorm:
+    """torchdiffeq's norm of the augmented state: the largest of ``|t|``, ``norm(y)``, ``norm(a)`` (the
+    forward solve's norm; None: RMS) and the parameters' RMS norms.
+
+    ``user_norm`` is ``adjoint_options["norm"]``: None (that default), ``"seminorm"`` (the parameters
+    left out) or a callable, given torchdiffeq's tuple ``(t, y, a, *g)`` (with ``y`` and ``a`` spread into
+    their parts, for a tuple state: ``split_state`` splits them)."""
 
     def rms(x):
         return torch.linalg.vector_norm(x) / math.sqrt(max(x.numel(), 1))
 
     measure = state_norm if state_norm is not None else rms
     if callable(user_norm):
-        def norm(z):
-            y, a, g = pieces(z)
-            zero = torch.zeros((), dtype=z.dtype, device=z.device)
-            if split_state is not None:
-                return user_norm((zero, *split_state(y), *split_state(a), *g))
-            return user_norm((zero, y, a, *g))
-        return norm
+        if split_state is None:
+            return AdjointNorm(user_norm, shape, params)
+        return AdjointNorm(lambda parts: user_norm((parts[0], *split_state(parts[1]), *split_state(parts[2]),
+                                                    *parts[3:])), shape, params)
     with_params = user_norm != "seminorm"
 
-    def norm(z):
-        y, a, g = pieces(z)
-        parts = [measure(y), measure(a)] + ([rms(p) for p in g] if with_params else [])
-        return torch.stack([torch.as_tensor(p, dtype=z.dtype, device=z.device).reshape(()) for p in parts]).max()
-    return norm
+    def norm(parts):
+        t, y, a, *g = parts
+        values = [t.abs(), measure(y), measure(a)] + ([rms(p) for p in g] if with_params else [])
+        return torch.stack([torch.as_tensor(v, dtype=y.dtype, device=y.device).reshape(()) for v in values]).max()
+    return AdjointNorm(norm, shape, params)
 
 
 class _Backsolve(torch.autograd.Function):
@@ -109,6 +123,9 @@ class _Backsolve(torch.autograd.Function):
         ys = torch.stack(outputs)
         stats_out.append(stats)
         ctx.solve, ctx.func, ctx.times = solve, func, times
+        norm = solve.backward_control.norm
+        if isinstance(norm, AdjointNorm):
+            ctx.adjoint_options = norm.options  # torchdiffeq's place for the adjoint norm (see AdjointNorm)
         ctx.save_for_backward(ys, *params)
         return ys
 

@@ -105,9 +105,8 @@ def plan_adjoint(func, y0, t, rtol, atol, method, options, event_fn, adjoint_rto
         return None  # torchdiffeq warns that the norm sees fewer tensors
     if any(p.dtype != forward.y0.dtype or p.is_complex() for p in wanted):
         return None
-    n = forward.y0.numel()
     split_state = None if forward.shapes is None else (lambda flat: split(flat, (), forward.shapes))
-    norm = adjoint_norm(forward.control.norm, n, wanted, user_norm, split_state=split_state)
+    norm = adjoint_norm(forward.control.norm, forward.y0.shape, wanted, user_norm, split_state=split_state)
     solve = AdjointSolve(forward.stepper, forward.control, backward.stepper, replace(backward.control, norm=norm),
                          method, assertion_errors=True)
     return forward, solve, wanted
