@@ -25,7 +25,7 @@ from .stats import SolveStats
 from .validation import check_adjoint_tolerance
 
 
-class _AdjointDynamics:
+class AdjointDynamics:
     """The augmented vector field ``z = [y, a, g]`` of the backward pass, as one flat tensor.
 
     The backward pass is one solve of the whole flattened system, so for a
@@ -72,7 +72,7 @@ class _Backsolve(torch.autograd.Function):
         t, ys, *params = ctx.saved_tensors
         state_shape = ys.shape[1:]
         n = state_shape.numel()
-        dynamics = _AdjointDynamics(ctx.func, state_shape, params, ctx.method.info.per_sample)
+        dynamics = AdjointDynamics(ctx.func, state_shape, params, ctx.method.info.per_sample)
         adj_y = grad_ys[-1].reshape(-1)
         adj_params = [torch.zeros(p.numel(), dtype=ys.dtype, device=ys.device) for p in params]
         for i in range(len(t) - 1, 0, -1):

@@ -26,6 +26,7 @@ from typing import Callable, Optional
 
 import torch
 
+from ..adjoint import AdjointDynamics
 from ..errors import SolverError
 from .adaptive_rk import AdaptiveRK
 from .step_control import StepControl
@@ -41,27 +42,6 @@ class AdjointSolve:
     backward_control: StepControl  # its norm is made per call (``adjoint_norm``), over the augmented state
     method: str
     assertion_errors: bool = False  # odeint_adjoint's: a failed backward solve is an AssertionError, as torchdiffeq's
-
-
-class _AugmentedDynamics:
-    """``z = [y, a, g...]`` of the backward pass: ``[f(t, y), -a^T df/dy, -a^T df/dtheta...]``."""
-
-    def __init__(self, func: Callable, shape: torch.Size, params: tuple):
-        self.func, self.shape, self.params = func, shape, params
-        self.n = shape.numel()
-
-    def __call__(self, t, z):
-        n = self.n
-        a = z[n:2 * n].view(self.shape)
-        with torch.enable_grad():
-            y = z[:n].view(self.shape).detach().requires_grad_(True)
-            slope = self.func(t, y)
-            inputs = (y, *self.params)
-            vjps = (torch.autograd.grad(slope, inputs, -a, allow_unused=True) if slope.requires_grad
-                    else (None,) * len(inputs))
-        pieces = [slope.detach().reshape(-1)]
-        pieces += [(torch.zeros_like(like) if vjp is None else vjp).reshape(-1) for vjp, like in zip(vjps, inputs)]
-        return torch.cat(pieces)
 
 
 class AdjointNorm:
@@ -135,7 +115,7 @@ class _Backsolve(torch.autograd.Function):
         solve, times = ctx.solve, ctx.times
         shape = ys.shape[1:]
         n = shape.numel()
-        dynamics = _AugmentedDynamics(ctx.func, shape, tuple(params))
+        dynamics = AdjointDynamics(ctx.func, shape, tuple(params), per_sample=False)
         adj_y = grad_ys[-1].reshape(-1)
         adj_params = [torch.zeros(p.numel(), dtype=ys.dtype, device=ys.device) for p in params]
         try:
