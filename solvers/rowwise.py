@@ -69,8 +69,27 @@ class RowwiseField:
             self._checked = True
         return dy.reshape(y.shape)
 
-    def evaluate_many(self, times: list, states: torch.Tensor) -> torch.Tensor:
-        """``(k, B, D)``: ``f`` at ``times[j]`` (each ``(B,)``) and ``states[j]`` (``(B, D)``), for ``j < k``."""
+    def one_row_time(self, t: float) -> torch.Tensor:
+        """The time ``t`` as ``func`` takes it for one row (0-d, or ``(1, 1, ...)`` with per-row times in a batch),
+        for ``call_one_row``."""
+        shape = (1,) * (1 + len(self.state_shape)) if self.batched and self.per_row_time else ()
+        return torch.full(shape, t, dtype=self.time_dtype or torch.float64)
+
+    def call_one_row(self, t_user: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``f`` of one row ``y`` (``(D,)``) at ``t_user`` (from ``one_row_time``), flat: ``__call__`` for the
+        host path (``implicit/host``), which makes each time tensor once, in its final shape and dtype, and
+        reuses it through a stage's Newton iterations: there each tensor op costs as much as a small
+        field's arithmetic."""
+        y_user = y.view(((1,) if self.batched else ()) + tuple(self.state_shape))
+        dy = self.func(t_user, y_user)
+        if not self._checked:
+            check_derivative(dy, y_user, self.method)
+            self._checked = True
+        return dy.reshape(-1)
+
+    def evaluate_many(self, times, states: torch.Tensor) -> torch.Tensor:
+        """``(k, B, D)``: ``f`` at ``times[j]`` (each ``(B,)``: a list, or a ``(k, B)`` tensor) and ``states[j]``
+        (``(B, D)``), for ``j < k``."""
         if self.broadcasts:
             return self._stacked_call(times, states)
         separate = torch.stack([self(time, states[j]) for j, time in enumerate(times)])
@@ -80,7 +99,7 @@ class RowwiseField:
 
     def _stacked_call(self, times, states):
         count, rows, dim = states.shape
-        t = torch.stack(times).to(self.time_dtype or states.dtype)
+        t = (times if isinstance(times, torch.Tensor) else torch.stack(times)).to(self.time_dtype or states.dtype)
         lead = (count, rows) if self.batched else (count,)
         t_user, y_user = t.reshape(*lead, *([1] * len(self.state_shape))), states.reshape(*lead, *self.state_shape)
         return self.func(t_user, y_user).reshape(count, rows, dim)

@@ -7,8 +7,11 @@ Side by side in one run, on the CPU with one thread, at rtol 1e-6:
    last time of ``radau5``, ``kvaerno5`` and ``kvaerno3`` (through ``node_rl.solve``,
    Jacobians by autograd), of ``radau5`` given the analytic Jacobian (``options["jac"]``,
    as scipy gets it), and of scipy's ``Radau`` and ``BDF`` (``solve_ivp`` on numpy
-   functions with their analytic Jacobians: scipy at its fastest). The error is the
-   largest relative error over the components, against scipy Radau at rtol 1e-12.
+   functions with their analytic Jacobians: scipy at its fastest), and, where ``jax`` and
+   ``diffrax`` are installed (the ``bench`` extra), of diffrax's ``Kvaerno5`` under ``jax.jit``
+   (``stiff_diffrax.py``; its compile time apart). The error is the largest relative error
+   over the components, against scipy Radau at rtol 1e-12. Each of radau5 and kvaerno5 has
+   its floor: its own calls of ``func`` and its Jacobians, replayed in bare loops.
 2. A batch of Van der Pol problems with mu spread evenly over [100, 1000], each over
    the same stretch of its limit cycle (the scaled form on [0, 2], Hairer & Wanner's
    VDPOL): one ``radau5`` call (and one ``kvaerno5`` call) against a Python loop of
@@ -20,11 +23,11 @@ Side by side in one run, on the CPU with one thread, at rtol 1e-6:
    its Jacobians through ``torch.func`` and through reverse passes.
 
 Targets (the table at the end; exits non-zero when one is missed): radau5's accepted
-steps <= 1.5x scipy Radau's on each problem and its wall time <= 2x on Robertson and
-Van der Pol; kvaerno5's accepted steps <= 1.5x scipy Radau's at a relative error
-<= 1e-3; the batch of 256 at least 40x faster than the loop; in the latent case the
-``torch.func`` Jacobian >= 5x faster than reverse passes, and radau5 or kvaerno5
-faster than dopri5.
+steps <= 1.5x scipy Radau's on each problem; wall time / scipy Radau's <= 2.0 for
+kvaerno5 and <= 2.5 for radau5 on each problem, and each <= 2x its own floor;
+kvaerno5's accepted steps <= 1.5x scipy Radau's at a relative error <= 1e-3; the batch
+of 256 at least 40x faster than the loop; in the latent case the ``torch.func`` Jacobian
+>= 5x faster than reverse passes, and radau5 or kvaerno5 faster than dopri5.
 """
 
 from __future__ import annotations
@@ -41,12 +44,17 @@ import torch
 
 from ..solvers import solve
 from ..solvers.implicit.jacobian import TORCH_FUNC, func_row_jacobians, row_jacobians
+from .stiff_diffrax import solve_problem as solve_diffrax
+from .stiff_diffrax import unavailable as diffrax_unavailable
 from .stiff_problems import problems, torch_jacobian, van_der_pol, van_der_pol_numpy
 
 F64 = torch.float64
 RTOL = 1e-6
 STEP_RATIO_TARGET = 1.5  # radau5's (and kvaerno5's) accepted steps / scipy Radau's, at most
-WALL_RATIO_TARGET = 2.0  # radau5's wall time / scipy Radau's, at most (Robertson, Van der Pol)
+# Wall time / scipy Radau's, at most, on each single problem (issue 29), and ours / our own floor.
+WALL_RATIO_TARGETS = {"kvaerno5": 2.0, "radau5": 2.5}
+FLOOR_RATIO_TARGET = 2.0
+FLOORED = ("radau5", "kvaerno5")  # the methods whose floor is measured (their own calls and Jacobians)
 ERROR_TARGET = 1e-3  # kvaerno5's relative error, at most, where its steps are counted
 BATCH_SPEEDUP_TARGET = 40.0
 OURS = ("radau5", "radau5 + jac", "kvaerno5", "kvaerno3")
@@ -76,13 +84,13 @@ class _CountingField:
         return self.func(t, y)
 
 
-def floor_seconds(problem, repeats):
-    """What radau5's solve spends in ``func`` and its Jacobians alone: as many calls of the same shapes (one
+def floor_seconds(problem, repeats, method="radau5"):
+    """What ``method``'s solve spends in ``func`` and its Jacobians alone: as many calls of the same shapes (one
     stage, or three stacked) and as many autograd Jacobians, timed in bare loops at the initial state."""
     counting = _CountingField(problem.field)
     with torch.no_grad():
         _, stats = solve(counting, torch.tensor(problem.y0, dtype=F64), torch.tensor([0.0, problem.end], dtype=F64),
-                         "radau5", rtol=RTOL, atol=problem.atol, return_stats=True)
+                         method, rtol=RTOL, atol=problem.atol, return_stats=True)
     y0 = torch.tensor(problem.y0, dtype=F64)
     inputs = {shape: (torch.zeros(shape[0], dtype=F64), y0.expand(shape[1]).clone()) for shape in set(counting.shapes)}
 
@@ -91,7 +99,7 @@ def floor_seconds(problem, repeats):
             problem.field(*inputs[(t_shape, y_shape)])
 
     rows, row_field = y0[None], lambda t, y: problem.field(t[0], y[0])[None]
-    # The path radau5 took, as its stats say.
+    # The path the solve took, as its stats say.
     jacobian = func_row_jacobians if stats.jacobian_path == TORCH_FUNC else (lambda *a: row_jacobians(*a)[0])
 
     def jacobians():
@@ -103,7 +111,7 @@ def floor_seconds(problem, repeats):
     return seconds + timed(jacobians, repeats)[1], len(counting.shapes), int(stats.jacobians)
 
 
-def compare_single_problems(repeats):
+def compare_single_problems(repeats, diffrax_skipped):
     """Rows ``(problem, method, steps, rejected, nfe, seconds, error)`` and, per problem, a dict by method."""
     rows, by_problem = [], {}
     for problem in problems():
@@ -135,8 +143,15 @@ def compare_single_problems(repeats):
         by_problem[problem.name] = results
         rows += [(problem.name, label, r["steps"], r["rejected"], r["nfe"], r["seconds"], r["error"])
                  for label, r in results.items()]
-        floor, calls, jacobians = floor_seconds(problem, repeats)
-        results["floor"] = dict(seconds=floor, calls=calls, jacobians=jacobians)
+        for method in FLOORED:
+            floor, calls, jacobians = floor_seconds(problem, repeats, method)
+            results[f"floor {method}"] = dict(seconds=floor, calls=calls, jacobians=jacobians)
+        if diffrax_skipped is None:
+            result = solve_diffrax(problem, RTOL, repeats)
+            result["error"] = relative_error(result.pop("final"), reference)
+            results["diffrax Kvaerno5"] = result
+            rows.append((problem.name, "diffrax Kvaerno5", result["steps"], result["rejected"], None,
+                         result["seconds"], result["error"]))
     return rows, by_problem
 
 
@@ -191,8 +206,35 @@ def compare_batch(kind, batch, methods=("radau5", "kvaerno5")):
         deviation = float(np.max(np.abs(ys[-1].numpy() - finals) / (np.abs(finals) + atol / RTOL)))
         results["methods"][method] = dict(seconds=seconds, speedup=loop_seconds / seconds,
                                           steps_min=int(stats.steps.min()), steps_max=int(stats.steps.max()),
-                                          deviation=deviation)
+                                          attempts=int((stats.steps + stats.rejected).max()), deviation=deviation,
+                                          floor=batch_floor_seconds(make_field(torch.tensor(mus, dtype=F64)), y0,
+                                                                    end, atol, method))
     return results
+
+
+def batch_floor_seconds(field, y0, end, atol, method):
+    """What a batch solve spends in ``func`` and its Jacobians alone (as ``floor_seconds``, for the whole batch:
+    every call and Jacobian is of all rows, finished or not, since ``func`` may hold per-row data)."""
+    counting = _CountingField(field)
+    with torch.no_grad():
+        _, stats = solve(counting, y0, torch.tensor([0.0, end], dtype=F64), method, rtol=RTOL, atol=atol,
+                         return_stats=True)
+    inputs = {shape: (torch.zeros(shape[0], dtype=F64), y0.expand(shape[1]).clone() if shape[1] == y0.shape
+                      else y0.expand(shape[1][0], *y0.shape).clone()) for shape in set(counting.shapes)}
+
+    def calls():
+        for shape in counting.shapes:
+            field(*inputs[shape])
+
+    rows = y0.shape[0]
+    times = torch.zeros(rows, 1, dtype=F64)
+
+    def jacobians():
+        for _ in range(int(stats.jacobians)):
+            row_jacobians(lambda t, y: field(times, y), times[:, 0], y0)
+
+    with torch.no_grad():
+        return timed(calls, 1)[1] + timed(jacobians, 1)[1]
 
 
 def print_batch(title, result):
@@ -200,8 +242,9 @@ def print_batch(title, result):
     print(f"  scipy Radau, Python loop:  {result['loop_seconds']:8.2f} s")
     for method, r in result["methods"].items():
         print(f"  {method}, one call:{' ' * (10 - len(method))}{r['seconds']:8.2f} s   speedup {r['speedup']:.1f}x  "
-              f"(accepted steps per row {r['steps_min']} to {r['steps_max']}; largest relative difference from "
-              f"scipy at the last time {r['deviation']:.2e})")
+              f"(accepted steps per row {r['steps_min']} to {r['steps_max']}, {r['attempts']} attempts; largest "
+              f"relative difference from scipy at the last time {r['deviation']:.2e}); its func calls and Jacobians "
+              f"alone {r['floor']:.2f} s")
 
 
 def single_problem_checks(by_problem):
@@ -210,15 +253,25 @@ def single_problem_checks(by_problem):
         radau = results["scipy Radau"]
         checks.append((f"radau5 / scipy Radau accepted steps, {name}", results["radau5"]["steps"] / radau["steps"],
                        f"<= {STEP_RATIO_TARGET}", results["radau5"]["steps"] / radau["steps"] <= STEP_RATIO_TARGET))
-    for name, results in list(by_problem.items())[:2]:
+    for name, results in by_problem.items():
         scipy_seconds = results["scipy Radau"]["seconds"]
-        ratio = results["radau5"]["seconds"] / scipy_seconds
-        checks.append((f"radau5 / scipy Radau wall time, {name}", ratio, f"<= {WALL_RATIO_TARGET}",
-                       ratio <= WALL_RATIO_TARGET))
-        checks.append(("  (reference) the same, radau5 given the analytic jac", results["radau5 + jac"]["seconds"]
+        for method, target in WALL_RATIO_TARGETS.items():
+            ratio = results[method]["seconds"] / scipy_seconds
+            checks.append((f"{method} / scipy Radau wall time, {name}", ratio, f"<= {target}", ratio <= target))
+            floor = results[f"floor {method}"]["seconds"]
+            checks.append((f"  {method} / its floor (its func calls + Jacobians alone)", results[method]["seconds"]
+                           / floor, f"<= {FLOOR_RATIO_TARGET}", results[method]["seconds"] / floor
+                           <= FLOOR_RATIO_TARGET))
+            checks.append(("  (reference) that floor / scipy Radau", floor / scipy_seconds, "-", None))
+        checks.append(("  (reference) radau5 given the analytic jac / scipy Radau", results["radau5 + jac"]["seconds"]
                        / scipy_seconds, "-", None))
-        checks.append(("  (reference) its func + Jacobians alone / scipy Radau", results["floor"]["seconds"]
-                       / scipy_seconds, "-", None))
+        if "diffrax Kvaerno5" in results:
+            diffrax, ours = results["diffrax Kvaerno5"], results["kvaerno5"]
+            checks.append(("  (reference) diffrax Kvaerno5 (jit) / kvaerno5 wall time", diffrax["seconds"]
+                           / ours["seconds"], "-", None))
+            per_attempt = ((diffrax["seconds"] / (diffrax["steps"] + diffrax["rejected"]))
+                           / (ours["seconds"] / (ours["steps"] + ours["rejected"])))
+            checks.append(("  (reference) the same per attempted step", per_attempt, "-", None))
     for name, results in by_problem.items():
         kvaerno = results["kvaerno5"]
         ratio = kvaerno["steps"] / results["scipy Radau"]["steps"]
@@ -238,18 +291,26 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     print(f"machine: {platform.machine()} {platform.system()}, python {platform.python_version()}, torch "
           f"{torch.__version__}, scipy {scipy.__version__}, threads {torch.get_num_threads()}; rtol {RTOL}")
-    rows, by_problem = compare_single_problems(args.repeats)
-    print(f"\n{'problem':31s} {'method':13s} {'steps':>7s} {'rejected':>8s} {'nfe':>7s} {'wall s':>8s} "
+    diffrax_skipped = diffrax_unavailable()
+    rows, by_problem = compare_single_problems(args.repeats, diffrax_skipped)
+    print(f"\n{'problem':31s} {'method':16s} {'steps':>7s} {'rejected':>8s} {'nfe':>7s} {'wall s':>8s} "
           f"{'rel. error':>11s}")
     for name, method, steps, rejected, nfe, seconds, error in rows:
-        rejected = "-" if rejected is None else str(rejected)
-        print(f"{name:31s} {method:13s} {steps:7d} {rejected:>8s} {nfe:7d} {seconds:8.3f} {error:11.2e}")
-    print("\nradau5's floor: its calls of func (as many, of the same shapes) and its Jacobians, in bare loops")
+        rejected, nfe = ("-" if value is None else str(value) for value in (rejected, nfe))
+        print(f"{name:31s} {method:16s} {steps:7d} {rejected:>8s} {nfe:>7s} {seconds:8.3f} {error:11.2e}")
+    if diffrax_skipped:
+        print(f"\ndiffrax Kvaerno5: skipped, {diffrax_skipped}")
+    else:
+        compile_seconds = [r["diffrax Kvaerno5"]["compile_seconds"] for r in by_problem.values()]
+        print(f"\ndiffrax Kvaerno5: jax.jit, float64, its PID controller; compile time (first call, not in the table) "
+              f"{min(compile_seconds):.1f} to {max(compile_seconds):.1f} s")
+    print("\nThe floors: each method's calls of func (as many, of the same shapes) and its Jacobians, in bare loops")
     for name, results in by_problem.items():
-        floor, solve_seconds, scipy_seconds = results["floor"], results["radau5"]["seconds"], results["scipy Radau"][
-            "seconds"]
-        print(f"  {name:31s} {floor['calls']:5d} calls, {floor['jacobians']:4d} Jacobians: {floor['seconds']:7.3f} s "
-              f"(the solve {solve_seconds:.3f} s, scipy Radau {scipy_seconds:.3f} s)")
+        for method in FLOORED:
+            floor = results[f"floor {method}"]
+            print(f"  {name:31s} {method:9s} {floor['calls']:5d} calls, {floor['jacobians']:4d} Jacobians: "
+                  f"{floor['seconds']:7.3f} s (the solve {results[method]['seconds']:.3f} s, scipy Radau "
+                  f"{results['scipy Radau']['seconds']:.3f} s)")
     checks = single_problem_checks(by_problem)
     scaled = compare_batch("scaled", args.batch)
     print_batch(f"batch of {args.batch} Van der Pol problems, mu in [100, 1000], scaled form on [0, 2] "
@@ -257,6 +318,9 @@ def main(argv=None) -> int:
     speedup = scaled["methods"]["radau5"]["speedup"]
     checks.append((f"scipy loop / radau5 batch, {args.batch} scaled Van der Pol", speedup,
                    f">= {BATCH_SPEEDUP_TARGET:g}", speedup >= BATCH_SPEEDUP_TARGET if args.batch == 256 else None))
+    floor = scaled["methods"]["radau5"]["floor"]
+    checks.append(("  (reference) scipy loop / radau5 batch's func + Jacobians alone", scaled["loop_seconds"] / floor,
+                   "-", None))
     checks.append(("  (reference) scipy loop / kvaerno5 batch", scaled["methods"]["kvaerno5"]["speedup"], "-", None))
     if args.unscaled:
         unscaled = compare_batch("unscaled", args.batch, methods=("radau5",))

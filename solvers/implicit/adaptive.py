@@ -28,7 +28,7 @@ from ..registry import SolveConfig
 from ..stats import ImplicitStats
 
 NEWTON, NON_FINITE, SINGULAR, ERROR_TEST = 0, 1, 2, 3
-_FAILURES = {
+FAILURE_CAUSES = {
     NEWTON: "Newton's method kept failing to converge",
     NON_FINITE: "the stage values kept coming out non-finite (nan or inf)",
     SINGULAR: "the Newton iteration matrix kept being singular",
@@ -175,7 +175,7 @@ class AdaptiveImplicitRun:
             if bool(torch.isnan(self.h_abs[row])):
                 self.fail(too_small, "the step size became nan: func returned non-finite values near this time")
             reason = int(self.last_failure[row])
-            self.fail(too_small, "step size underflow: " + _FAILURES[reason]
+            self.fail(too_small, "step size underflow: " + FAILURE_CAUSES[reason]
                       + " down to the smallest step this time resolution allows",
                       finite=reason in (NEWTON, ERROR_TEST))
         if self.max_step < math.inf:

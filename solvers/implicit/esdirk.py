@@ -26,42 +26,23 @@ in-house implicit method.
 
 from __future__ import annotations
 
-import math
 
 import torch
 
 from .adaptive import AdaptiveImplicitRun, StageSolution
-from .esdirk_tableaux import EsdirkTableau
+from .esdirk_tableaux import EsdirkTableau, predictor_weights
 from .method import ImplicitIntegrator, ImplicitSetup
 from .krylov import gmres
 from .newton import error_scale, iteration_matrix, newton_monitor, rms, take
 from .radau import RADAU_OPTIONS
 from ..registry import SolveConfig
 from ..validation import check_numeric_options
+from .host import loop as host
+from .host.esdirk import HostEsdirkRun
 
 # options["jvp"]: jvp(t, y, v) -> J v, for states too large to factor (see docs/solvers.md for the limits).
 ESDIRK_OPTIONS = RADAU_OPTIONS + ("jvp",)
 NEWTON_KRYLOV_RTOL = 1e-6
-
-
-def predictor_weights(tableau: EsdirkTableau, points: int = 3) -> list:
-    """Per stage ``i``, ``[(j, weight)]`` predicting its slope ``k_i`` from those of the first ``points`` stages
-    (fewer for the early stages) by Lagrange interpolation in ``c``, nodes of equal ``c`` taken once.
-
-    On Robertson, Van der Pol, OREGO and HIRES at rtol 1e-6, kvaerno5 took 7% fewer evaluations in all
-    (Robertson 34% fewer) than from the line through ``k_0`` and ``k_{i-1}``, and 4 to 5% fewer than from
-    the latest or the nearest three stages. For kvaerno5's stages 1 to 5 these are the weights of
-    diffrax's Kvaerno5 predictor.
-    """
-    c = tableau.c
-    weights = [[]]
-    for i in range(1, tableau.stages):
-        nodes = []
-        for j in range(i):
-            if len(nodes) < points and all(c[j] != c[m] for m in nodes):
-                nodes.append(j)
-        weights.append([(j, math.prod((c[i] - c[m]) / (c[j] - c[m]) for m in nodes if m != j)) for j in nodes])
-    return weights
 
 
 class Esdirk(ImplicitIntegrator):
@@ -71,6 +52,8 @@ class Esdirk(ImplicitIntegrator):
 
     def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
+        if host.serves(setup, config):
+            return HostEsdirkRun(setup, t, config, record, self.tableau).solve()
         return _EsdirkRun(setup, t, config, record, self.tableau).solve()
 
 

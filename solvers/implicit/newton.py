@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 MAX_ITERATIONS = 6
@@ -114,25 +115,45 @@ def take(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0) -> torc
 
 
 class _RowsMonitor:
+    """The tests per row of a batch. On the CPU they run on NumPy views of the norms: some twenty
+    ops on ``(B,)`` arrays per iteration, which torch dispatches at several times NumPy's cost; the
+    rows' answers come back as torch tensors (sharing memory, no copy)."""
+
     def __init__(self, active, tol, dtype, max_iterations):
         rows = active.shape[0]
         self.tol, self.max_iterations = tol, max_iterations
-        self.done = ~active
-        self.converged = torch.zeros_like(active)
-        self.finite = torch.ones_like(active)
-        self.iterations = torch.zeros(rows, dtype=torch.long, device=active.device)
-        self.rate = torch.full((rows,), float("nan"), dtype=dtype, device=active.device)
-        self.last_norm = torch.full((rows,), float("nan"), dtype=dtype, device=active.device)
+        self.on_host = active.device.type == "cpu"
+        self.where, self.isfinite = (np.where, np.isfinite) if self.on_host else (torch.where, torch.isfinite)
+        self.to_tensor = torch.from_numpy if self.on_host else (lambda x: x)
+        done = ~active
+        self.done = done.numpy().copy() if self.on_host else done
+        like = self.done
+        nan = float("nan")
+        if self.on_host:
+            self._converged, self._finite = np.zeros_like(like), np.ones_like(like)
+            self._iterations = np.zeros(rows, dtype=np.int64)
+            self._rate = np.full(rows, nan, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
+        else:
+            self._converged, self._finite = torch.zeros_like(like), torch.ones_like(like)
+            self._iterations = torch.zeros(rows, dtype=torch.long, device=active.device)
+            self._rate = torch.full((rows,), nan, dtype=dtype, device=active.device)
+        self.last_norm = self._rate.copy() if self.on_host else self._rate.clone()
 
     def all_done(self) -> bool:
         return bool(self.done.all())
 
     def observe(self, k: int, norm: torch.Tensor) -> torch.Tensor:
+        if self.on_host:
+            with np.errstate(all="ignore"):  # nan and inf rates are part of the tests
+                return self.to_tensor(self._observe(k, norm.numpy()))
+        return self._observe(k, norm)
+
+    def _observe(self, k, norm):
         tol = self.tol
-        finite = torch.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
+        finite = self.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
         live = ~self.done
-        self.iterations += live
-        self.finite &= finite | self.done
+        self._iterations += live
+        self._finite &= finite | self.done
         negligible = norm <= NOISE_FLOOR * tol
         if k == 0:
             diverging = ~finite
@@ -144,35 +165,54 @@ class _RowsMonitor:
             settled = negligible | (new_rate / (1 - new_rate) * norm < tol)
         update = live & ~diverging
         if k > 0:
-            self.rate = torch.where(update, new_rate, self.rate)
+            self._rate = self.where(update, new_rate, self._rate)
         finished = update & settled
-        self.converged |= finished
+        self._converged |= finished
         self.done |= (live & diverging) | finished
-        self.last_norm = torch.where(update, norm, self.last_norm)
+        self.last_norm = self.where(update, norm, self.last_norm)
         return update
 
+    @property
+    def converged(self):
+        return self.to_tensor(self._converged)
 
-class _OneRowMonitor:
+    @property
+    def finite(self):
+        return self.to_tensor(self._finite)
+
+    @property
+    def iterations(self):
+        return self.to_tensor(self._iterations)
+
+    @property
+    def rate(self):
+        return self.to_tensor(self._rate)
+
+
+class ScalarMonitor:
     """The same tests for a single row, in Python floats: on a small problem each tensor op
-    costs microseconds and the bookkeeping would cost as much as the iteration itself."""
+    costs microseconds and the bookkeeping would cost as much as the iteration itself.
 
-    def __init__(self, active, tol, dtype, max_iterations):
-        self.like = dict(device=active.device)
-        self.dtype, self.tol, self.max_iterations = dtype, tol, max_iterations
-        self.done = not bool(active[0])
-        self.converged_, self.finite_, self.iterations_ = False, True, 0
-        self.rate_ = self.last_norm = math.nan
+    ``observe(k, norm)`` takes a float and returns a bool; ``done``, ``converged``, ``finite``,
+    ``iterations`` and ``rate`` are plain Python values (the host path reads them as they are).
+    """
+
+    def __init__(self, active: bool, tol: float, max_iterations: int = MAX_ITERATIONS):
+        self.tol, self.max_iterations = tol, max_iterations
+        self.done = not active
+        self.converged, self.finite, self.iterations = False, True, 0
+        self.rate = self.last_norm = math.nan
 
     def all_done(self) -> bool:
         return self.done
 
-    def observe(self, k: int, norm: torch.Tensor) -> bool:
+    def observe(self, k: int, value: float) -> bool:
         if self.done:
             return False
-        value, tol = float(norm), self.tol
+        tol = self.tol
         finite = math.isfinite(value)
-        self.iterations_ += 1
-        self.finite_ &= finite
+        self.iterations += 1
+        self.finite &= finite
         negligible = value <= NOISE_FLOOR * tol
         if not finite:
             self.done = True
@@ -184,28 +224,43 @@ class _OneRowMonitor:
             if not negligible and (rate >= 1 or rate ** (self.max_iterations - k) / (1 - rate) * value > tol):
                 self.done = True
                 return False
-            self.rate_ = rate
+            self.rate = rate
             settled = negligible or (rate < 1 and rate / (1 - rate) * value < tol)
         self.last_norm = value
         if settled:
-            self.converged_ = self.done = True
+            self.converged = self.done = True
         return True
+
+
+class _OneRowMonitor:
+    """``ScalarMonitor``'s answers as the ``(1,)`` tensors that the batched loop reads."""
+
+    def __init__(self, active, tol, dtype, max_iterations):
+        self.like = dict(device=active.device)
+        self.dtype = dtype
+        self.scalar = ScalarMonitor(bool(active[0]), tol, max_iterations)
+
+    def all_done(self) -> bool:
+        return self.scalar.done
+
+    def observe(self, k: int, norm: torch.Tensor) -> bool:
+        return self.scalar.observe(k, float(norm))
 
     @property
     def converged(self):
-        return torch.tensor([self.converged_], **self.like)
+        return torch.tensor([self.scalar.converged], **self.like)
 
     @property
     def finite(self):
-        return torch.tensor([self.finite_], **self.like)
+        return torch.tensor([self.scalar.finite], **self.like)
 
     @property
     def iterations(self):
-        return torch.tensor([self.iterations_], dtype=torch.long, **self.like)
+        return torch.tensor([self.scalar.iterations], dtype=torch.long, **self.like)
 
     @property
     def rate(self):
-        return torch.tensor([self.rate_], dtype=self.dtype, **self.like)
+        return torch.tensor([self.scalar.rate], dtype=self.dtype, **self.like)
 
 
 def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,

@@ -27,38 +27,17 @@ import torch
 
 from .adaptive import DEFAULT_MAX_STEPS, AdaptiveImplicitRun, StageSolution
 from .method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
+from .radau_fused import FUSED_MAX_DIM, FusedNewtonMatrix
+from .radau_algebra import MU_COMPLEX, MU_REAL, TRANSFORM, lagrange_coefficients
 from .tableaux import RADAU_ERROR_WEIGHTS, RADAU_IIA_5
 from .newton import MAX_ITERATIONS, error_scale, newton_monitor, rms, take
 from ..registry import SolveConfig
 from ..validation import check_numeric_options
+from .host import loop as host
+from .host.radau import HostRadauRun
 
 RADAU_OPTIONS = IMPLICIT_OPTIONS + ("first_step", "max_step")
 __all__ = ["DEFAULT_MAX_STEPS", "RADAU_OPTIONS", "Radau5"]  # radau5's step budget, as the registry states it
-
-
-def _eigen_transform(a) -> tuple[np.ndarray, float, complex]:
-    """``(T, gamma, alpha - i beta)`` with ``T^-1 A^-1 T = [[gamma, 0, 0], [0, alpha, beta], [0, -beta, alpha]]``.
-
-    Computed from the tableau rather than typed in: the columns of ``T`` are the real
-    eigenvector of ``A^-1`` and the real and imaginary parts of the eigenvector of
-    ``alpha + i beta`` (any scaling of them works).
-    """
-    eigenvalues, vectors = np.linalg.eig(np.linalg.inv(np.array(a, dtype=np.float64)))
-    real = int(np.argmin(np.abs(eigenvalues.imag)))
-    upper = int(np.argmax(eigenvalues.imag))
-    transform = np.stack([vectors[:, real].real, vectors[:, upper].real, vectors[:, upper].imag], axis=1)
-    return transform, float(eigenvalues[real].real), complex(eigenvalues[upper].conjugate())
-
-
-_TRANSFORM, _MU_REAL, _MU_COMPLEX = _eigen_transform(RADAU_IIA_5.a)
-
-
-def _lagrange_coefficients(c: torch.Tensor) -> torch.Tensor:
-    """``C[p, k]``: the Lagrange basis of nodes (0, c1, c2, c3) for the nodes c1..c3, as
-    coefficients of 1, x, x^2, x^3, so that ``L_k(x) = sum_p x^p C[p, k]``."""
-    nodes = torch.cat([torch.zeros(1, dtype=torch.float64), c.detach().cpu().double()])
-    vandermonde = torch.stack([nodes ** p for p in range(4)], dim=1)  # (node, power)
-    return torch.linalg.inv(vandermonde)[:, 1:].to(c.device)
 
 
 class Radau5(ImplicitIntegrator):
@@ -69,6 +48,8 @@ class Radau5(ImplicitIntegrator):
 
     def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
         check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
+        if host.serves(setup, config):
+            return HostRadauRun(setup, t, config, record).solve()
         return _RadauRun(setup, t, config, record).solve()
 
 
@@ -81,26 +62,32 @@ class _RadauRun(AdaptiveImplicitRun):
         self.stage_offsets = [float(cj) for cj in c.tolist()]
         self.c64 = c.to(torch.float64)
         like = dict(dtype=self.dtype, device=self.device)
-        self.transform = torch.tensor(_TRANSFORM, **like)
-        self.inverse_transform = torch.tensor(np.linalg.inv(_TRANSFORM), **like)
+        self.transform = torch.tensor(TRANSFORM, **like)
+        self.inverse_transform = torch.tensor(np.linalg.inv(TRANSFORM), **like)
         self.complex_dtype = torch.complex128 if self.dtype == torch.float64 else torch.complex64
         self.error_weights = torch.tensor(RADAU_ERROR_WEIGHTS, **like)
-        self.lagrange_coefficients = _lagrange_coefficients(c).to(self.dtype)
+        self.lagrange_coefficients = lagrange_coefficients(c).to(self.dtype)
         # Stage increments and step of each row's last accepted step, for extrapolation (h = 0: none yet).
         # Inside this class stage increments are stage-major, (3, B, D): the transformations by T and T^-1
         # are then one (3, 3) x (3, B D) product each, not B products of 3 x 3 by 3 x D.
         self.previous_z = torch.zeros(3, self.rows, self.dim, **like)
         self.previous_h = torch.zeros(self.rows, dtype=torch.float64, device=self.device)
+        self.fused = self.dim <= FUSED_MAX_DIM
 
     def factor(self, h):
-        """LU factors of ``gamma I - h J`` and ``(alpha - i beta) I - h J``, and where either is singular."""
+        """LU factors of ``gamma I - h J`` and ``(alpha - i beta) I - h J``, and where either is singular;
+        for small rows, the fused iteration's matrices instead (``radau_fused.py``)."""
+        if self.fused:
+            return FusedNewtonMatrix(self.setup.coefficients.a, self.jacobian, h)
         h_jacobian = h.to(self.dtype)[:, None, None] * self.jacobian
-        real_lu, real_pivots, real_info = torch.linalg.lu_factor_ex(_MU_REAL * self.identity - h_jacobian)
-        complex_matrix = _MU_COMPLEX * self.identity.to(self.complex_dtype) - h_jacobian
+        real_lu, real_pivots, real_info = torch.linalg.lu_factor_ex(MU_REAL * self.identity - h_jacobian)
+        complex_matrix = MU_COMPLEX * self.identity.to(self.complex_dtype) - h_jacobian
         complex_lu, complex_pivots, complex_info = torch.linalg.lu_factor_ex(complex_matrix)
         return (real_lu, real_pivots), (complex_lu, complex_pivots), (real_info != 0) | (complex_info != 0)
 
     def solve_stages(self, h, running) -> StageSolution:
+        if self.fused:
+            return self.solve_stages_fused(h, running)
         real, complex_, singular = self.factored(h)
         y = self.y
         scale = error_scale(self.atol, self.rtol, y.abs())
@@ -115,8 +102,8 @@ class _RadauRun(AdaptiveImplicitRun):
                 break
             slopes = self.field.evaluate_many(times, y + z)
             transformed = self.stage_product(self.inverse_transform, hd * slopes)
-            rhs_real = transformed[0] - _MU_REAL * w[0]
-            rhs_complex = torch.complex(transformed[1], transformed[2]) - _MU_COMPLEX * torch.complex(w[1], w[2])
+            rhs_real = transformed[0] - MU_REAL * w[0]
+            rhs_complex = torch.complex(transformed[1], transformed[2]) - MU_COMPLEX * torch.complex(w[1], w[2])
             dw_real = torch.linalg.lu_solve(*real, rhs_real.unsqueeze(-1)).squeeze(-1)
             dw_complex = torch.linalg.lu_solve(*complex_, rhs_complex.unsqueeze(-1)).squeeze(-1)
             dw = torch.stack([dw_real, dw_complex.real, dw_complex.imag])
@@ -128,16 +115,38 @@ class _RadauRun(AdaptiveImplicitRun):
                              iterations=monitor.iterations, rate=monitor.rate, finite=monitor.finite,
                              singular=singular)
 
+    def solve_stages_fused(self, h, running) -> StageSolution:
+        """``solve_stages`` with one batched product per iteration (``radau_fused.py``)."""
+        matrix = self.factored(h)
+        y, rows, dim = self.y, self.rows, self.dim
+        scale = error_scale(self.atol, self.rtol, y.abs()).repeat(1, 3)  # (B, 3D), as the stages lie
+        hd = h.to(self.dtype)[:, None]
+        times = torch.stack([self.t + offset * h for offset in self.stage_offsets])
+        z = self.extrapolate(h).transpose(0, 1).reshape(rows, 3 * dim)  # (B, 3D), stage by stage
+        monitor = newton_monitor(running & ~matrix.singular, self.tol, scale.dtype)
+        norm_divisor = math.sqrt(3 * dim)
+        for k in range(MAX_ITERATIONS):
+            if monitor.all_done():
+                break
+            slopes = self.field.evaluate_many(times, y + z.view(rows, 3, dim).transpose(0, 1))
+            dz = matrix.correction(hd * slopes.transpose(0, 1).reshape(rows, 3 * dim), z)
+            update = monitor.observe(k, torch.linalg.vector_norm(dz / scale, dim=1) / norm_divisor)
+            z = take(update, z + dz, z)
+        self.nfe += monitor.iterations * 3
+        return StageSolution(z=z.view(rows, 3, dim), converged=monitor.converged & running,
+                             iterations=monitor.iterations, rate=monitor.rate, finite=monitor.finite,
+                             singular=matrix.singular)
+
     @staticmethod
     def stage_product(matrix, stages):
         """``matrix (3, 3)`` applied across the stages of ``(3, B, D)``: one matrix product."""
         return (matrix @ stages.reshape(3, -1)).reshape(stages.shape)
 
     def error_norm(self, h, y_new, z, converged):
-        real, _, _ = self.factored(h)
+        solve_real = self.real_solver(h)
         hd = h.to(self.dtype)[:, None]
         ze = self.error_weights @ z
-        error = torch.linalg.lu_solve(*real, (hd * self.f + ze).unsqueeze(-1)).squeeze(-1)
+        error = solve_real(hd * self.f + ze)
         scale_new = error_scale(self.atol, self.rtol, torch.maximum(self.y.abs(), y_new.abs()))
         norm = rms(error / scale_new)
         refine = converged & self.rejected_before & (norm > 1)
@@ -145,9 +154,16 @@ class _RadauRun(AdaptiveImplicitRun):
             # After a rejection the estimate is refined once (Hairer & Wanner's "E2").
             f_error = self.evaluate(self.t, self.y + error)
             self.nfe += refine
-            refined = torch.linalg.lu_solve(*real, (hd * f_error + ze).unsqueeze(-1)).squeeze(-1)
+            refined = solve_real(hd * f_error + ze)
             norm = torch.where(refine, rms(refined / scale_new), norm)
         return norm
+
+    def real_solver(self, h):
+        """``rhs -> (gamma I - h J)^-1 rhs`` from this ``h``'s factorization."""
+        if self.fused:
+            return self.factored(h).solve_real
+        real = self.factored(h)[0]
+        return lambda rhs: torch.linalg.lu_solve(*real, rhs.unsqueeze(-1)).squeeze(-1)
 
     def on_accept(self, accept, h, z):
         self.previous_z = torch.where(accept[None, :, None], z.transpose(0, 1), self.previous_z)

@@ -1,0 +1,91 @@
+"""radau5's stage solve and error estimate (``radau.py``) for one row on NumPy: the host path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..newton import MAX_ITERATIONS, ScalarMonitor
+from ..radau_algebra import MU_COMPLEX, MU_REAL, TRANSFORM, lagrange_coefficients
+from ..tableaux import RADAU_ERROR_WEIGHTS
+from .linalg import LUFactors
+from .loop import HostAdaptiveRun, HostStages, error_scale, rms
+
+
+class HostRadauRun(HostAdaptiveRun):
+    error_exponent = 0.25  # the error estimate is of order 3
+
+    def __init__(self, setup, t, config, record):
+        super().__init__(setup, t, config, record)
+        c = setup.coefficients.c
+        self.stage_offsets = [float(cj) for cj in c.tolist()]
+        self.c64 = c.double().numpy()
+        self.transform = TRANSFORM.astype(self.dtype)
+        self.inverse_transform = np.linalg.inv(TRANSFORM).astype(self.dtype)
+        self.complex_dtype = np.complex128 if self.dtype == np.float64 else np.complex64
+        self.error_weights = np.array(RADAU_ERROR_WEIGHTS, dtype=self.dtype)
+        self.lagrange_coefficients = lagrange_coefficients(c).to(setup.rows.dtype).numpy()
+        # The last accepted step's stage increments (stage-major, (3, D)) and size (0: none yet).
+        self.previous_z = np.zeros((3, self.dim), dtype=self.dtype)
+        self.previous_h = 0.0
+
+    def factor(self, h):
+        """LU of ``gamma I - h J`` and of ``(alpha - i beta) I - h J``, and whether either is singular."""
+        h_jacobian = self.real(h) * self.jacobian
+        real = LUFactors(MU_REAL * self.identity - h_jacobian)
+        complex_ = LUFactors(MU_COMPLEX * self.identity.astype(self.complex_dtype) - h_jacobian)
+        return real, complex_, real.singular or complex_.singular
+
+    def solve_stages(self, h) -> HostStages:
+        real, complex_, singular = self.factored(h)
+        y = self.y
+        scale = error_scale(self.atol, self.rtol, np.abs(y))
+        hd = self.real(h)
+        times = self.problem.stage_times([self.t + offset * h for offset in self.stage_offsets])
+        z = self.extrapolate(h)
+        w = self.inverse_transform @ z
+        monitor = ScalarMonitor(not singular, self.tol)
+        norm_divisor = math.sqrt(3 * self.dim)
+        for k in range(MAX_ITERATIONS):
+            if monitor.done:
+                break
+            slopes = self.problem.many(times, y + z)
+            transformed = self.inverse_transform @ (hd * slopes)
+            rhs_real = transformed[0] - MU_REAL * w[0]
+            rhs_complex = (transformed[1] + 1j * transformed[2]) - MU_COMPLEX * (w[1] + 1j * w[2])
+            dw_complex = complex_.solve(rhs_complex.astype(self.complex_dtype, copy=False))
+            dw = np.empty_like(w)  # (filled row by row: np.stack costs several times as much here)
+            dw[0], dw[1], dw[2] = real.solve(rhs_real), dw_complex.real, dw_complex.imag
+            dz = self.transform @ dw
+            scaled = (dz / scale).reshape(-1)
+            if monitor.observe(k, float(np.sqrt(np.dot(scaled, scaled)) / norm_divisor)):
+                w, z = w + dw, z + dz
+        self.nfe += monitor.iterations * 3
+        return HostStages(z=z, converged=monitor.converged, iterations=monitor.iterations, rate=monitor.rate,
+                          finite=monitor.finite, singular=singular)
+
+    def error_norm(self, h, y_new, z):
+        real = self.factored(h)[0]
+        hd = self.real(h)
+        ze = self.error_weights @ z
+        error = real.solve(hd * self.f + ze)
+        scale_new = error_scale(self.atol, self.rtol, np.maximum(np.abs(self.y), np.abs(y_new)))
+        norm = rms(error / scale_new)
+        if self.rejected_before and norm > 1:  # refined once after a rejection (Hairer & Wanner's "E2")
+            f_error = self.evaluate(self.t, self.y + error)
+            self.nfe += 1
+            norm = rms(real.solve(hd * f_error + ze) / scale_new)
+        return norm
+
+    def on_accept(self, h, z):
+        self.previous_z, self.previous_h = z, h
+
+    def extrapolate(self, h):
+        """The last accepted step's collocation polynomial at the new stages (``_RadauRun.extrapolate``)."""
+        ratio = h / self.previous_h if self.previous_h != 0 else 0.0
+        x = (1 + self.c64 * ratio).astype(self.dtype)
+        powers = np.empty((3, 4), dtype=self.dtype)  # 1, x, x^2, x^3 (x * x * x, as the batched loop rounds it)
+        powers[:, 0], powers[:, 1], powers[:, 2] = 1, x, x * x
+        powers[:, 3] = powers[:, 2] * x
+        return (powers @ self.lagrange_coefficients) @ self.previous_z - self.previous_z[-1]
