@@ -237,6 +237,26 @@ def batch_floor_seconds(field, y0, end, atol, method):
         return timed(calls, 1)[1] + timed(jacobians, 1)[1]
 
 
+def row_cost(row_counts=(256, 32, 2)):
+    """Seconds per attempt of one radau5 call on ``n`` identical scaled Van der Pol rows (mu = 1000), for each
+    ``n``: every row takes the same steps, so the difference is what the rows themselves cost, and the most
+    that dropping finished rows from a batch could save."""
+    make_field, _, end, atol = BATCHES["scaled"]
+    per_attempt = {}
+    for rows in row_counts:
+        mu = torch.full((rows,), 1000.0, dtype=F64)
+        y0 = torch.tensor([[2.0, 0.0]] * rows, dtype=F64)
+
+        def ours(mu=mu, y0=y0):
+            with torch.no_grad():
+                return solve(make_field(mu), y0, torch.tensor([0.0, end], dtype=F64), "radau5", rtol=RTOL,
+                             atol=atol, return_stats=True)
+
+        (_, stats), seconds = timed(ours, 2)
+        per_attempt[rows] = seconds / int((stats.steps + stats.rejected).max())
+    return per_attempt
+
+
 def print_batch(title, result):
     print(f"\n{title}:")
     print(f"  scipy Radau, Python loop:  {result['loop_seconds']:8.2f} s")
@@ -287,6 +307,8 @@ def main(argv=None) -> int:
     parser.add_argument("--unscaled", action="store_true",
                         help="also time the unscaled problems on a common [0, 2000] (about 90 s more)")
     parser.add_argument("--no-latent", action="store_true", help="leave out the stiff neural-ODE case (about 60 s)")
+    parser.add_argument("--row-cost", action="store_true",
+                        help="also time one radau5 call on 256, 32 and 2 identical rows: what a row costs (about 15 s)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     print(f"machine: {platform.machine()} {platform.system()}, python {platform.python_version()}, torch "
@@ -328,6 +350,10 @@ def main(argv=None) -> int:
                     "cycles, and a batch waits for its slowest row", unscaled)
         checks.append(("  (reference) the same, unscaled on [0, 2000]", unscaled["methods"]["radau5"]["speedup"],
                        "-", None))
+    if args.row_cost:
+        per_attempt = row_cost()
+        print("\n(reference) one radau5 call on identical scaled Van der Pol rows (mu 1000), per attempted step: "
+              + ", ".join(f"{rows} rows {seconds * 1e3:.2f} ms" for rows, seconds in per_attempt.items()))
     if not args.no_latent:
         # The one place where node_rl.solvers reaches up to the block: the benchmark's CLI, for the case
         # the block's users care about. The solvers themselves import nothing from it.
