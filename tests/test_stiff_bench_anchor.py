@@ -14,8 +14,8 @@ def test_without_jax_the_anchor_says_what_is_missing(monkeypatch):
     real_find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *args: None if name == "jax" else real_find_spec(name, *args))
-    reason = stiff_diffrax.unavailable()
-    assert reason.startswith("jax not installed") and "node-rl[bench]" in reason
+    reason = stiff_diffrax.unavailable()  # diffrax may be missing too ("jax and diffrax not installed ...")
+    assert reason.startswith("jax ") and "not installed" in reason and "node-rl[bench]" in reason
 
 
 @pytest.mark.skipif(stiff_diffrax.unavailable() is not None, reason="jax and diffrax (the bench extra) not installed")
