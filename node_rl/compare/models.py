@@ -4,8 +4,9 @@ registered solver (``node-rk4``, ``node-euler``, ``node-dopri5``, ``node-torchod
 from __future__ import annotations
 
 from ..ppo.errors import BadRequest
+from ..ppo.model_names import BASELINE, folder_name, model_name
 
-BASELINE = "ppo"
+__all__ = ["BASELINE", "folder_name", "model_of", "model_settings"]
 
 
 def model_settings(model: str) -> dict:
@@ -20,14 +21,13 @@ def model_settings(model: str) -> dict:
         except ValueError as error:
             raise BadRequest(f"model {model!r}: {error}") from None
         return {"policy": "node", "solver": method}
+    if model == "mlp":  # --policy mlp's name; one name per model keeps tables and folders unambiguous
+        raise BadRequest(f"unknown model 'mlp': the MLP baseline is called {BASELINE!r} here; models are "
+                         f"{BASELINE!r} and 'node-<solver>' (e.g. node-rk4, node-euler, node-dopri5)")
     raise BadRequest(f"unknown model {model!r}; models are {BASELINE!r} and 'node-<solver>' "
                      "(e.g. node-rk4, node-euler, node-dopri5)")
 
 
 def model_of(config: dict) -> str:
     """The model name of a run from its config.json."""
-    return BASELINE if config["policy"] == "mlp" else f"node-{config['solver']}"
-
-
-def folder_name(model: str) -> str:
-    return model.replace(":", "-")  # torchode:tsit5 makes a valid folder name on every system
+    return model_name(config["policy"], config.get("solver"))

@@ -13,6 +13,7 @@ from typing import Optional
 from .checkpoint import CHECKPOINT, load_checkpoint, read_json_object, write_json
 from .config import PPOConfig
 from .errors import BadRequest
+from .model_names import model_name
 from .provenance import PROVENANCE_FILE
 
 try:
@@ -25,7 +26,7 @@ LOCK_FILE = ".lock"  # held by the process training in the folder; names it (pid
 
 
 def default_run_dir(config: PPOConfig) -> Path:
-    model = config.policy if config.policy == "mlp" else f"node-{config.solver}"
+    model = model_name(config.policy, config.solver)  # compare's name for the model: ppo, node-rk4 ...
     name = f"{config.env_id}__{model}__{config.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
     return Path("runs") / name.replace(":", "-")  # module:EnvId and torchode:tsit5 make valid names everywhere
 
