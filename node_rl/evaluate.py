@@ -1,7 +1,9 @@
 """``python -m node_rl.evaluate RUN_DIR``: runs a trained policy for some episodes and reports the returns.
 
 The policy sees observations normalized with the statistics saved in the run's
-checkpoint (frozen, as at the end of training), not with fresh ones. ``--video``
+checkpoint (frozen, as at the end of training), not with fresh ones. It takes the most likely
+action by default, as ``load_policy(...).act``, compare's evaluation and SB3's ``evaluate_policy`` do;
+``--stochastic`` samples instead. ``--video``
 records the first episode (needs ``pip install moviepy``; MuJoCo renders headless
 with ``MUJOCO_GL=egl`` or ``MUJOCO_GL=osmesa``).
 """
@@ -59,9 +61,12 @@ def _render_check(env) -> np.ndarray:
     return frame
 
 
-def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = False, video: Optional[str] = None,
+def evaluate(run_dir: str, episodes: int = 10, deterministic: bool = True, video: Optional[str] = None,
              seed: Optional[int] = None, device: str = "cpu", warn_if_elsewhere: bool = True) -> dict:
-    """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length"}``.
+    """Returns ``{"returns": [...], "lengths": [...], "mean_return", "std_return", "mean_length",
+    "deterministic"}``.
+
+    ``deterministic``: take the most likely action (the default); False samples from the policy.
 
     ``warn_if_elsewhere``: one line on stderr when the run was trained on another machine or versions."""
     if episodes < 1:
@@ -120,7 +125,13 @@ def main(argv=None) -> int:
                                 allow_abbrev=False)
     parser.add_argument("run_dir", help="a run folder written by python -m node_rl.ppo")
     parser.add_argument("--episodes", type=int, default=10, help="episodes to run [default: 10]")
-    parser.add_argument("--deterministic", action="store_true", help="take the most likely action, not a sample")
+    actions = parser.add_mutually_exclusive_group()
+    actions.add_argument("--stochastic", dest="deterministic", action="store_false",
+                         help="sample actions from the policy [default: take the most likely action]")
+    # What evaluate does without a flag; still accepted so that scripts written when sampling was the default work.
+    actions.add_argument("--deterministic", dest="deterministic", action="store_true",
+                         help="take the most likely action (the default; accepted for older scripts)")
+    parser.set_defaults(deterministic=True)
     parser.add_argument("--video", default=None, help="write the first episode to this .mp4 file")
     parser.add_argument("--seed", type=int, default=None, help="seed of the first episode [default: run seed + 10000]")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto [default: cpu]")
@@ -133,7 +144,8 @@ def main(argv=None) -> int:
         write_error(PROG, error)
         return 2
     print(f"{result['env_id']}: mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} over "
-          f"{args.episodes} episodes (mean length {result['mean_length']:.1f})")
+          f"{args.episodes} episodes (mean length {result['mean_length']:.1f}; "
+          f"{'deterministic' if result['deterministic'] else 'sampled'} actions)")
     print(json.dumps(result))
     return 0
 

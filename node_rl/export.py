@@ -1,7 +1,7 @@
 """``python -m node_rl.export RUN_DIR --onnx policy.onnx``: a trained policy as a static graph.
 
 The graph maps a batch of raw (flattened) observations to the deterministic actions that
-``evaluate --deterministic`` and ``load_policy(...).act`` take, with everything in it:
+``evaluate`` (by default) and ``load_policy(...).act`` take, with everything in it:
 
 - the saved observation normalization, folded in as constants (in float64, as the trainer
   computes it);

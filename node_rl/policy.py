@@ -79,8 +79,8 @@ class Policy:
     def act(self, obs, deterministic: bool = True):
         """The action for one raw observation, or an array of actions for a batch of them.
 
-        ``deterministic=True`` takes the most likely action (what ``evaluate --deterministic``
-        takes); ``False`` samples one, from the policy's own random numbers (seeded by
+        ``deterministic=True`` takes the most likely action (what ``evaluate`` takes
+        by default); ``False`` samples one, from the policy's own random numbers (seeded by
         ``load_policy``'s ``seed``, or ``seed()``): torch's global RNG, which the caller's own code
         draws from, is left as it was. Box actions are clipped to the action space's bounds, as the
         trainer and ``evaluate`` send them to the environment."""

@@ -155,8 +155,8 @@ def test_video_without_moviepy_says_how_to_get_it(run_dir, tmp_path, capsys, mon
 def test_sampled_evaluation_repeats_with_its_seed(tmp_path):
     run_dir = tmp_path / "run"
     train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", total_timesteps=64, run_dir=str(run_dir)))
-    first = evaluate(str(run_dir), episodes=3, seed=5)
-    second = evaluate(str(run_dir), episodes=3, seed=5)
+    first = evaluate(str(run_dir), episodes=3, deterministic=False, seed=5)
+    second = evaluate(str(run_dir), episodes=3, deterministic=False, seed=5)
     assert first["returns"] == second["returns"] and first["lengths"] == second["lengths"]
 
 
@@ -182,6 +182,35 @@ def test_evaluation_leaves_the_callers_random_state_alone(run_dir):
     torch.manual_seed(123)
     expected = torch.rand(4)
     torch.manual_seed(123)
-    first = evaluate(str(run_dir), episodes=2, seed=7)  # sampled actions draw from the RNG
+    first = evaluate(str(run_dir), episodes=2, deterministic=False, seed=7)  # sampled actions draw from the RNG
     assert torch.equal(torch.rand(4), expected)
-    assert evaluate(str(run_dir), episodes=2, seed=7)["returns"] == first["returns"]  # and still repeat
+    assert evaluate(str(run_dir), episodes=2, deterministic=False, seed=7)["returns"] == first["returns"]
+
+
+def test_evaluation_is_deterministic_by_default(run_dir, monkeypatch):
+    """Issue 30, item 2: as load_policy(...).act, compare's evaluation and SB3's evaluate_policy."""
+    from node_rl.adapters.actor_critic import ActorCritic
+    sampled = []
+    original = ActorCritic.act
+    monkeypatch.setattr(ActorCritic, "act", lambda self, obs: sampled.append(obs) or original(self, obs))
+    result = evaluate(str(run_dir), episodes=2, seed=3)
+    assert result["deterministic"] is True and not sampled
+    evaluate(str(run_dir), episodes=1, seed=3, deterministic=False)
+    assert sampled  # the spy sees sampling when asked for
+
+
+def test_main_takes_the_most_likely_action_unless_told_stochastic(run_dir, capsys):
+    assert main([str(run_dir), "--episodes", "2", "--seed", "3"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("; deterministic actions)") and json.loads(out[-1])["deterministic"] is True
+    assert main([str(run_dir), "--episodes", "2", "--seed", "3", "--stochastic"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("; sampled actions)") and json.loads(out[-1])["deterministic"] is False
+
+
+def test_main_refuses_deterministic_with_stochastic(run_dir, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([str(run_dir), "--deterministic", "--stochastic"])
+    assert stop.value.code == 2
+    lines = stderr_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "--stochastic: not allowed with argument --deterministic" in lines[0], lines
