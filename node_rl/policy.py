@@ -12,6 +12,8 @@ training. Nothing in the run folder runs code (the checkpoint loads with
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import math
 from typing import Optional, Union
 
 import numpy as np
@@ -23,17 +25,46 @@ from .ppo.agent import build_agent
 from .ppo.checks import check_checkpoint_fits, checkpoint_must_fit, resolve_device
 from .ppo.config import PPOConfig
 from .ppo.envs import check_env_id, spaces_of
-from .ppo.normalization import ObservationNormalizer
+from .ppo.normalization import ObservationNormalizer, RewardScaler
 from .ppo.run_folder import RunFolder
 
 # Sampled actions of a run's policy start from its seed plus this: seeds that training never used
 # (``evaluate`` starts its episodes there too).
 EVALUATION_SEED_OFFSET = 10_000
 
+VALUE_UNITS = ("training", "env")  # Policy.value's units: the critic's own, or the environment's rewards
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardScaling:
+    """How training scaled the rewards the critic learned from: ``divisor`` is what rewards were divided by at
+    the end of training (1.0 for a run that did not scale them), or None, with ``problem`` saying why the
+    checkpoint holds none."""
+    enabled: bool
+    divisor: Optional[float] = None
+    problem: Optional[str] = None
+
+
+def saved_reward_scaling(config: PPOConfig, state: dict, checkpoint) -> RewardScaling:
+    """The checkpoint's reward-scaling statistics; a damaged or hand-made entry becomes ``problem``, so that
+    only ``value(obs, units="env")`` is refused, not the whole policy."""
+    if not config.normalize_reward:
+        return RewardScaling(enabled=False, divisor=1.0)
+    scaler = RewardScaler(1, config.gamma, True, config.reward_clip)  # its epsilon is the trainer's
+    try:
+        scaler.load_state_dict(state["reward_scaler"])
+        divisor = scaler.divisor()
+    except (KeyError, TypeError, ValueError, IndexError):
+        divisor = None
+    if divisor is None or not math.isfinite(divisor) or divisor <= 0:
+        return RewardScaling(enabled=True, problem=f"{checkpoint} holds no usable reward-scaling statistics "
+                                                   "(reward_scaler.stats.var)")
+    return RewardScaling(enabled=True, divisor=divisor)
+
 
 def load_trained(run_dir: str, device: torch.device, warn_if_elsewhere: bool = True):
-    """``(config, agent, observation normalizer, observation space, action space)`` from the run's
-    config.json and last checkpoint; a one-line ``ValueError`` naming the file for a missing or corrupt one.
+    """``(config, agent, observation normalizer, observation space, action space, reward scaling)`` from the
+    run's config.json and last checkpoint; a one-line ``ValueError`` naming the file for a missing or corrupt one.
     ``warn_if_elsewhere``: one line on stderr when the run was trained on another machine or versions."""
     folder = RunFolder(run_dir)
     config = folder.saved_run_config()  # BadRequest (a ValueError) naming config.json when it is not one
@@ -51,7 +82,8 @@ def load_trained(run_dir: str, device: torch.device, warn_if_elsewhere: bool = T
     normalizer = ObservationNormalizer(int(state["obs"].shape[-1]), config.normalize_observation,
                                        config.observation_clip)
     normalizer.load_state_dict(state["obs_normalizer"])
-    return config, agent, normalizer, observation_space, action_space
+    reward_scaling = saved_reward_scaling(config, state, folder.checkpoint)
+    return config, agent, normalizer, observation_space, action_space, reward_scaling
 
 
 class Policy:
@@ -63,11 +95,15 @@ class Policy:
             taken raw, as ``env.step`` returns them: Dict and Tuple observations too).
         agent: the ``ActorCritic`` itself, in eval mode.
         device: where the networks run.
+        reward_scaling: how training scaled rewards (``RewardScaling``), which ``value(obs, units="env")``
+            undoes.
     """
 
     def __init__(self, config: PPOConfig, agent, normalizer: ObservationNormalizer, observation_space: spaces.Space,
-                 action_space: spaces.Space, device: torch.device, seed: Optional[int] = None):
+                 action_space: spaces.Space, device: torch.device, seed: Optional[int] = None,
+                 reward_scaling: Optional[RewardScaling] = None):
         self.config, self.agent, self.normalizer = config, agent, normalizer
+        self.reward_scaling = reward_scaling
         self.observation_space, self.action_space, self.device = observation_space, action_space, device
         self.seed(config.seed + EVALUATION_SEED_OFFSET if seed is None else seed)
 
@@ -109,11 +145,34 @@ class Policy:
             self._rng_state = torch.get_rng_state()
             self._cuda_rng_state = torch.cuda.get_rng_state(cuda[0]) if cuda else None
 
-    def value(self, obs):
-        """The critic's value: a float for one observation, an array of shape ``(B,)`` for a batch."""
+    def value(self, obs, units: str = "training"):
+        """The critic's value, the discounted return (the run's ``gamma``) it expects from ``obs``: a float for
+        one observation, an array of shape ``(B,)`` for a batch.
+
+        ``units="training"`` (the default) gives it in the units the critic was trained in. With reward
+        scaling (``normalize_reward``, on in both presets) those are rewards divided by the running std of the
+        discounted return, so the value is far smaller than the environment's returns (on Pendulum, about
+        -2.7 where episodes return about -1,100; docs/ppo.md).
+
+        ``units="env"`` gives it in the environment's reward units: the training-units value times the divisor
+        saved at the end of training, ``sqrt(var + 1e-8)`` of the discounted return. It is an estimate: the
+        divisor drifted while the critic learned (its targets used the divisor of their own update), and
+        scaled rewards beyond ``±reward_clip`` were clipped, which the product cannot undo. For a run that did
+        not scale rewards both units are the same and the value is returned as is. A ValueError when the
+        checkpoint holds no usable statistics, or for other units."""
+        if units not in VALUE_UNITS:
+            raise ValueError(f"units must be one of {', '.join(map(repr, VALUE_UNITS))}; got {units!r}")
+        divisor = 1.0
+        if units == "env":
+            scaling = self.reward_scaling
+            if scaling is None or scaling.divisor is None:
+                problem = scaling.problem if scaling is not None else "this policy was built without them"
+                raise ValueError(f"cannot give the value in the environment's reward units: {problem}; "
+                                 "value(obs) gives it in training units")
+            divisor = scaling.divisor
         rows, single = self._rows(obs)
         with torch.no_grad():
-            values = self.agent.get_value(rows).cpu().numpy().astype(np.float64)
+            values = self.agent.get_value(rows).cpu().numpy().astype(np.float64) * divisor
         return float(values[0]) if single else values
 
     def normalized(self, obs) -> np.ndarray:
@@ -196,4 +255,5 @@ def load_policy(run_dir: str, device: Union[str, torch.device] = "cpu", seed: Op
     """
     # ValueError for cuda without CUDA or an unknown name, before any file is read.
     device = resolve_device(device) if isinstance(device, str) else device
-    return Policy(*load_trained(run_dir, device, warn_if_elsewhere), device=device, seed=seed)
+    *trained, reward_scaling = load_trained(run_dir, device, warn_if_elsewhere)
+    return Policy(*trained, device=device, seed=seed, reward_scaling=reward_scaling)

@@ -100,8 +100,12 @@ class RewardScaler:
         self.discounted_return = self.discounted_return * self.gamma + reward
         self.stats.update(self.discounted_return)
         self.discounted_return[episode_end] = 0.0
-        scaled = reward / np.sqrt(self.stats.var + self.epsilon)
+        scaled = reward / np.sqrt(self.stats.var + self.epsilon)  # the divisor() formula, inline on the hot path
         return clip_to_float32(scaled, self.clip)
+
+    def divisor(self) -> float:
+        """What rewards are divided by now: ``sqrt(var + eps)`` of the discounted return (1 when disabled)."""
+        return float(np.sqrt(self.stats.var + self.epsilon)) if self.enabled else 1.0
 
     def state_dict(self) -> dict:
         return {"stats": self.stats.state_dict(), "discounted_return": self.discounted_return.copy()}
