@@ -72,7 +72,8 @@ def _whole_number(text: str) -> int:
         return int(value)
 
 
-def _parser_of(kind: type, optional: bool) -> Callable[[str], Any]:
+def value_parser(kind: type, optional: bool) -> Callable[[str], Any]:
+    """The parser of a field of type ``kind`` (``Optional`` when ``optional``) from its command-line text."""
     def parse(text: str):
         if optional and text.lower() == "none":
             return None
@@ -113,7 +114,7 @@ def build_parser(cls: type, prog: str, description: str, defaults_note: Optional
         if kind is bool:  # --flag / --no-flag (an Optional bool left out keeps its None default)
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text, dest=field.name)
         else:
-            parser.add_argument(flag, type=_parser_of(kind, optional), help=help_text, dest=field.name,
+            parser.add_argument(flag, type=value_parser(kind, optional), help=help_text, dest=field.name,
                                 metavar=kind.__name__.upper())
     return parser
 

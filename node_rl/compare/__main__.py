@@ -34,6 +34,7 @@ from .grid import train_grid
 from .pools import InlinePool, ProcessPool
 from .ray_pool import check_ray_address, check_ray_installed
 from .records import RunRecord, find_runs, read_run
+from .settings import parse_settings
 
 PROG = "python -m node_rl.compare"
 
@@ -44,7 +45,14 @@ def parser() -> OneLineErrorParser:
     # The grid's flags default to None here, so that --runs can tell they were given (see GRID_DEFAULTS).
     p.add_argument("--env-id", nargs="+", default=None, help="environments [default: Acrobot-v1]")
     p.add_argument("--models", nargs="+", default=None,
-                   help="'ppo' and any 'node-<solver>' (node-euler, node-rk4, node-dopri5...) [default: ppo node-rk4]")
+                   help="'ppo' and any 'node-<solver>' (node-euler, node-rk4, node-dopri5...), and variants of them "
+                        "with settings of their own, NAME@KEY=VALUE[,KEY=VALUE...] (node-rk4@ode_steps=4, "
+                        "node-rk4@latent_dim=32,hidden=128): a variant is a model of its own, with its own "
+                        "folders and table row [default: ppo node-rk4]")
+    p.add_argument("--set", nargs="+", action="extend", default=None, metavar="KEY=VALUE",
+                   help="training settings for every model of the grid, KEY a field of python -m node_rl.ppo's "
+                        "config (learning_rate=1e-3 num_envs=4 ...); those of the neural-ODE torso (latent_dim, "
+                        "ode_steps...) go to the NODE models only, and a variant's own settings win over these")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds [default: 1 2 3]")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="steps per run [default: the paper's budget for each environment]")
@@ -81,7 +89,7 @@ def parser() -> OneLineErrorParser:
     return p
 
 
-GRID_DEFAULTS = {"env_id": ["Acrobot-v1"], "models": ["ppo", "node-rk4"], "seeds": [1, 2, 3],
+GRID_DEFAULTS = {"env_id": ["Acrobot-v1"], "models": ["ppo", "node-rk4"], "seeds": [1, 2, 3], "set": [],
                  "total_timesteps": None, "no_progress": False, "jobs": 1, "ray": None, "cpus_per_run": None,
                  "gpus_per_run": None, "retries": 2, "torch_threads": 1, "checkpoint_every": None,
                  "compile": False}
@@ -139,8 +147,8 @@ def make_pool(args, log):
 
 
 def run_overrides(args) -> dict:
-    """The settings of every run that the launch flags give."""
-    overrides = {"torch_threads": args.torch_threads}
+    """The settings of every run that --set and the launch flags give."""
+    overrides = {**parse_settings(args.set, "--set"), "torch_threads": args.torch_threads}
     if args.checkpoint_every is not None:
         overrides["checkpoint_every"] = args.checkpoint_every
     if args.gpus_per_run:

@@ -26,9 +26,12 @@ from ..ppo import BadRequest, PPOConfig
 from ..ppo.checkpoint import CHECKPOINT
 from ..ppo.checks import checked
 from ..ppo.envs import check_env_id
+from ..ppo.checks import NODE_ONLY
 from ..ppo.status import RunStatus
-from .models import folder_name, model_settings
+from .held_settings import check_held_settings
+from .models import BASELINE, folder_name
 from .records import read_summary
+from .variants import canonical, parse_model
 from .worker import RunTask
 
 
@@ -45,7 +48,7 @@ class GridRun:
     config: PPOConfig  # run_dir is the run's folder
     budget: int  # the steps it trains to (resolved: --total-timesteps, else the paper's or the preset's)
     budget_given: bool  # --total-timesteps was given
-    overrides: dict  # the grid's settings beyond env, model and seed
+    overrides: dict  # the run's settings beyond env and seed: the model's, the grid's --set and launch flags
 
     @property
     def folder(self) -> Path:
@@ -66,10 +69,28 @@ class GridResult:
     interrupted: bool = False  # a stop request ended the grid before every run was done
 
 
+def run_settings(model: str, overrides: Optional[dict]) -> dict:
+    """The PPOConfig fields of a model's runs beyond env, seed and budget: the grid's settings (``--set``,
+    the launch flags; those of the neural-ODE torso only for NODE models), then the model's own, which win
+    (a variant is the more specific)."""
+    variant = parse_model(model)
+    shared = {name: value for name, value in (overrides or {}).items()
+              if not (name in NODE_ONLY and variant.base == BASELINE)}
+    return {**shared, **variant.run_settings()}
+
+
 def _new_run(env_id: str, model: str, seed: int, folder: Path, total_timesteps: Optional[int], progress: bool,
              overrides: Optional[dict]) -> PPOConfig:
     return PPOConfig(env_id=env_id, seed=seed, total_timesteps=total_timesteps, run_dir=str(folder),
-                     progress=progress, **model_settings(model), **(overrides or {}))
+                     progress=progress, **run_settings(model, overrides))
+
+
+def _check_node_settings_apply(models, overrides: dict) -> None:
+    """A NODE setting given to the whole grid must reach a model: with only ppo it would be ignored."""
+    node_settings = [name for name in overrides if name in NODE_ONLY]
+    if node_settings and all(parse_model(model).base == BASELINE for model in models):
+        raise BadRequest(f"--set {', '.join(node_settings)} only {'applies' if len(node_settings) == 1 else 'apply'} "
+                         "to NODE models (node-<solver>), and the grid has none")
 
 
 def _once_each(flag: str, values) -> None:
@@ -83,18 +104,18 @@ def _once_each(flag: str, values) -> None:
 def check_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None,
                overrides: Optional[dict] = None) -> dict:
     """BadRequest for the first problem of any run of the grid; nothing is trained or written.
-    Returns each (environment, model)'s budget in steps."""
+    Returns each (environment, model)'s resolved config (that of its first seed)."""
+    models = canonical(models)  # an unknown model is refused here; two spellings of one variant are one
     for flag, values in (("--env-id", env_ids), ("--models", models), ("--seeds", seeds)):
         _once_each(flag, list(values))
     if any(isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 for seed in seeds):
         raise BadRequest(f"--seeds must be non-negative integers; got {list(seeds)}")
-    for model in models:
-        model_settings(model)
+    _check_node_settings_apply(models, overrides or {})
     for env_id in env_ids:
         check_env_id(env_id)
     # The device is the workers' to have (a GPU on the cluster's nodes): the driver checks on the CPU.
     overrides = {**(overrides or {}), "device": "cpu"}
-    budgets = {}
+    resolved = {}
     for env_id in env_ids:
         for model in models:  # one seed stands for all: seeds change nothing that is checked
             try:
@@ -102,20 +123,25 @@ def check_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int]
                                                 total_timesteps, False, overrides))
             except BadRequest as error:
                 raise BadRequest(f"{env_id} {model}: {error}") from None
-            budgets[env_id, model] = config.total_timesteps
-    return budgets
+            resolved[env_id, model] = config
+    return resolved
 
 
 def plan_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
               overrides: Optional[dict] = None) -> list[GridRun]:
     """Every run of the grid, in grid order (BadRequest, before anything trains, for one that could not be
-    trained)."""
-    budgets = check_grid(env_ids, models, seeds, out, total_timesteps, overrides)
-    return [GridRun(env_id, model, seed,
+    trained, or whose folder holds a run of other settings)."""
+    models = canonical(models)
+    resolved = check_grid(env_ids, models, seeds, out, total_timesteps, overrides)
+    runs = [GridRun(env_id, model, seed,
                     _new_run(env_id, model, seed, run_dir(out, env_id, model, seed), total_timesteps, progress,
                              overrides),
-                    budgets[env_id, model], total_timesteps is not None, dict(overrides or {}))
+                    resolved[env_id, model].total_timesteps, total_timesteps is not None,
+                    run_settings(model, overrides))
             for env_id in env_ids for model in models for seed in seeds]
+    for run in runs:
+        check_held_settings(run.folder, resolved[run.env_id, run.model])
+    return runs
 
 
 class Held(str, Enum):

@@ -19,7 +19,7 @@ from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
 from ..ppo.status import RunStatus
 from .episode_record import episode_series
-from .models import model_of
+from .variants import model_of_run
 
 EVALUATION_EPISODES = 10
 
@@ -155,7 +155,7 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
                          f"{_shown(config.get('env_id'))}: the two files come from different runs")
     # The table's aggregates make the environment: a module:EnvId imports only with the user's say-so.
     check_import_allowed(summary["env_id"], folder / "config.json")
-    model = model_of(config)
+    model = model_of_run(config, str(folder / "config.json"))
     if summary["status"] != RunStatus.FINISHED:
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
     steps = summary["total_timesteps"]

@@ -65,6 +65,9 @@ class PPOConfig:
     """cut episodes after this many steps, as a time-limit truncation (default: the environment's own limit)"""
     preset: Optional[str] = None
     """hyperparameter preset, 'classic' or 'mujoco' (default: 'mujoco' for MuJoCo environments, else 'classic')"""
+    variant: Optional[str] = None
+    """the model variant this run trains, as python -m node_rl.compare names it (NAME@KEY=VALUE,..., e.g.
+    node-rk4@ode_steps=4) and shows it in its tables; compare sets it, and it must match the run's settings"""
 
     # -- networks --------------------------------------------------------------------------
     hidden: int = 64
@@ -170,6 +173,8 @@ class PPOConfig:
             raise BadRequest(f"{source} holds a JSON {JSON_TYPES.get(type(values), type(values).__name__)}, "
                              "not an object of settings")
         fields = dataclasses.fields(cls)
+        # A run from before compare's variants (NAME@KEY=VALUE) is its model's own run: variant None.
+        values = {"variant": None, **values}
         missing = [field.name for field in fields if field.name not in values]
         if missing:
             raise BadRequest(f"{source} lacks {', '.join(missing)} (not a node-rl run's config, or edited)")
