@@ -43,13 +43,13 @@ BAD_REQUESTS = {
     "huge-budget-digits": (["--total-timesteps", "1" + "0" * 26], "got 100,000,000,000,000,000,000,000,000"),
     "fractional-scientific": (["--num-envs", "2.5e0"], "argument --num-envs: expected int or none, got '2.5e0'"),
     # Settings the run would silently ignore (issue 10, item 5)
-    "solver-with-mlp": (["--policy", "mlp", "--solver", "rk5"], "--solver only apply to --policy node"),
-    "default-solver-named-with-mlp": (["--policy", "mlp", "--solver", "rk4"], "--solver only apply to --policy node"),
-    "adjoint-with-mlp": (["--policy", "mlp", "--adjoint", "sideways"], "--adjoint only apply to --policy node"),
+    "solver-with-mlp": (["--policy", "mlp", "--solver", "rk5"], "--solver only applies to --policy node"),
+    "default-solver-named-with-mlp": (["--policy", "mlp", "--solver", "rk4"], "--solver only applies to --policy node"),
+    "adjoint-with-mlp": (["--policy", "mlp", "--adjoint", "sideways"], "--adjoint only applies to --policy node"),
     "ode-settings-with-mlp": (["--policy", "mlp", "--ode-steps", "3", "--latent-dim", "8"],
                               "--latent-dim, --ode-steps only apply to --policy node"),
     "tolerance-with-fixed-step": (["--solver", "rk4", "--rtol", "1e-6"],
-                                  "--rtol only apply to adaptive or implicit solvers; rk4 takes fixed steps"),
+                                  "--rtol only applies to adaptive or implicit solvers; rk4 takes fixed steps"),
     "reward-clip-without-scaling": (["--no-normalize-reward", "--reward-clip", "5"],
                                     "--reward-clip only applies with --normalize-reward"),
     "observation-clip-without-normalization": (["--no-normalize-observation", "--observation-clip", "5"],
@@ -126,7 +126,7 @@ def test_integer_flags_take_exact_scientific_notation(tmp_path):
 
 
 def test_the_python_api_refuses_ignored_settings_too(tmp_path):
-    with pytest.raises(ValueError, match="--solver only apply to --policy node"):
+    with pytest.raises(ValueError, match="--solver only applies to --policy node"):
         train(PPOConfig(**TINY_CONFIG, env_id="CartPole-v1", policy="mlp", solver="dopri5",
                         run_dir=str(tmp_path / "run")))
     assert not (tmp_path / "run").exists()

@@ -95,6 +95,11 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _flags_apply(names) -> str:
+    """``--rtol only applies`` for one flag, ``--rtol, --atol only apply`` for several."""
+    return f"{', '.join(map(_flag, names))} only {'applies' if len(names) == 1 else 'apply'}"
+
+
 def explicit_settings(config: PPOConfig) -> set:
     """The fields set to something other than their default (what a Python caller chose)."""
     return {field.name for field in dataclasses.fields(PPOConfig)
@@ -107,14 +112,15 @@ def check_nothing_ignored(config: PPOConfig, explicit) -> None:
     if config.policy == "mlp":
         ignored = [name for name in NODE_ONLY if name in explicit]
         if ignored:
-            raise BadRequest(f"{', '.join(map(_flag, ignored))} only apply to --policy node (the neural-ODE torso); "
-                             "--policy mlp would ignore them: drop them or use --policy node")
+            them = "it" if len(ignored) == 1 else "them"
+            raise BadRequest(f"{_flags_apply(ignored)} to --policy node (the neural-ODE torso); "
+                             f"--policy mlp would ignore {them}: drop {them} or use --policy node")
         return
     solver = _solver_info(config.solver)
     if not (solver.adaptive or solver.implicit):
         ignored = [name for name in TOLERANCES if name in explicit]
         if ignored:
-            raise BadRequest(f"{', '.join(map(_flag, ignored))} only apply to adaptive or implicit solvers; "
+            raise BadRequest(f"{_flags_apply(ignored)} to adaptive or implicit solvers; "
                              f"{config.solver} takes fixed steps (set --ode-steps instead)")
     for clip, switch in CLIP_NEEDS.items():
         if clip in explicit and not getattr(config, switch):
