@@ -32,12 +32,28 @@ def register(
 
     Either give a ``tableau`` (an explicit Runge-Kutta method, run by the in-house
     fixed-grid stepper with its ``steps``/``step_size`` controls), or an
-    ``integrate(func, y0, t, config)`` function returning the solution of shape
-    ``(len(t), *y0.shape)``, or ``(solution, SolveStats)``. ``config`` is a
-    :class:`SolveConfig` with ``rtol``, ``atol``, ``step_size`` and the checked
-    ``options``. Every adjoint mode works for a user method as long as its solve is
-    differentiable by autograd (``adjoint=None``/``"checkpoint"``) and it can solve
-    a flat 1-D state backwards in time (``"backsolve"``).
+    ``integrate(func, y0, t, config)`` function (docs/solvers.md, "Your own method",
+    has a complete one). ``solve`` checks the request first, then calls it with:
+
+    - ``func(t, y)``: the field; call it with a 0-d tensor ``t`` (a per-row
+      ``(B, 1, ...)`` one if ``per_sample=True``).
+    - ``y0``: the initial state; ``t``: the 1-D output times, increasing or decreasing.
+    - ``config``: a :class:`SolveConfig` with ``method`` (the registered name),
+      ``rtol`` and ``atol`` (the caller's or ``solve``'s defaults), ``step_size``
+      (the caller's, or None; never given to an ``adaptive=True`` method) and
+      ``options``, a dict of only the keys the caller passed, all among ``options=``
+      (so a default is the method's own; ``steps``/``max_steps`` are checked positive
+      ints). A method declaring ``steps`` must mean equal steps per output interval,
+      as the in-house fixed-step methods do: event location sets it.
+
+    It returns the solution, of shape ``(len(t), *y0.shape)`` with ``ys[0]`` equal to
+    ``y0``, or ``(solution, SolveStats)``; a wrong shape is a ValueError, a non-finite
+    result a SolverError. The adjoints and event location call it on other spans too:
+    ``"checkpoint"`` one output interval at a time, ``"backsolve"`` backwards in time on
+    a flat 1-D state, events on a finer grid and over ``t = [0, 1]`` with a mapped field.
+    Every adjoint mode works for a user method as long as its solve is differentiable
+    by autograd (``adjoint=None``/``"checkpoint"``) and it can solve a flat 1-D state
+    backwards in time (``"backsolve"``).
     """
     if (integrate is None) == (tableau is None):
         raise ValueError("register needs exactly one of integrate= (a function) or tableau= (a ButcherTableau)")
