@@ -1,6 +1,7 @@
 """compare's rliable statistics on a tiny Acrobot grid (ppo and node-rk4, 3 seeds each), checked against
-rliable called directly on the runs' own final returns, and against normalizations computed here from
-the runs' summaries and the cached random-policy return."""
+rliable called directly on the runs' own final returns (the same point estimates; intervals of compare's
+vectorized bootstrap within Monte Carlo error of rliable's own), and against normalizations computed here
+from the runs' summaries and the cached random-policy return."""
 
 import csv
 import json
@@ -13,7 +14,7 @@ from rliable import library, metrics
 from node_rl.compare.__main__ import main
 from node_rl.compare.aggregate_plots import returns_through_training
 from node_rl.compare.random_policy import CACHE, cache_key, measure
-from node_rl.compare.reliable import AGGREGATE_RESAMPLES, RESAMPLES, SEED
+from node_rl.compare.reliable import SEED
 
 MODELS, SEEDS, STEPS = ("ppo", "node-rk4"), (1, 2, 3), 16384  # 16 updates of 1024 steps: Acrobot starts to learn
 ENV = "Acrobot-v1"
@@ -42,11 +43,26 @@ def estimate(row, name) -> tuple[float, float, float]:
     return float(row[f"{name}_mean"]), float(row[f"{name}_low"]), float(row[f"{name}_high"])
 
 
-def direct(scores, func, reps=RESAMPLES) -> tuple[float, float, float]:
-    """rliable itself, seeded as compare documents: (point, low, high) of a one-value ``func``."""
+# rliable's own bootstrap calls the metric once per resample: 5,000 keep these tests to seconds, and its Monte
+# Carlo error well inside the tolerance below.
+REFERENCE_RESAMPLES = 5_000
+
+
+def direct(scores, func, reps=REFERENCE_RESAMPLES) -> tuple[float, float, float]:
+    """rliable itself: (point, low, high) of a one-value ``func``."""
     np.random.seed(SEED)
     points, intervals = library.get_interval_estimates({"x": scores}, func, reps=reps)
     return float(np.ravel(points["x"])[0]), *map(float, np.ravel(intervals["x"]))
+
+
+def assert_rliables(got, scores, func):
+    """``got`` (point, low, high) is rliable's point on ``scores`` and, within 5% of the scores' range, its
+    interval."""
+    point, low, high = direct(scores, func)
+    values = np.concatenate([np.ravel(s) for s in (scores if isinstance(scores, tuple) else (scores,))])
+    tolerance = 0.05 * (values.max() - values.min())
+    assert got[0] == pytest.approx(point, rel=1e-12, abs=1e-12)
+    assert got[1] == pytest.approx(low, abs=tolerance) and got[2] == pytest.approx(high, abs=tolerance), (got, low, high)
 
 
 IQM = lambda s: np.array([metrics.aggregate_iqm(s)])
@@ -58,11 +74,11 @@ def test_each_rows_iqm_and_probability_of_improvement_are_rliables_on_the_runs_r
     for model in MODELS:
         returns = final_returns(grid, model)
         assert not np.isnan(returns).any() and len(set(returns)) > 1  # seeds that differ: intervals with width
-        assert estimate(table[model], "iqm_final_return") == direct(returns[:, None], IQM)
+        assert_rliables(estimate(table[model], "iqm_final_return"), returns[:, None], IQM)
         assert [float(v) for v in table[model]["final_return_by_seed"].split()] == list(returns)
     assert table["ppo"]["p_improvement_mean"] == ""  # no baseline against itself
     model, baseline = final_returns(grid, "node-rk4")[:, None], final_returns(grid, "ppo")[:, None]
-    assert estimate(table["node-rk4"], "p_improvement") == direct((model, baseline), IMPROVEMENT)
+    assert_rliables(estimate(table["node-rk4"], "p_improvement"), (model, baseline), IMPROVEMENT)
     wins = np.mean([(m > b) + 0.5 * (m == b) for m in model[:, 0] for b in baseline[:, 0]])
     assert float(table["node-rk4"]["p_improvement_mean"]) == pytest.approx(wins)  # its definition, by hand
 
@@ -88,9 +104,9 @@ def test_the_aggregates_normalize_by_the_cached_random_return_and_the_best_run(g
         for name, metric in (("IQM", metrics.aggregate_iqm), ("Mean", metrics.aggregate_mean),
                              ("Optimality gap", metrics.aggregate_optimality_gap)):
             one_metric = lambda s, metric=metric: np.array([metric(s)])
-            assert estimate(aggregates[model], name) == direct(normalized[model], one_metric, AGGREGATE_RESAMPLES)
-    assert estimate(aggregates["node-rk4"], "P(model > ppo)") == direct(
-        (normalized["node-rk4"], normalized["ppo"]), IMPROVEMENT)
+            assert_rliables(estimate(aggregates[model], name), normalized[model], one_metric)
+    assert_rliables(estimate(aggregates["node-rk4"], "P(model > ppo)"), (normalized["node-rk4"], normalized["ppo"]),
+                    IMPROVEMENT)
     assert f"| {ENV} ({STEPS:,} steps) | {random_return:.2f} | {best:.2f} |" in (grid / "aggregates.md").read_text()
     for plot in ("performance_profile.png", "sample_efficiency.png", "nfe.png", "curves.png"):
         assert (grid / plot).stat().st_size > 10_000, plot
@@ -191,9 +207,9 @@ def test_aggregates_over_several_tasks_are_rliables_on_matrices_normalized_here(
                              ("Optimality gap", metrics.aggregate_optimality_gap)):
             one_metric = lambda s, metric=metric: np.array([metric(s)])
             got = result[model][name]
-            assert (got.mean, got.low, got.high) == direct(matrices[model], one_metric, AGGREGATE_RESAMPLES)
+            assert_rliables((got.mean, got.low, got.high), matrices[model], one_metric)
     got = result["node-rk4"]["P(model > ppo)"]
-    assert (got.mean, got.low, got.high) == direct((matrices["node-rk4"], matrices["ppo"]), IMPROVEMENT)
+    assert_rliables((got.mean, got.low, got.high), (matrices["node-rk4"], matrices["ppo"]), IMPROVEMENT)
 
 
 def test_a_task_no_run_beats_the_random_policy_on_is_left_out_alone(tmp_path):

@@ -14,6 +14,7 @@ BENCHES = {
     "block": ("node_rl.bench.block", "LatentODEBlock's forward against its bare parts run by hand"),
     "ppo": ("node_rl.bench.ppo", "our PPO's SPS against SB3, NODE-PPO's overhead (--breakdown: an update's parts)"),
     "compare": ("node_rl.bench.compare", "one grid's wall time with --jobs 1, --jobs 2 and --ray local"),
+    "bootstrap": ("node_rl.bench.bootstrap", "the tables' interval digits against the resamples; compare --runs time"),
 }
 USAGE = "usage: python -m node_rl.bench [NAME [ARGS...]]"
 

@@ -28,13 +28,14 @@ from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo import provenance
 from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.errors import BadRequest, TrainingStopped
-from . import aggregates, curves, machines, table
+from . import aggregates, bootstrap_cache, curves, machines, table
 from .duplicates import without_duplicates
 from .grid import train_grid
 from .pools import InlinePool, ProcessPool
 from .ray_pool import check_ray_address, check_ray_installed
 from .records import RunRecord, find_runs, read_run
 from .settings import parse_settings
+from .stats import RESAMPLES, using_resamples
 
 PROG = "python -m node_rl.compare"
 
@@ -59,6 +60,9 @@ def parser() -> OneLineErrorParser:
     p.add_argument("--out", default="runs/compare", help="folder of the runs and the outputs [default: runs/compare]")
     p.add_argument("--runs", nargs="+", default=None,
                    help="tabulate the finished runs under these folders instead of training a grid")
+    p.add_argument("--bootstrap-resamples", type=int, default=None, metavar="N",
+                   help="resamples of every bootstrap interval of the tables and plots; more give steadier last "
+                        f"digits, in more time (cached in --out) [default: {RESAMPLES:,}]")
     p.add_argument("--no-eval", action="store_true", help="skip the 10-episode deterministic evaluation of each run")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar of the run training in this process (--jobs 1); run events still print")
@@ -114,7 +118,8 @@ def _flag(name: str) -> str:
 
 def check_launch(args) -> None:
     """Where the runs train: flags that fit together, values in range; Ray installed when asked for."""
-    for name, least in (("jobs", 1), ("retries", 0), ("torch_threads", 1), ("checkpoint_every", 1)):
+    for name, least in (("jobs", 1), ("retries", 0), ("torch_threads", 1), ("checkpoint_every", 1),
+                        ("bootstrap_resamples", 1)):
         value = getattr(args, name)
         if value is not None and value < least:
             raise BadRequest(f"{_flag(name)} must be at least {least}, got {value}")
@@ -169,13 +174,14 @@ def check_out_folder(out: Path) -> None:
         raise BadRequest(f"--out {out}: {existing} is not writable")
 
 
-def _write_outputs(records: list[RunRecord], out: Path, failures=()):
+def _write_outputs(records: list[RunRecord], out: Path, failures=(), resamples: int = RESAMPLES):
     try:
-        md_path, csv_path = table.write(table.rows(records), out, failures, machines.markdown(records))
-        if not records:
-            return md_path, csv_path, ()
-        plots = (*curves.write(records, out), *curves.write_nfe(records, out))
-        return md_path, csv_path, (*plots, *aggregates.write(records, out))
+        with using_resamples(resamples), bootstrap_cache.kept_in(out):
+            md_path, csv_path = table.write(table.rows(records), out, failures, machines.markdown(records))
+            if not records:
+                return md_path, csv_path, ()
+            plots = (*curves.write(records, out), *curves.write_nfe(records, out))
+            return md_path, csv_path, (*plots, *aggregates.write(records, out))
     except OSError as error:
         raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 
@@ -236,7 +242,8 @@ def main(argv=None) -> int:
         records = [record for runs in groups.values() for record in runs]  # ppo first, by seed
         for line in table.split_budgets(groups):
             _warn(line)
-        md_path, csv_path, curve_paths = _write_outputs(records, out, failures)
+        md_path, csv_path, curve_paths = _write_outputs(records, out, failures,
+                                                        args.bootstrap_resamples or RESAMPLES)
     except BadRequest as error:
         write_error(PROG, error)
         return 2

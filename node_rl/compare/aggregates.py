@@ -100,6 +100,10 @@ def summaries(matrices) -> "OrderedDict[str, dict[str, Estimate]]":
 
 
 COLUMNS = (*reliable.AGGREGATES, "P(model > ppo)")
+# Normalized scores: the point estimates to 3 decimals; the intervals' ends to 2, the digits that the default
+# resamples keep from one resampling seed to another (python -m node_rl.bench bootstrap measures it).
+show_score = lambda v: f"{v:.3f}"
+show_score_bound = lambda v: f"{v:.2f}"
 
 
 def runs_per_task(summary: dict) -> int:
@@ -110,7 +114,7 @@ def markdown(task_list: list[Task], model_summaries, left_out, problems) -> str:
     lines = ["| Model | Runs per task | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 2)]
     for model, summary in model_summaries.items():
         n = runs_per_task(summary)
-        cells = (cell(summary.get(column), lambda v: f"{v:.3f}") for column in COLUMNS)
+        cells = (cell(summary.get(column), show_score, show_score_bound) for column in COLUMNS)
         lines.append(f"| {model} | {n} | " + " | ".join(cells) + " |")
     lines += ["", "Normalized score = (R - R_random) / (R_best - R_random) per task, R the final return (the last "
               "100 training episodes). IQM, mean and optimality gap over all runs and tasks; 95% stratified "

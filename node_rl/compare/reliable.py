@@ -2,10 +2,17 @@
 
 Scores are matrices of runs x tasks, as rliable takes them; a task here is one environment at
 one budget. Every interval is rliable's stratified bootstrap (runs resampled within each task),
-95%, percentile method. rliable draws its resamples from NumPy's global generator, whatever
-``random_state`` it is given, so each call here seeds that generator with ``SEED`` first and
-restores the caller's state after: the same scores always give the same intervals, and anyone
-can repeat them by calling rliable after ``np.random.seed(SEED)``.
+95%, percentile method, and every point estimate is rliable's own metric on the scores.
+
+The bootstrap is computed here, vectorized over the resamples, rather than by rliable's
+``get_interval_estimates``: that calls the metric once per resample in Python (through arch), which
+took about 26 of the 29 seconds of ``compare --runs`` on two tiny runs. Here each metric is one NumPy
+expression over all resamples at once (the same definitions: rliable's IQM is a 25% trimmed mean over
+all runs and tasks, its probability of improvement the Mann-Whitney U over the pairs of runs, ties a
+half), so that the resamples can be many and the printed digits stable (``stats.RESAMPLES``).
+tests/test_compare_reliable.py checks the points against rliable's metrics and the intervals against
+rliable's own bootstrap. The resamples are drawn from ``numpy.random.default_rng(SEED)``: the same
+scores always give the same intervals. Results are cached against their inputs (``bootstrap_cache``).
 
 With three runs per task, rliable's IQM of one task is the plain mean (a 25% trimmed mean of
 three values trims none) and its interval still lies within the range of the runs; what rliable
@@ -14,29 +21,15 @@ adds at that size is the aggregate over tasks, whose intervals resample every ta
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from typing import Optional
 
 import numpy as np
 
-from .stats import CONFIDENCE, Estimate
+from . import bootstrap_cache
+from .stats import CONFIDENCE, Estimate, resamples
 
 SEED = 0
-# rliable's bootstrap calls the metric once per resample, in Python (a probability of improvement runs a
-# Mann-Whitney test per task: about 1 ms). 2,000 resamples is rliable's own default for performance
-# profiles, and ample for one task's 3 seeds (which have 10 distinct resamples); the headline aggregates
-# over all tasks get 10,000.
-RESAMPLES = 2_000
-AGGREGATE_RESAMPLES = 10_000
-
-
-@contextmanager
-def _seeded_numpy():
-    state = np.random.get_state()
-    np.random.seed(SEED)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
+AGGREGATES = ("IQM", "Mean", "Optimality gap")
 
 
 def _matrix(scores) -> np.ndarray:
@@ -44,17 +37,67 @@ def _matrix(scores) -> np.ndarray:
     return scores[:, None] if scores.ndim == 1 else scores  # one task's runs: a column
 
 
-def _estimates(scores, func, reps: int = RESAMPLES) -> tuple[np.ndarray, np.ndarray]:
-    """rliable's point estimates and (2 x k) intervals of ``func`` (k values) on a runs x tasks matrix, or on a
-    tuple of matrices for a function of several."""
-    import logging
+def _resampled(scores: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """``reps`` stratified resamples of a runs x tasks (x ...) array: each task's runs drawn with replacement
+    from that task's own, as rliable's StratifiedBootstrap does. Shape (reps, runs, tasks, ...)."""
+    runs, tasks = scores.shape[:2]
+    picks = rng.integers(0, runs, size=(reps, runs, tasks))
+    return scores[picks, np.arange(tasks)]
 
-    from rliable import library
-    logging.getLogger("absl").setLevel(logging.WARNING)  # rliable logs a line per call at INFO
-    with _seeded_numpy():
-        points, intervals = library.get_interval_estimates({"scores": scores}, func, reps=reps,
-                                                            confidence_interval_size=CONFIDENCE)
-    return np.atleast_1d(points["scores"]), np.asarray(intervals["scores"]).reshape(2, -1)
+
+def _interval(resampled_values: np.ndarray) -> np.ndarray:
+    """The percentile interval (2 x k) of each column of a (reps x k) array of bootstrap estimates."""
+    tail = (1 - CONFIDENCE) / 2 * 100
+    return np.percentile(resampled_values, [tail, 100 - tail], axis=0)
+
+
+def _trimmed_mean(values: np.ndarray) -> np.ndarray:
+    """rliable's IQM (scipy's trim_mean, 25% cut at each end) over the last axis."""
+    from scipy.stats import trim_mean
+    return trim_mean(values, proportiontocut=0.25, axis=-1)
+
+
+def _iqm(s: np.ndarray) -> np.ndarray:  # (..., runs, tasks) -> (...)
+    return _trimmed_mean(s.reshape(*s.shape[:-2], -1))
+
+
+def _mean(s: np.ndarray) -> np.ndarray:
+    return s.mean(axis=-2).mean(axis=-1)  # rliable's aggregate_mean: per task, then over tasks
+
+
+def _optimality_gap(s: np.ndarray) -> np.ndarray:
+    return 1 - np.minimum(s, 1).reshape(*s.shape[:-2], -1).mean(axis=-1)
+
+
+def _improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) per task (ties a half: the Mann-Whitney U over n x m pairs), averaged over tasks."""
+    greater = x[..., :, None, :] > y[..., None, :, :]
+    ties = x[..., :, None, :] == y[..., None, :, :]
+    return (greater + 0.5 * ties).mean(axis=(-3, -2)).mean(axis=-1)
+
+
+# Resamples evaluated at once: bounds the memory of a metric's intermediate arrays (a performance profile
+# compares every run with every threshold) whatever the number of resamples.
+CHUNK = 5_000
+
+
+def _estimates(name: str, matrices: tuple, func, reps: Optional[int], key_extra=()) -> tuple[np.ndarray, np.ndarray]:
+    """Points (k) and (2 x k) intervals of ``func`` (one or several matrices -> k values), through the cache;
+    ``reps`` resamples (default: ``stats.resamples()``); ``key_extra``: other inputs of ``func`` (thresholds),
+    part of the cache key."""
+    reps = resamples() if reps is None else reps
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise ValueError(f"the bootstrap's resamples must be a positive integer, got {reps!r}")
+
+    def compute():
+        rng = np.random.default_rng(SEED)
+        values = []
+        for start in range(0, reps, CHUNK):
+            count = min(CHUNK, reps - start)
+            resamples = [_resampled(m, count, rng) for m in matrices]  # each side on its own, as rliable does
+            values.append(np.asarray(func(*resamples)).reshape(count, -1))
+        return np.atleast_1d(func(*matrices)), _interval(np.concatenate(values))
+    return bootstrap_cache.lookup(name, (*matrices, *key_extra), reps, SEED, compute)
 
 
 def _as_estimates(points, intervals, n: int) -> list[Estimate]:
@@ -63,56 +106,41 @@ def _as_estimates(points, intervals, n: int) -> list[Estimate]:
     return [Estimate(float(p), float(low), float(high), n) for p, low, high in zip(points, *intervals)]
 
 
-def iqm(scores) -> Estimate:
+def iqm(scores, reps: Optional[int] = None) -> Estimate:
     """The interquartile mean over every run and task, with its interval."""
-    from rliable import metrics
     scores = _matrix(scores)
-    points, intervals = _estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]))
+    points, intervals = _estimates("iqm", (scores,), _iqm, reps)
     return _as_estimates(points, intervals, scores.shape[0])[0]
 
 
-def probability_of_improvement(model_scores, baseline_scores) -> Estimate:
+def probability_of_improvement(model_scores, baseline_scores, reps: Optional[int] = None) -> Estimate:
     """P(model > baseline): the chance that a run of the model beats one of the baseline on a task, averaged
     over tasks (ties count a half), with the interval of resampling each side's runs independently."""
-    from rliable import metrics
     model_scores, baseline_scores = _matrix(model_scores), _matrix(baseline_scores)
-    points, intervals = _estimates((model_scores, baseline_scores),
-                                   lambda x, y: np.array([metrics.probability_of_improvement(x, y)]))
+    points, intervals = _estimates("improvement", (model_scores, baseline_scores), _improvement, reps)
     n = min(model_scores.shape[0], baseline_scores.shape[0])
     return _as_estimates(points, intervals, n)[0]
 
 
-AGGREGATES = ("IQM", "Mean", "Optimality gap")
-
-
-def aggregates(scores) -> dict[str, Estimate]:
+def aggregates(scores, reps: Optional[int] = None) -> dict[str, Estimate]:
     """IQM, mean and optimality gap (the shortfall below a normalized score of 1) of normalized scores over
     runs and tasks, each with its interval."""
-    from rliable import metrics
     scores = _matrix(scores)
-    func = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s),
-                               metrics.aggregate_optimality_gap(s)])
-    points, intervals = _estimates(scores, func, reps=AGGREGATE_RESAMPLES)
+    func = lambda s: np.stack([_iqm(s), _mean(s), _optimality_gap(s)], axis=-1)
+    points, intervals = _estimates("aggregates", (scores,), func, reps)
     return dict(zip(AGGREGATES, _as_estimates(points, intervals, scores.shape[0])))
 
 
-def performance_profile(scores, thresholds) -> tuple[np.ndarray, np.ndarray]:
+def performance_profile(scores, thresholds, reps: Optional[int] = None) -> tuple[np.ndarray, np.ndarray]:
     """The fraction of runs (over all tasks) whose normalized score is above each threshold, and its (2 x k)
-    interval."""
-    from rliable import library
-    with _seeded_numpy():
-        profiles, intervals = library.create_performance_profile({"scores": _matrix(scores)}, thresholds,
-                                                                 reps=RESAMPLES,
-                                                                 confidence_interval_size=CONFIDENCE)
-    return np.asarray(profiles["scores"]), np.asarray(intervals["scores"])
+    interval (rliable's score distribution)."""
+    thresholds = np.asarray(thresholds, np.float64)
+    above = lambda s: (s.reshape(*s.shape[:-2], -1, 1) > thresholds).mean(axis=-2)
+    return _estimates("profile", (_matrix(scores),), above, reps, key_extra=(thresholds,))
 
 
-def iqm_curve(score_points) -> tuple[np.ndarray, np.ndarray]:
-    """The IQM at each point of training, and its (2 x k) interval: ``score_points`` is runs x tasks x points.
-
-    Each point's IQM is rliable's ``aggregate_iqm`` (a 25% trimmed mean over all runs and tasks), computed for
-    every point in one call: rliable's example loops over the points, 20 calls per resample here."""
-    from scipy.stats import trim_mean
+def iqm_curve(score_points, reps: Optional[int] = None) -> tuple[np.ndarray, np.ndarray]:
+    """The IQM at each point of training, and its (2 x k) interval: ``score_points`` is runs x tasks x points."""
     score_points = np.asarray(score_points, np.float64)
-    func = lambda s: trim_mean(s.reshape(-1, s.shape[-1]), proportiontocut=0.25, axis=0)
-    return _estimates(score_points, func)
+    func = lambda s: _trimmed_mean(np.moveaxis(s, -1, -3).reshape(*s.shape[:-3], s.shape[-1], -1))
+    return _estimates("iqm_curve", (score_points,), func, reps)

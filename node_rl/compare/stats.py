@@ -6,12 +6,36 @@ With a handful of seeds an interval is wide and honest; a single seed has none
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from dataclasses import dataclass
 
 import numpy as np
 
-RESAMPLES = 10_000
+# Resamples of every bootstrap of a comparison (these means and deltas, and rliable's statistics in
+# reliable.py); compare's --bootstrap-resamples sets it for one call. The default keeps the printed digits of
+# docs/results' tables stable from one seed of the resampling to another (measured by
+# python -m node_rl.bench bootstrap; docs/rl.md gives the figures).
+RESAMPLES = 100_000
 CONFIDENCE = 0.95
+_resamples = contextvars.ContextVar("resamples", default=RESAMPLES)
+
+
+def resamples() -> int:
+    """The number of resamples in force (``RESAMPLES``, or the one ``using_resamples`` set)."""
+    return _resamples.get()
+
+
+@contextlib.contextmanager
+def using_resamples(count: int):
+    """Every bootstrap within the block draws ``count`` resamples."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"the bootstrap's resamples must be a positive integer, got {count!r}")
+    token = _resamples.set(count)
+    try:
+        yield
+    finally:
+        _resamples.reset(token)
 
 
 @dataclass(frozen=True)
@@ -28,7 +52,7 @@ def _interval(resampled: np.ndarray) -> tuple[float, float]:
 
 
 def _resampled_means(values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    picks = rng.integers(0, len(values), size=(RESAMPLES, len(values)))
+    picks = rng.integers(0, len(values), size=(resamples(), len(values)))
     return values[picks].mean(axis=1)
 
 

@@ -69,12 +69,15 @@ def duration(seconds: float) -> str:
     return f"{seconds / 3600:.3f} hr"
 
 
-def cell(estimate: Optional[Estimate], show=lambda v: f"{v:.2f}") -> str:
+def cell(estimate: Optional[Estimate], show=lambda v: f"{v:.2f}", show_bound=None) -> str:
+    """``mean [low, high]``; ``show_bound`` writes the interval's ends where they carry fewer digits than the
+    mean (a bootstrap's ends move with its resampling, the mean does not)."""
     if estimate is None or math.isnan(estimate.mean):  # no baseline row, or no finished episode
         return "—"
     if math.isnan(estimate.low):
         return f"{show(estimate.mean)} (n={estimate.n})"
-    return f"{show(estimate.mean)} [{show(estimate.low)}, {show(estimate.high)}]"
+    bound = show_bound or show
+    return f"{show(estimate.mean)} [{bound(estimate.low)}, {bound(estimate.high)}]"
 
 
 def split_budgets(cells) -> list[str]:
