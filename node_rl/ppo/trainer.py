@@ -9,6 +9,7 @@ end, so that ``--resume`` continues exactly where the run stopped.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -16,6 +17,8 @@ import torch
 
 from . import loop, provenance
 from .agent import make_optimizer
+from .budget import is_finished, nothing_to_train_notice, rounding_notice
+from .checkpoint import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .collect import NonFiniteData
 from .config import PPOConfig
@@ -52,14 +55,39 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
             check_checkpoint_fits(config, state, folder)
             config, observation_space, action_space = checked(config, explicit)
             check_budget_covers(config, state)
+            if is_finished(config, state):
+                sys.stderr.write(nothing_to_train_notice(folder.path, config, state) + "\n")
+                saved = _summary_of(folder, state)
+                if saved is not None:  # before the session: no provenance segment, no empty events file
+                    return saved
+                # summary.json is behind the checkpoint (a kill between the two writes): the session rewrites it
+            else:
+                _say(rounding_notice(config))
             return _train_in(folder, config, observation_space, action_space, state, stop_after_iterations,
                              on_session)
     config, observation_space, action_space = checked(config, explicit)
+    _say(rounding_notice(config))
     folder = RunFolder.claim_new(default_run_dir(config)) if config.run_dir is None else RunFolder(config.run_dir)
     config = dataclasses.replace(config, run_dir=str(folder.path))
     with folder.locked():
         folder.create(config)
         return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
+
+
+def _say(notice: Optional[str]) -> None:
+    if notice is not None:
+        sys.stderr.write(notice + "\n")
+
+
+def _summary_of(folder: RunFolder, state: dict) -> Optional[dict]:
+    """summary.json when it describes the finished checkpoint ``state``; else None."""
+    try:
+        saved = read_json_object(folder.summary_file)
+    except BadRequest:
+        return None
+    current = (saved.get("status") == RunStatus.FINISHED and saved.get("total_timesteps") == state["global_step"]
+               and saved.get("iterations") == state["iteration"])
+    return saved if current else None
 
 
 def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, state: Optional[dict],
