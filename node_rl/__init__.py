@@ -7,20 +7,35 @@ layer the RL side (``node_rl.adapters``) builds its policies from; ``node_rl.loa
 gives a trained run's policy for your own control loop.
 """
 
-from .latent_ode import LatentODEBlock
-from .solvers import SolverError, solve
-from .solvers.torchdiffeq_api.odeint import odeint, odeint_adjoint, odeint_event
+import importlib
 
 __version__ = "0.1.0"
+
+# Each public name, and the module it comes from. Loaded on first use (PEP 562): torch, the solvers and
+# the RL side take seconds to import, and a command's --help (python -m node_rl.ppo --help) needs none of
+# them; the core still imports nothing from the RL side until Policy or load_policy is asked for.
+_PUBLIC = {
+    "LatentODEBlock": ".latent_ode",
+    "SolverError": ".solvers", "solve": ".solvers",
+    "odeint": ".solvers.torchdiffeq_api.odeint", "odeint_adjoint": ".solvers.torchdiffeq_api.odeint",
+    "odeint_event": ".solvers.torchdiffeq_api.odeint",
+    "Policy": ".policy", "load_policy": ".policy",
+}
 
 __all__ = ["LatentODEBlock", "Policy", "SolverError", "load_policy", "odeint", "odeint_adjoint", "odeint_event",
            "solve", "__version__"]
 
 
 def __getattr__(name):
-    # The policy side imports the PPO trainer and gymnasium: loaded on first use, so that
-    # ``import node_rl`` for the solvers stays light (and the core imports nothing from the RL side).
-    if name in ("Policy", "load_policy"):
-        from . import policy
-        return getattr(policy, name)
-    raise AttributeError(f"module 'node_rl' has no attribute {name!r}")
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name], __name__), name)
+    elif name == "solvers":  # ``import node_rl; node_rl.solvers.available()`` worked when the solvers loaded eagerly
+        value = importlib.import_module(".solvers", __name__)
+    else:
+        raise AttributeError(f"module 'node_rl' has no attribute {name!r}")
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted({*globals(), *_PUBLIC})

@@ -8,9 +8,25 @@
     >>> summary = train(resumed_config("runs/cp", {"total_timesteps": 100_000}))   # continue it
 """
 
-from .checks import resumed_config
+import importlib
+
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
 from .errors import BadRequest, TrainingStopped
-from .trainer import train
 
 __all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopped", "resumed_config", "train"]
+
+# The trainer's names load on first use (PEP 562): they import torch and gymnasium, which the config and the
+# command line's --help do not need.
+_TRAINER = {"train": ".trainer", "resumed_config": ".checks"}
+
+
+def __getattr__(name):
+    if name not in _TRAINER:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_TRAINER[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted({*globals(), *_TRAINER})

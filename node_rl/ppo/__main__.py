@@ -5,11 +5,9 @@ from __future__ import annotations
 import sys
 
 from ..dataclass_cli import build_parser, parse_given, write_error
-from .checks import resumed_config
 from .config import PRESETS, PPOConfig
 from .errors import BadRequest, TrainingStopped
 from .status import RunStatus
-from .trainer import train
 
 PROG = "python -m node_rl.ppo"
 
@@ -33,6 +31,9 @@ def _fail(message: str, status: int) -> None:
 
 def main(argv=None) -> int:
     given = parse_given(parser(), argv)
+    # Imported once the flags are parsed: torch and gymnasium take seconds, and --help needs neither.
+    from .checks import resumed_config
+    from .trainer import train
     try:
         if given.get("resume"):
             config, explicit = resumed_config(given.pop("resume"), given), None

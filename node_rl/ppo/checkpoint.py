@@ -13,12 +13,16 @@ import os
 import pickle
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-import torch
 
 from .errors import BadRequest
+
+# torch is imported by the functions that need it: config.py reads this module's JSON helpers, and building
+# the command line (python -m node_rl.ppo --help) must not wait seconds for torch.
+if TYPE_CHECKING:
+    import torch
 
 CHECKPOINT = "checkpoint.pt"
 # Format 2 holds tensors and plain Python values only, so it loads with weights_only=True (format 1
@@ -65,6 +69,7 @@ def _fsync_folder(folder: Path) -> None:
 def tensors_not_arrays(value):
     """``value`` with every NumPy array made a tensor and every NumPy scalar a Python number, so that the
     checkpoint unpickles under ``weights_only=True``. Readers turn tensors back with ``np.asarray``."""
+    import torch
     if isinstance(value, np.ndarray):
         return torch.from_numpy(np.array(value, copy=True))
     if isinstance(value, np.generic):
@@ -79,12 +84,14 @@ def tensors_not_arrays(value):
 def array_of(value) -> np.ndarray:
     """A saved array back as a NumPy copy: from the tensor that ``tensors_not_arrays`` made (through
     ``.numpy()``: ``np.array(tensor)`` warns on NumPy 2), or from a plain list or array."""
+    import torch
     if isinstance(value, torch.Tensor):
         return value.detach().cpu().numpy().copy()
     return np.array(value)
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
+    import torch
     state = tensors_not_arrays({"format": FORMAT, **state})
     _write_atomically(Path(path), lambda stream: torch.save(state, stream), "wb")
 
@@ -145,6 +152,7 @@ def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise BadRequest(f"no checkpoint at {path}")
+    import torch
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # truncated, foreign, damaged or crafted: unpickling fails in many ways
@@ -171,6 +179,7 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def rng_state(device: torch.device) -> dict:
+    import torch
     state = {"torch": torch.get_rng_state()}
     if device.type == "cuda":
         state["cuda"] = torch.cuda.get_rng_state_all()
@@ -178,6 +187,7 @@ def rng_state(device: torch.device) -> dict:
 
 
 def restore_rng_state(state: dict, device: torch.device) -> None:
+    import torch
     torch.set_rng_state(state["torch"])
     if device.type == "cuda" and "cuda" in state:
         torch.cuda.set_rng_state_all(state["cuda"])

@@ -18,10 +18,11 @@ from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
 from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
+from .tracking import check_tracking
 
 # What may differ from the saved config when a run is resumed: how it runs, and how long.
 RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads",
-                       "compile")
+                       "compile", "track", "wandb_project", "wandb_entity")
 
 POSITIVE_INTS = ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
                  "latent_dim", "ode_hidden", "checkpoint_every", "torch_threads")
@@ -146,6 +147,7 @@ def checked(config: PPOConfig, explicit=None):
     _choice("policy", config.policy, POLICIES)
     _choice("vector", config.vector, VECTOR_MODES)
     explicit = explicit_settings(config) if explicit is None else explicit
+    check_tracking(config, explicit)
     config = config.resolve(config.preset or default_preset(config.env_id))
     check_nothing_ignored(config, explicit)
     if config.policy == "node" and config.ode_steps is None and not _solver_info(config.solver).adaptive:

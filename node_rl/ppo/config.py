@@ -47,6 +47,11 @@ PRESETS = {
                    normalize_reward=True, total_timesteps=1_000_000),
 }
 
+# Fields added after run folders were first written that only say how a run is logged, not what it learned:
+# a config.json written before them (results/ and docs/results/ keep such runs) reads with their defaults.
+# Any other missing field is refused.
+ADDED_LOGGING_FIELDS = ("track", "wandb_project", "wandb_entity", "exp_name")
+
 
 @dataclass
 class PPOConfig:
@@ -147,11 +152,24 @@ class PPOConfig:
     """folder for this run's logs, checkpoints and summary (default: a new runs/<env>__<model>__<seed>__<time>)"""
     resume: Optional[str] = None
     """continue the run in this folder from its last checkpoint, with its config; only --total-timesteps, --device,
-    --vector, --progress, --checkpoint-every and --torch-threads may change"""
+    --vector, --progress, --checkpoint-every, --torch-threads, --compile, --track, --wandb-project and
+    --wandb-entity may change"""
     checkpoint_every: int = 10
     """write a checkpoint every this many updates (and always at the end)"""
     progress: bool = True
     """show a progress bar (steps, recent return, SPS, ETA)"""
+
+    # -- tracking (CleanRL's flags) ----------------------------------------------------------
+    track: bool = False
+    """log the run to Weights & Biases too (its TensorBoard scalars and this config; needs pip install
+    'node-rl[wandb]'); a resumed run is a new W&B run of the same name and group"""
+    wandb_project: str = "node-rl"
+    """the W&B project of a --track run"""
+    wandb_entity: Optional[str] = None
+    """the W&B team or user of a --track run (default: your W&B default entity)"""
+    exp_name: Optional[str] = None
+    """the experiment's name: it replaces the model in the default run folder
+    (runs/<env>__<exp_name>__<seed>__<time>) and is the W&B group of a --track run"""
 
     def resolve(self, preset_name: str) -> "PPOConfig":
         """A copy with the preset's values wherever this config has None, and the paper's budget."""
@@ -175,6 +193,7 @@ class PPOConfig:
         fields = dataclasses.fields(cls)
         # A run from before compare's variants (NAME@KEY=VALUE) is its model's own run: variant None.
         values = {"variant": None, **values}
+        values = {**{field.name: field.default for field in fields if field.name in ADDED_LOGGING_FIELDS}, **values}
         missing = [field.name for field in fields if field.name not in values]
         if missing:
             raise BadRequest(f"{source} lacks {', '.join(missing)} (not a node-rl run's config, or edited)")

@@ -27,6 +27,8 @@ LOCK_FILE = ".lock"  # held by the process training in the folder; names it (pid
 
 def default_run_dir(config: PPOConfig) -> Path:
     model = model_name(config.policy, config.solver)  # compare's name for the model: ppo, node-rk4 ...
+    if config.exp_name is not None:  # CleanRL's runs/<env>__<exp_name>__<seed>__<time>
+        model = config.exp_name
     name = f"{config.env_id}__{model}__{config.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
     return Path("runs") / name.replace(":", "-")  # module:EnvId and torchode:tsit5 make valid names everywhere
 

@@ -29,6 +29,7 @@ from .provenance import PROVENANCE_FILE
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
 from .status import RunStatus
+from .tracking import Tracker
 from .update import loss_function
 
 
@@ -51,6 +52,7 @@ class TrainingSession:
                                           self.episodes, config.gamma, device, on_episode=self._log_episode,
                                           env_name=config.env_id, compile=config.compile)
         self.writer = None
+        self.tracker = Tracker()  # --track's W&B run (trainer.py starts it): it gets every scalar the writer gets
         self.iteration = 0  # updates completed
         self.global_step = 0
         self.elapsed_before = 0.0  # training seconds of earlier sessions of this run
@@ -104,7 +106,8 @@ class TrainingSession:
 
     def _open_log(self, purge_after: Optional[int] = None) -> None:
         # On resume, hide what the previous session logged after its checkpoint (its own update stays).
-        self.writer = self.folder.writer(purge_step=None if purge_after is None else purge_after + 1)
+        writer = self.folder.writer(purge_step=None if purge_after is None else purge_after + 1)
+        self.writer = self.tracker.mirror(writer)
         self._session_start, self._session_start_step = time.perf_counter(), self.global_step
 
     # -- clocks and records ----------------------------------------------------------------
@@ -173,6 +176,7 @@ class TrainingSession:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+        self.tracker.finish(self.status)
         try:
             self.envs.close()
         except (BrokenPipeError, EOFError, OSError):  # async workers that are already gone

@@ -26,6 +26,7 @@ from .errors import BadRequest, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
 from .session import TrainingSession
 from .status import RunStatus
+from .tracking import Tracker
 
 __all__ = ["BadRequest", "TrainingStopped", "make_optimizer", "train"]
 
@@ -101,6 +102,7 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
     session = TrainingSession(config, device, folder, observation_space, action_space)
     session.ran_elsewhere = provenance.ran_elsewhere(segments)
     try:
+        session.tracker = Tracker.start(config, folder.path)  # before the session opens its log, which W&B mirrors
         try:
             if state is None:
                 session.start()
@@ -115,4 +117,4 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
             on_session(session)
         return loop.run(session, stop_after_iterations)
     finally:
-        session.close()
+        session.close()  # and finishes the W&B run
