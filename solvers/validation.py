@@ -149,11 +149,24 @@ def check_options(info: MethodInfo, options) -> dict:
         return {}
     if not isinstance(options, dict):
         raise TypeError(f"options must be a dict, got {type(options).__name__}")
+    if "step_size" in options and "step_size" not in info.options:
+        raise ValueError(_step_size_option_message(info, options["step_size"]))
     unknown = sorted(set(options) - set(info.options))
     if unknown:
         allowed = ", ".join(info.options) if info.options else "none"
         raise ValueError(f"{info.name} does not take options {unknown}; it accepts: {allowed}")
     return dict(options)
+
+
+def _step_size_option_message(info: MethodInfo, value) -> str:
+    """options={"step_size": h} is torchdiffeq's spelling, which node_rl.odeint keeps; solve takes a keyword."""
+    odeint = "node_rl.odeint accepts torchdiffeq's options={'step_size': ...} as is"
+    if info.adaptive:
+        controls = "rtol/atol" + (" or options such as first_step/max_step" if "first_step" in info.options else "")
+        return (f"{info.name} does not take options ['step_size']: it is adaptive and takes no step size (control it "
+                f"with {controls}); for fixed-step methods node_rl.solve takes step_size= as a keyword, and {odeint}")
+    return (f"{info.name} does not take options ['step_size']: node_rl.solve takes the step as a keyword, "
+            f"solve(func, y0, t, {info.name!r}, step_size={value!r}); {odeint}")
 
 
 def check_adjoint(info: MethodInfo, adjoint, func, adjoint_params) -> Optional[tuple]:

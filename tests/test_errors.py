@@ -156,3 +156,28 @@ def test_the_user_s_own_assertions_are_not_rewritten():
 
     with pytest.raises(AssertionError, match="my model invariant broke"):
         node_rl.solve(checked, torch.ones(1), T, "dopri5")
+
+
+@pytest.mark.parametrize("method", ["rk4", "euler", "torchdiffeq:rk4", "dopri5", "scipy:BDF"])
+def test_torchdiffeqs_step_size_option_points_to_the_keyword(method):
+    """Issue 30, item 5: options={"step_size": h} is torchdiffeq's spelling; solve takes step_size=."""
+    with pytest.raises(ValueError) as caught:
+        node_rl.solve(decay, torch.ones(2), T, method, options={"step_size": 0.1})
+    message = str(caught.value)
+    assert message.startswith(f"{method} does not take options ['step_size']") and "\n" not in message
+    assert "step_size=" in message
+    assert "node_rl.odeint accepts torchdiffeq's options={'step_size': ...} as is" in message
+    if method in ("rk4", "euler", "torchdiffeq:rk4"):
+        assert f"solve(func, y0, t, '{method}', step_size=0.1)" in message
+        # ... which is what the message says: that call solves
+        assert torch.isfinite(node_rl.solve(decay, torch.ones(2), T, method, step_size=0.1)).all()
+    else:
+        assert "is adaptive and takes no step size" in message
+
+
+def test_odeint_takes_torchdiffeqs_step_size_option_as_is():
+    """What the message above promises: odeint's fixed grid from t[0], as torchdiffeq's own."""
+    torchdiffeq = pytest.importorskip("torchdiffeq")
+    t = torch.tensor([0.0, 0.35, 1.0])  # outputs between grid points: interpolated, as torchdiffeq does
+    ys = node_rl.odeint(decay, torch.ones(2), t, method="rk4", options={"step_size": 0.1})
+    torch.testing.assert_close(ys, torchdiffeq.odeint(decay, torch.ones(2), t, method="rk4", options={"step_size": 0.1}))
