@@ -20,10 +20,22 @@ from .episode_record import episode_series
 from .models import BASELINE
 from .records import RunRecord
 
-__all__ = ["episode_series", "rolling_mean", "seed_band", "write", "write_nfe"]
+__all__ = ["episode_series", "figure_of", "rolling_mean", "seed_band", "step_unit", "write", "write_nfe"]
 
 WINDOW = 25
 GRID_POINTS = 200
+
+
+def step_unit(last_step: int) -> tuple[float, str]:
+    """``(divisor, x-axis label)`` for a panel whose runs end at ``last_step``: raw steps below 10,000,
+    thousands below a million, millions from there (a 4,096-step run in millions would read 0.000-0.004)."""
+    if last_step >= 1_000_000:
+        return 1e6, "environment steps (millions)"
+    if last_step >= 10_000:
+        return 1e3, "environment steps (thousands)"
+    return 1.0, "environment steps"
+
+
 def rolling_mean(values: np.ndarray, window: int = WINDOW) -> np.ndarray:
     """Mean of each value and the ``window - 1`` before it (fewer at the start)."""
     cumulative = np.concatenate([[0.0], np.cumsum(values)])
@@ -44,6 +56,15 @@ def seed_band(series: list[tuple[np.ndarray, np.ndarray]]):
 
 
 def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
+    figure = figure_of(records, tag, ylabel)
+    import matplotlib.pyplot as plt  # after figure_of has chosen the Agg back end
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def figure_of(records: list[RunRecord], tag: str, ylabel: str):
+    """The figure ``plot`` saves: one panel per environment, its steps in a unit that suits its runs."""
     import matplotlib
     matplotlib.use("Agg")  # files only: no display needed
     import matplotlib.pyplot as plt
@@ -54,23 +75,22 @@ def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
     figure, axes = plt.subplots(1, len(by_env), figsize=(5 * len(by_env), 3.8), squeeze=False)
     for axis, (env_id, models) in zip(axes[0], by_env.items()):
         several_budgets = len({steps for _, steps in models}) > 1
+        divisor, xlabel = step_unit(max(steps for _, steps in models))
         for (model, steps), runs in models.items():
             band = seed_band([episode_series(r.path, tag) for r in runs])
             if band is None:
                 continue
             grid, mean, low, high = band
             budget = f", {steps:,} steps" if several_budgets else ""
-            line, = axis.plot(grid / 1e6, mean, label=f"{model}{budget} (n={len(runs)})")
-            axis.fill_between(grid / 1e6, low, high, color=line.get_color(), alpha=0.2)
+            line, = axis.plot(grid / divisor, mean, label=f"{model}{budget} (n={len(runs)})")
+            axis.fill_between(grid / divisor, low, high, color=line.get_color(), alpha=0.2)
         axis.set_title(env_id)
-        axis.set_xlabel("environment steps (millions)")
+        axis.set_xlabel(xlabel)
         axis.set_ylabel(ylabel)
         if axis.lines:
             axis.legend(fontsize=8)
     figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return figure
 
 
 def write(records: list[RunRecord], out: Path) -> tuple[Path, Path]:
