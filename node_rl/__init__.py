@@ -7,7 +7,7 @@ layer the RL side (``node_rl.adapters``) builds its policies from; ``node_rl.loa
 gives a trained run's policy for your own control loop.
 """
 
-import importlib
+from .lazy_names import lazy_names
 
 __version__ = "0.1.0"
 
@@ -26,16 +26,5 @@ __all__ = ["LatentODEBlock", "Policy", "SolverError", "load_policy", "odeint", "
            "solve", "__version__"]
 
 
-def __getattr__(name):
-    if name in _PUBLIC:
-        value = getattr(importlib.import_module(_PUBLIC[name], __name__), name)
-    elif name == "solvers":  # ``import node_rl; node_rl.solvers.available()`` worked when the solvers loaded eagerly
-        value = importlib.import_module(".solvers", __name__)
-    else:
-        raise AttributeError(f"module 'node_rl' has no attribute {name!r}")
-    globals()[name] = value  # once loaded, a plain attribute
-    return value
-
-
-def __dir__():
-    return sorted({*globals(), *_PUBLIC})
+# ``import node_rl; node_rl.solvers.available()`` worked when the solvers loaded eagerly.
+__getattr__, __dir__ = lazy_names(__name__, _PUBLIC, globals(), modules=("solvers",))

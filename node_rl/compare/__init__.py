@@ -5,11 +5,16 @@
     python -m node_rl.compare --runs runs/acrobot --out runs/acrobot     # tabulate runs that already exist
 """
 
-from .grid import run_grid, train_grid
-from .plan import GridResult, GridRun, check_grid, plan_grid, run_dir
-from .models import model_settings
-from .records import RunRecord, find_runs, read_run
-from .table import rows
+from ..lazy_names import lazy_names
+
+# The names load on first use (PEP 562): planning a grid imports torch and every solver backend, which
+# tabulating finished runs (compare --runs) does not need.
+_WHERE = {"run_grid": ".grid", "train_grid": ".grid", "GridResult": ".plan", "GridRun": ".plan",
+          "check_grid": ".plan", "plan_grid": ".plan", "run_dir": ".plan", "model_settings": ".models",
+          "RunRecord": ".records", "find_runs": ".records", "read_run": ".records", "rows": ".table"}
 
 __all__ = ["GridResult", "GridRun", "RunRecord", "check_grid", "find_runs", "model_settings", "plan_grid", "read_run",
            "rows", "run_dir", "run_grid", "train_grid"]
+
+
+__getattr__, __dir__ = lazy_names(__name__, _WHERE, globals())

@@ -30,9 +30,6 @@ from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.errors import BadRequest, TrainingStopped
 from . import aggregates, bootstrap_cache, curves, machines, table
 from .duplicates import without_duplicates
-from .grid import train_grid
-from .pools import InlinePool, ProcessPool
-from .ray_pool import check_ray_address, check_ray_installed
 from .records import RunRecord, find_runs, read_run
 from .settings import parse_settings
 from .stats import RESAMPLES, using_resamples
@@ -137,6 +134,7 @@ def check_launch(args) -> None:
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and ok(value)):
             raise BadRequest(f"{_flag(name)} must be a number {allowed}, got {value}")
+    from .ray_pool import check_ray_address, check_ray_installed  # imports the trainer: only for --ray
     check_ray_address(args.ray)
     check_ray_installed()
     if not Path(args.out).is_absolute():
@@ -145,6 +143,7 @@ def check_launch(args) -> None:
 
 
 def make_pool(args, log):
+    from .pools import InlinePool, ProcessPool  # the trainer's imports: only for a grid that trains
     if args.ray is not None:
         from .ray_pool import RayPool
         return RayPool(args.ray, args.cpus_per_run or 1.0, args.gpus_per_run or 0.0, log)
@@ -211,6 +210,7 @@ def _warn(line: str) -> None:
 def train_and_read(args, out: Path, log):
     """Trains the grid's missing runs; the records of the finished ones and the (env, model, seed, reason) of
     the failed ones. None when a stop request ended the grid."""
+    from .grid import train_grid  # plans with the trainer's checks: torch, gymnasium, the solvers
     result = train_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps, not args.no_progress,
                         run_overrides(args), log, lambda: make_pool(args, log), args.retries)
     if result.interrupted:

@@ -10,17 +10,9 @@ under one model name.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-from ..ppo.checks import LOCATION_FIELDS
 from ..ppo.errors import BadRequest
-
-if TYPE_CHECKING:  # records.py reads variant names, which use HOW_IT_RAN: no import at run time
-    from .records import RunRecord
-
-# How a run ran, not what it learned: equal runs may differ here (tracked to W&B or not, under any exp_name).
-HOW_IT_RAN = (*LOCATION_FIELDS, "progress", "checkpoint_every", "torch_threads", "vector", "device", "compile",
-              "track", "wandb_project", "wandb_entity", "exp_name")
+from .records import RunRecord
+from .settings import HOW_IT_RAN
 
 
 def _learning_settings(record: RunRecord) -> dict:

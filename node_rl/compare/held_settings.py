@@ -14,7 +14,7 @@ from pathlib import Path
 from ..ppo.checkpoint import read_json_object
 from ..ppo.config import PPOConfig
 from ..ppo.errors import BadRequest
-from .duplicates import HOW_IT_RAN
+from .settings import HOW_IT_RAN
 
 # Fields that differ between the runs of one grid cell, or change without changing what a run learns.
 NOT_COMPARED = (*HOW_IT_RAN, "seed", "total_timesteps")

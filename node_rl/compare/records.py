@@ -94,7 +94,6 @@ def _evaluation(folder: Path, steps: int) -> dict:
 
     The cache is keyed to the checkpoint it evaluated (its sha256) and the run's step count:
     a run extended or retrained since is evaluated again, and the cache rewritten."""
-    from ..evaluate import evaluate
     from ..ppo.checkpoint import CHECKPOINT, write_json
     cache = folder / "evaluation.json"
     sha256 = checkpoint_sha256(folder / CHECKPOINT)
@@ -105,6 +104,7 @@ def _evaluation(folder: Path, steps: int) -> dict:
     if (cached.get("checkpoint_sha256") == sha256 and cached.get("steps") == steps
             and is_json_number(cached.get("mean_return"))):
         return cached
+    from ..evaluate import evaluate  # torch and gymnasium: only when the cache does not hold the evaluation
     try:
         # compare says in one line which runs came from elsewhere (machines.py), not once a run here
         result = evaluate(str(folder), episodes=EVALUATION_EPISODES, deterministic=True, warn_if_elsewhere=False)

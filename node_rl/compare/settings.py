@@ -16,8 +16,13 @@ import difflib
 import typing
 
 from ..dataclass_cli import base_type, value_parser
-from ..ppo.config import PPOConfig
+from ..ppo.config import LOCATION_FIELDS, PPOConfig
 from ..ppo.errors import BadRequest
+
+# How a run ran, not what it learned: copies of one run may differ here (tracked to W&B or not, under any
+# exp_name), and none of these can make a model variant.
+HOW_IT_RAN = (*LOCATION_FIELDS, "progress", "checkpoint_every", "torch_threads", "vector", "device", "compile",
+              "track", "wandb_project", "wandb_entity", "exp_name")
 
 # Fields a grid sets through its own flags, and the flag (or the reason) to give instead.
 GRID_OWNED = {

@@ -14,9 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..ppo.errors import BadRequest
-from .duplicates import HOW_IT_RAN
 from .models import model_of, model_settings
-from .settings import parse_settings, value_text
+from .settings import HOW_IT_RAN, parse_settings, value_text
 
 MARK = "@"
 _RESERVED = (",", "=", MARK)  # they separate a variant's settings, so no value may hold one

@@ -8,8 +8,7 @@
     >>> summary = train(resumed_config("runs/cp", {"total_timesteps": 100_000}))   # continue it
 """
 
-import importlib
-
+from ..lazy_names import lazy_names
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
 from .errors import BadRequest, TrainingStopped
 
@@ -20,13 +19,4 @@ __all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopp
 _TRAINER = {"train": ".trainer", "resumed_config": ".checks"}
 
 
-def __getattr__(name):
-    if name not in _TRAINER:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_TRAINER[name], __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted({*globals(), *_TRAINER})
+__getattr__, __dir__ = lazy_names(__name__, _TRAINER, globals())

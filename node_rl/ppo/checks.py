@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from .agent import build_agent
-from .config import DEVICES, POLICIES, VECTOR_MODES, PPOConfig
+from .config import DEVICES, LOCATION_FIELDS, POLICIES, VECTOR_MODES, PPOConfig
 from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
@@ -165,8 +165,6 @@ def checked(config: PPOConfig, explicit=None):
     return config, observation_space, action_space
 
 
-# Fields that say where a run lives, not what it is: a moved folder keeps its checkpoint.
-LOCATION_FIELDS = ("run_dir", "resume")
 
 
 def check_checkpoint_fits(config: PPOConfig, state: dict, folder: RunFolder) -> None:

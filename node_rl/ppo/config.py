@@ -19,6 +19,8 @@ from .checkpoint import JSON_TYPES, is_json_int, is_json_number
 from .errors import BadRequest
 
 POLICIES = ("mlp", "node")
+# Fields that say where a run lives, not what it is: a moved folder keeps its checkpoint.
+LOCATION_FIELDS = ("run_dir", "resume")
 VECTOR_MODES = ("sync", "async")
 DEVICES = ("cpu", "cuda", "auto")
 
@@ -51,6 +53,8 @@ PRESETS = {
 # a config.json written before them (results/ and docs/results/ keep such runs) reads with their defaults.
 # Any other missing field is refused.
 ADDED_LOGGING_FIELDS = ("track", "wandb_project", "wandb_entity", "exp_name")
+# A run from before compare's variants (NAME@KEY=VALUE) is its model's own run: variant None.
+ADDED_IDENTITY_FIELDS = ("variant",)
 
 
 @dataclass
@@ -191,9 +195,8 @@ class PPOConfig:
             raise BadRequest(f"{source} holds a JSON {JSON_TYPES.get(type(values), type(values).__name__)}, "
                              "not an object of settings")
         fields = dataclasses.fields(cls)
-        # A run from before compare's variants (NAME@KEY=VALUE) is its model's own run: variant None.
-        values = {"variant": None, **values}
-        values = {**{field.name: field.default for field in fields if field.name in ADDED_LOGGING_FIELDS}, **values}
+        added_later = ADDED_LOGGING_FIELDS + ADDED_IDENTITY_FIELDS
+        values = {**{field.name: field.default for field in fields if field.name in added_later}, **values}
         missing = [field.name for field in fields if field.name not in values]
         if missing:
             raise BadRequest(f"{source} lacks {', '.join(missing)} (not a node-rl run's config, or edited)")
