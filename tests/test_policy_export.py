@@ -142,13 +142,17 @@ def test_observation_shapes_of_the_environment_itself(trained):
 
 
 def test_the_guides_control_loop_runs(trained):
-    """docs/ppo.md's 10-line control loop, on a run trained here."""
+    """docs/ppo.md's control loop, on a run trained here: the block's own set-up (training a 2,048-step run
+    for it to load, so that the block runs as written) is left out, and the loop itself is a dozen lines."""
     from pathlib import Path
     import re
     run_dir, _ = trained
     guide = (Path(__file__).resolve().parents[1] / "docs" / "ppo.md").read_text()
     section = guide.split("## Using a trained policy", 1)[1].split("\n## ", 1)[0]
-    (loop,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    (block,) = re.findall(r"```python\n(.*?)```", section, re.S)
+    set_up = ("train(", "from node_rl.ppo import")
+    loop = "\n".join(line for line in block.splitlines()
+                     if line.strip() and not line.lstrip().startswith("#") and not line.startswith(set_up))
     named = re.search(r'load_policy\("([^"]+)"\)', loop).group(1)
-    assert len(loop.strip().splitlines()) <= 12
+    assert len(loop.splitlines()) <= 12
     exec(compile(loop.replace(named, str(run_dir)), "docs/ppo.md", "exec"), {})
