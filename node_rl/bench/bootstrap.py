@@ -30,7 +30,7 @@ import numpy as np
 
 TASKS = ("acrobot", "lunarlander", "halfcheetah", "ant", "humanoid", "humanoidstandup")
 MODELS = ("ppo", "node-rk4")
-COUNTS = (2_000, 5_000, 20_000, 50_000)
+COUNTS = (2_000, 20_000, 50_000, 100_000, 200_000)
 TARGET_S = 5.0
 
 

@@ -52,9 +52,13 @@ def _interval(resampled_values: np.ndarray) -> np.ndarray:
 
 
 def _trimmed_mean(values: np.ndarray) -> np.ndarray:
-    """rliable's IQM (scipy's trim_mean, 25% cut at each end) over the last axis."""
-    from scipy.stats import trim_mean
-    return trim_mean(values, proportiontocut=0.25, axis=-1)
+    """rliable's IQM over the last axis: scipy's ``trim_mean(values, 0.25)``, which drops ``int(0.25 n)`` values
+    at each end and averages the rest. Written here because importing scipy.stats takes about a second of
+    ``compare --runs``, and a partition around the two cuts is cheaper than scipy's sort."""
+    n = values.shape[-1]
+    low, high = int(0.25 * n), n - int(0.25 * n)
+    kept = np.partition(values, (low, high - 1), axis=-1)[..., low:high] if low else values
+    return kept.mean(axis=-1)
 
 
 def _iqm(s: np.ndarray) -> np.ndarray:  # (..., runs, tasks) -> (...)
@@ -135,7 +139,20 @@ def performance_profile(scores, thresholds, reps: Optional[int] = None) -> tuple
     """The fraction of runs (over all tasks) whose normalized score is above each threshold, and its (2 x k)
     interval (rliable's score distribution)."""
     thresholds = np.asarray(thresholds, np.float64)
-    above = lambda s: (s.reshape(*s.shape[:-2], -1, 1) > thresholds).mean(axis=-2)
+    if np.any(np.diff(thresholds) < 0):
+        raise ValueError("a performance profile's thresholds must be in increasing order")
+    count = thresholds.size
+
+    def above(s):
+        # Counted through each score's rank among the thresholds (one bincount per resample), not by comparing
+        # every score with every threshold: a (resamples x runs x thresholds) array would dominate the time.
+        flat = s.reshape(*s.shape[:-2], -1)
+        ranks = np.where(np.isnan(flat), 0, np.searchsorted(thresholds, flat, side="left"))  # thresholds below
+        rows = int(np.prod(flat.shape[:-1]))
+        offsets = (np.arange(rows) * (count + 1)).reshape(*flat.shape[:-1], 1)
+        per_rank = np.bincount((ranks + offsets).ravel(), minlength=rows * (count + 1))
+        at_least = per_rank.reshape(*flat.shape[:-1], count + 1)[..., ::-1].cumsum(axis=-1)[..., ::-1]
+        return at_least[..., 1:] / flat.shape[-1]  # above threshold k: a rank of k + 1 or more
     return _estimates("profile", (_matrix(scores),), above, reps, key_extra=(thresholds,))
 
 
