@@ -62,7 +62,8 @@ def assert_rliables(got, scores, func):
     values = np.concatenate([np.ravel(s) for s in (scores if isinstance(scores, tuple) else (scores,))])
     tolerance = 0.05 * (values.max() - values.min())
     assert got[0] == pytest.approx(point, rel=1e-12, abs=1e-12)
-    assert got[1] == pytest.approx(low, abs=tolerance) and got[2] == pytest.approx(high, abs=tolerance), (got, low, high)
+    assert got[1] == pytest.approx(low, abs=tolerance), (got, low, high)
+    assert got[2] == pytest.approx(high, abs=tolerance), (got, low, high)
 
 
 IQM = lambda s: np.array([metrics.aggregate_iqm(s)])

@@ -112,7 +112,7 @@ def test_copies_of_a_variant_count_once_and_an_edited_name_is_refused(ablation, 
     copy = tmp_path / "copy"
     shutil.copytree(ablation / "CartPole-v1", copy / "CartPole-v1")
     assert main(["--runs", str(ablation), str(copy), "--out", str(tmp_path / "table"), "--no-eval"]) == 0
-    assert f"is a copy of the run in" in capsys.readouterr().err
+    assert "is a copy of the run in" in capsys.readouterr().err
     config_path = copy / "CartPole-v1" / VARIANT / "seed-1" / "config.json"
     config = json.loads(config_path.read_text())
     config_path.write_text(json.dumps({**config, "variant": "node-rk4@ode_steps=3"}))

@@ -64,7 +64,8 @@ def test_every_training_flag_a_guide_names_exists(guide):
     from node_rl.bench.ppo import parser as ppo_bench_parser
     known = {option for action in ppo_parser()._actions for option in action.option_strings}
     known |= {option for action in compare_parser()._actions for option in action.option_strings}
-    known |= {"--episodes", "--deterministic", "--stochastic", "--video", "--seed", "--device"}  # python -m node_rl.evaluate
+    # python -m node_rl.evaluate
+    known |= {"--episodes", "--deterministic", "--stochastic", "--video", "--seed", "--device"}
     known |= {option for action in ppo_bench_parser()._actions for option in action.option_strings}
     known |= {"--help", "--index-url", "--extra-index-url", "--upgrade", "--quiet", "--no-deps"}  # pip
     known |= {"--logdir"}  # tensorboard

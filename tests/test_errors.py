@@ -180,4 +180,5 @@ def test_odeint_takes_torchdiffeqs_step_size_option_as_is():
     torchdiffeq = pytest.importorskip("torchdiffeq")
     t = torch.tensor([0.0, 0.35, 1.0])  # outputs between grid points: interpolated, as torchdiffeq does
     ys = node_rl.odeint(decay, torch.ones(2), t, method="rk4", options={"step_size": 0.1})
-    torch.testing.assert_close(ys, torchdiffeq.odeint(decay, torch.ones(2), t, method="rk4", options={"step_size": 0.1}))
+    theirs = torchdiffeq.odeint(decay, torch.ones(2), t, method="rk4", options={"step_size": 0.1})
+    torch.testing.assert_close(ys, theirs)
