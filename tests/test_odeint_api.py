@@ -161,3 +161,23 @@ def test_adjoint_and_event_go_through_torchdiffeq():
     assert abs(event_t.item() - math.log(2.0)) < 1e-4
     (grad,) = torch.autograd.grad(event_t, y0)
     assert abs(float(grad) - 0.5) < 1e-3
+
+
+def test_the_name_torchdiffeq_may_be_bound_to_node_rl_before_its_names_load():
+    """The drop-in switch as torchdiffeq's own suite makes it: ``sys.modules["torchdiffeq"] = node_rl`` right
+    after ``import node_rl``, which loads odeint and the solvers only on first use. The calls handed to
+    torchdiffeq itself (adjoints, events, other methods) must reach torchdiffeq, not node_rl again."""
+    import subprocess
+    import sys
+    script = (
+        "import sys, torch, node_rl, torchdiffeq\n"
+        "sys.modules['torchdiffeq'] = node_rl\n"
+        "import torchdiffeq as td\n"
+        "f = lambda t, y: -y\n"
+        "y0, t = torch.ones(2), torch.tensor([0.0, 1.0])\n"
+        "ys = [td.odeint(f, y0, t, method='dopri8'), td.odeint(f, y0, t, method='euler', options={'step_size': 0.5}),\n"
+        "      node_rl.solve(f, y0, t, 'torchdiffeq:dopri5')]\n"
+        "print(max(abs(y[-1, 0].item() - 0.36787944) for y in ys[::2]))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert float(done.stdout) < 1e-6  # exp(-1), by torchdiffeq's dopri8 and torchdiffeq:dopri5

@@ -20,10 +20,10 @@ failures as SolverErrors).
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import replace
 
 import torch
-import torchdiffeq
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
 
 from ..errors import SolverError
@@ -36,6 +36,11 @@ from .torchdiffeq_observer import (MAX_NON_FINITE_EVALUATIONS, _BudgetExhausted,
 from .torchdiffeq_options import (_ADAMS_OPTIONS, _ADAPTIVE_OPTIONS, _EXPLICIT_ADAMS_OPTIONS, _FIXED_OPTIONS,
                                   _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, _check_options, _kind,
                                   _torchdiffeq_kwargs)
+
+# torchdiffeq's functions from its own _impl package, not through the name "torchdiffeq": a program may
+# have bound that name to node_rl (the drop-in switch; torchdiffeq's own suite runs against us that way),
+# and this module can be imported after it did (node_rl loads its names on first use).
+torchdiffeq = importlib.import_module("torchdiffeq._impl")
 
 # Plain names that mean the torchdiffeq implementation. dopri5 and bosh3 are in-house
 # (explicit/adaptive_methods), with torchdiffeq's under their torchdiffeq: names.

@@ -12,9 +12,14 @@ exactly. ``node_rl.solve`` is the library's own API and is unaffected.
 
 from __future__ import annotations
 
-import torchdiffeq
+import importlib
 
 from . import adaptive, grid
+
+# torchdiffeq's functions from its own _impl package, not through the name "torchdiffeq": a program may
+# have bound that name to node_rl (the drop-in switch; torchdiffeq's own suite runs against us that way),
+# and this module can be imported after it did (node_rl loads its names on first use).
+torchdiffeq = importlib.import_module("torchdiffeq._impl")
 
 
 def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
