@@ -20,7 +20,6 @@ failures as SolverErrors).
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import replace
 
 import torch
@@ -30,6 +29,7 @@ from ..errors import SolverError
 from ..registry import Method, MethodInfo, SolveConfig
 from ..stats import SolveStats
 from ..validation import check_adjoint_tolerance, check_outputs_finite, gradient_needed, refuse_dtypes
+from .real_torchdiffeq import real_torchdiffeq
 from .torchdiffeq_errors import STIFF_HINT, raise_translated, raised_inside, with_translated_backward
 from .torchdiffeq_observer import (MAX_NON_FINITE_EVALUATIONS, _BudgetExhausted, _NonFiniteAgain, _ObservedAdaptive,
                                    _ObservedFixedGrid, _ObservedFunc)
@@ -37,25 +37,24 @@ from .torchdiffeq_options import (_ADAMS_OPTIONS, _ADAPTIVE_OPTIONS, _EXPLICIT_A
                                   _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, _check_options, _kind,
                                   _torchdiffeq_kwargs)
 
-# torchdiffeq's functions from its own _impl package, not through the name "torchdiffeq": a program may
-# have bound that name to node_rl (the drop-in switch; torchdiffeq's own suite runs against us that way),
-# and this module can be imported after it did (node_rl loads its names on first use).
-torchdiffeq = importlib.import_module("torchdiffeq._impl")
-
 # Plain names that mean the torchdiffeq implementation. dopri5 and bosh3 are in-house
 # (explicit/adaptive_methods), with torchdiffeq's under their torchdiffeq: names.
 PLAIN_NAMES = ("dopri8", "fehlberg2", "adaptive_heun")
 
 
-def _run(odeint, func, y0, t, config: SolveConfig, kind: str, **extra):
+def _run(adjoint: bool, func, y0, t, config: SolveConfig, kind: str, **extra):
+    """torchdiffeq's odeint (or, with ``adjoint``, odeint_adjoint) on ``func``, observed and with its errors
+    translated."""
+    torchdiffeq = real_torchdiffeq()
+    odeint = torchdiffeq.odeint_adjoint if adjoint else torchdiffeq.odeint
     observer_class = {"adaptive": _ObservedAdaptive, "fixed": _ObservedFixedGrid}.get(kind, _ObservedFunc)
     start, end = float(t.detach()[0]), float(t.detach()[-1])
     max_nfe = config.options.get("max_nfe", DEFAULT_MAX_NFE) if kind == "scipy" else None
     observer = observer_class(func, config.method, 1.0 if end > start else -1.0, start, max_nfe,
-                              attach=odeint is torchdiffeq.odeint_adjoint)
+                              attach=adjoint)
     kwargs = dict(_torchdiffeq_kwargs(config, kind), **extra)
     try:
-        if odeint is torchdiffeq.odeint_adjoint:
+        if adjoint:
             ys = with_translated_backward(lambda y0, t: odeint(observer, y0, t, **kwargs), y0, t,
                                           extra["adjoint_params"], config.method, observer)
         else:
@@ -127,7 +126,7 @@ def _make_method(name: str, solver_class) -> Method:
         if kind == "scipy" and gradient_needed(func, t[0], y0, config.method):
             raise ValueError(f"{config.method} solves through numpy, so adjoint=None would return no gradient; "
                              "use adjoint='backsolve'")
-        return _run(torchdiffeq.odeint, func, y0, t, config, kind)
+        return _run(False, func, y0, t, config, kind)
 
     def backsolve(func, y0, t, config, adjoint_params):
         check(func, y0, config)
@@ -136,7 +135,7 @@ def _make_method(name: str, solver_class) -> Method:
         if y0.is_complex() and any(not p.is_complex() for p in adjoint_params):
             raise TypeError(f"{config.method}: torchdiffeq's odeint_adjoint cannot differentiate real parameters "
                             "of a complex state; use adjoint=None or adjoint='checkpoint'")
-        return _run(torchdiffeq.odeint_adjoint, func, y0, t, config, kind, adjoint_params=adjoint_params)
+        return _run(True, func, y0, t, config, kind, adjoint_params=adjoint_params)
 
     # torchdiffeq's scipy wrapper goes through numpy: only its adjoint gives gradients, and a
     # plain solve is refused where a gradient is visibly wanted (see integrate).

@@ -12,14 +12,9 @@ exactly. ``node_rl.solve`` is the library's own API and is unaffected.
 
 from __future__ import annotations
 
-import importlib
 
+from ..backends.real_torchdiffeq import real_torchdiffeq
 from . import adaptive, grid
-
-# torchdiffeq's functions from its own _impl package, not through the name "torchdiffeq": a program may
-# have bound that name to node_rl (the drop-in switch; torchdiffeq's own suite runs against us that way),
-# and this module can be imported after it did (node_rl loads its names on first use).
-torchdiffeq = importlib.import_module("torchdiffeq._impl")
 
 
 def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
@@ -37,7 +32,8 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
     adaptive_request = adaptive.plan(func, y0, t, rtol, atol, method, options, event_fn)
     if adaptive_request is not None:
         return adaptive.integrate(adaptive_request)
-    return torchdiffeq.odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn)
+    return real_torchdiffeq().odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options,
+                                     event_fn=event_fn)
 
 
 def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None,
@@ -50,7 +46,7 @@ def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=No
                                    adjoint_method, adjoint_options, adjoint_params)
     if served is not None:
         return adaptive.integrate_adjoint(*served)
-    return torchdiffeq.odeint_adjoint(
+    return real_torchdiffeq().odeint_adjoint(
         func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn,
         adjoint_rtol=adjoint_rtol, adjoint_atol=adjoint_atol, adjoint_method=adjoint_method,
         adjoint_options=adjoint_options, adjoint_params=adjoint_params)
@@ -60,5 +56,5 @@ def odeint_event(func, y0, t0, *, event_fn, reverse_time=False, odeint_interface
     """``torchdiffeq.odeint_event``: solves from ``t0`` until ``event_fn(t, y)`` crosses zero and
     returns ``(event_t, solution)``, with gradients through the event time (implicit function
     theorem). ``odeint_interface`` is ``odeint`` or ``odeint_adjoint``."""
-    return torchdiffeq.odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
+    return real_torchdiffeq().odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
                                     odeint_interface=odeint_interface, **kwargs)
