@@ -83,4 +83,4 @@ def test_the_grids_new_runs_get_compile_only_from_the_flag(tmp_path):
 def test_compare_runs_refuses_compile_as_a_grid_flag(tmp_path, capsys):
     assert main(["--runs", str(tmp_path), "--compile", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "--compile set up a grid to train, but --runs only tabulates finished runs" in err, err
+    assert "--compile sets up a grid to train, but --runs only tabulates finished runs" in err, err

@@ -287,17 +287,17 @@ def test_solver_settings_of_the_second_model_are_checked_before_the_first_trains
 
 
 @pytest.mark.parametrize("flags, named", [
-    (["--seeds", "1", "2"], "--seeds"),
-    (["--env-id", "CartPole-v1", "--total-timesteps", "64"], "--env-id, --total-timesteps"),
-    (["--models", "ppo"], "--models"),
-    (["--no-progress"], "--no-progress"),
+    (["--seeds", "1", "2"], "--seeds sets up"),
+    (["--env-id", "CartPole-v1", "--total-timesteps", "64"], "--env-id, --total-timesteps set up"),
+    (["--models", "ppo"], "--models sets up"),
+    (["--no-progress"], "--no-progress sets up"),
 ])
 def test_compare_runs_refuses_grid_flags_it_would_ignore(tmp_path, capsys, flags, named):
     """Issue 10, item 5: --runs trains nothing, so a grid flag with it would be silently ignored."""
     fake_run(tmp_path / "runs" / "a")
     assert main(["--runs", str(tmp_path / "runs"), "--no-eval", "--out", str(tmp_path / "out"), *flags]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(err) == 1 and f"{named} set up a grid to train, but --runs only tabulates finished runs" in err[0], err
+    assert len(err) == 1 and f"{named} a grid to train, but --runs only tabulates finished runs" in err[0], err
     assert not (tmp_path / "out").exists()
 
 
@@ -317,3 +317,16 @@ def test_the_grid_refuses_an_out_under_a_file_before_training(tmp_path, capsys):
                  "--out", str(blocker / "grid")]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and f"{blocker} is a file, not a folder" in err[0], err  # nothing started training
+
+
+@pytest.mark.parametrize("flags, said", [
+    (["--cpus-per-run", "2"], "--cpus-per-run only applies to Ray tasks: add --ray ADDRESS, or drop it"),
+    (["--cpus-per-run", "2", "--gpus-per-run", "1"],
+     "--cpus-per-run, --gpus-per-run only apply to Ray tasks: add --ray ADDRESS, or drop them"),
+])
+def test_compare_refuses_ray_sizes_without_ray(tmp_path, capsys, flags, said):
+    """A run's Ray resources mean nothing to a grid trained on this machine: refused, in a sentence that agrees."""
+    assert main(["--models", "ppo", "--seeds", "1", "--out", str(tmp_path / "out"), *flags]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and said in err[0], err
+    assert not (tmp_path / "out").exists()

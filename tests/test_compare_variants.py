@@ -72,7 +72,7 @@ def test_grid_settings_are_checked_up_front_with_each_cell_named(tmp_path):
 
 def test_set_is_refused_with_runs_and_for_fields_the_grid_owns(tmp_path, capsys):
     assert main(["--runs", str(tmp_path), "--set", "hidden=8"]) == 2
-    assert "--set set up a grid to train, but --runs only tabulates" in capsys.readouterr().err
+    assert "--set sets up a grid to train, but --runs only tabulates" in capsys.readouterr().err
     assert main([*GRID, "--models", "ppo", "--set", "torch_threads=2", "--out", str(tmp_path)]) == 2
     assert "--set: torch_threads is the grid's to set: use --torch-threads" in capsys.readouterr().err
 

@@ -28,6 +28,7 @@ from ..dataclass_cli import OneLineErrorParser, write_error
 from ..ppo import provenance
 from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.errors import BadRequest, TrainingStopped
+from ..ppo.wording import flag, it_or_them, listed, only_apply
 from . import aggregates, bootstrap_cache, curves, machines, table
 from .duplicates import without_duplicates
 from .records import RunRecord, find_runs, read_run
@@ -101,16 +102,11 @@ def grid_settings(args) -> None:
     """Fills in the grid's defaults; with --runs, which trains nothing, a grid flag given is refused."""
     given = [name for name in GRID_DEFAULTS if getattr(args, name) not in (None, False)]
     if args.runs and given:
-        flags = ", ".join("--" + name.replace("_", "-") for name in given)
-        raise BadRequest(f"{flags} set up a grid to train, but --runs only tabulates finished runs: drop "
-                         f"{'them' if len(given) > 1 else 'it'}, or drop --runs")
+        raise BadRequest(f"{listed(map(flag, given), 'sets up', 'set up')} a grid to train, but --runs only "
+                         f"tabulates finished runs: drop {it_or_them(given)}, or drop --runs")
     for name, default in GRID_DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
 
 
 def check_launch(args) -> None:
@@ -119,12 +115,11 @@ def check_launch(args) -> None:
                         ("bootstrap_resamples", 1)):
         value = getattr(args, name)
         if value is not None and value < least:
-            raise BadRequest(f"{_flag(name)} must be at least {least}, got {value}")
+            raise BadRequest(f"{flag(name)} must be at least {least}, got {value}")
     if args.ray is None:
-        given = [_flag(name) for name in RAY_ONLY if getattr(args, name) is not None]
+        given = [flag(name) for name in RAY_ONLY if getattr(args, name) is not None]
         if given:
-            raise BadRequest(f"{', '.join(given)} only {'applies' if len(given) == 1 else 'apply'} to Ray tasks: "
-                             f"add --ray ADDRESS, or drop {'it' if len(given) == 1 else 'them'}")
+            raise BadRequest(f"{only_apply(given)} to Ray tasks: add --ray ADDRESS, or drop {it_or_them(given)}")
         return
     if args.jobs != 1:
         raise BadRequest("--jobs is for this machine; with --ray, the cluster trains as many runs at once as it "
@@ -133,7 +128,7 @@ def check_launch(args) -> None:
                               ("gpus_per_run", lambda v: v >= 0, "0 or more")):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and ok(value)):
-            raise BadRequest(f"{_flag(name)} must be a number {allowed}, got {value}")
+            raise BadRequest(f"{flag(name)} must be a number {allowed}, got {value}")
     from .ray_pool import check_ray_address, check_ray_installed  # imports the trainer: only for --ray
     check_ray_address(args.ray)
     check_ray_installed()

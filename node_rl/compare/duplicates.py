@@ -12,11 +12,7 @@ from __future__ import annotations
 
 from ..ppo.errors import BadRequest
 from .records import RunRecord
-from .settings import HOW_IT_RAN
-
-
-def _learning_settings(record: RunRecord) -> dict:
-    return {name: value for name, value in record.settings.items() if name not in HOW_IT_RAN}
+from .settings import learning_settings
 
 
 def without_duplicates(records: list[RunRecord], warn) -> list[RunRecord]:
@@ -31,7 +27,7 @@ def without_duplicates(records: list[RunRecord], warn) -> list[RunRecord]:
             kept[key] = record
             result.append(record)
             continue
-        ours, theirs = _learning_settings(first), _learning_settings(record)
+        ours, theirs = learning_settings(first.settings), learning_settings(record.settings)
         if ours != theirs:
             differing = sorted(name for name in ours.keys() | theirs.keys() if ours.get(name) != theirs.get(name))
             shown = ", ".join(f"{name} {ours.get(name)!r} / {theirs.get(name)!r}" for name in differing)

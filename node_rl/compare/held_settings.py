@@ -14,10 +14,10 @@ from pathlib import Path
 from ..ppo.checkpoint import read_json_object
 from ..ppo.config import PPOConfig
 from ..ppo.errors import BadRequest
-from .settings import HOW_IT_RAN
+from .settings import learning_settings
 
-# Fields that differ between the runs of one grid cell, or change without changing what a run learns.
-NOT_COMPARED = (*HOW_IT_RAN, "seed", "total_timesteps")
+# Fields that differ between the runs of one grid cell (how they ran differs too: learning_settings).
+PER_RUN = ("seed", "total_timesteps")
 
 
 def check_held_settings(folder: Path, wanted: PPOConfig) -> None:
@@ -33,8 +33,8 @@ def check_held_settings(folder: Path, wanted: PPOConfig) -> None:
     except BadRequest:
         return
     asked = dataclasses.asdict(wanted)
-    differing = [name for name, value in asked.items()
-                 if name not in NOT_COMPARED and name in saved and saved[name] != value]
+    differing = [name for name, value in learning_settings(asked).items()
+                 if name not in PER_RUN and name in saved and saved[name] != value]
     if differing:
         held = ", ".join(f"{name}={saved[name]!r}" for name in differing)
         now = ", ".join(f"{name}={asked[name]!r}" for name in differing)

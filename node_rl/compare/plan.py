@@ -28,6 +28,7 @@ from ..ppo.checks import checked
 from ..ppo.envs import check_env_id
 from ..ppo.checks import NODE_ONLY
 from ..ppo.status import RunStatus
+from ..ppo.wording import only_apply
 from .held_settings import check_held_settings
 from .models import BASELINE, folder_name
 from .records import read_summary
@@ -89,7 +90,7 @@ def _check_node_settings_apply(models, overrides: dict) -> None:
     """A NODE setting given to the whole grid must reach a model: with only ppo it would be ignored."""
     node_settings = [name for name in overrides if name in NODE_ONLY]
     if node_settings and all(parse_model(model).base == BASELINE for model in models):
-        raise BadRequest(f"--set {', '.join(node_settings)} only {'applies' if len(node_settings) == 1 else 'apply'} "
+        raise BadRequest(f"--set {only_apply(node_settings)} "
                          "to NODE models (node-<solver>), and the grid has none")
 
 

@@ -24,6 +24,11 @@ from ..ppo.errors import BadRequest
 HOW_IT_RAN = (*LOCATION_FIELDS, "progress", "checkpoint_every", "torch_threads", "vector", "device", "compile",
               "track", "wandb_project", "wandb_entity", "exp_name")
 
+
+def learning_settings(settings: dict) -> dict:
+    """A run's settings (config.json, or a config as a dict) less how it ran: what it learned with."""
+    return {name: value for name, value in settings.items() if name not in HOW_IT_RAN}
+
 # Fields a grid sets through its own flags, and the flag (or the reason) to give instead.
 GRID_OWNED = {
     "env_id": "--env-id", "seed": "--seeds", "total_timesteps": "--total-timesteps",

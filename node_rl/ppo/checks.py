@@ -19,6 +19,7 @@ from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
 from .tracking import check_tracking
+from .wording import flag, it_or_them, only_apply
 
 # What may differ from the saved config when a run is resumed: how it runs, and how long.
 RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads",
@@ -92,15 +93,6 @@ def _check_batch(config: PPOConfig) -> None:
                          f"({config.batch_size} = num_envs x num_steps)")
 
 
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def _flags_apply(names) -> str:
-    """``--rtol only applies`` for one flag, ``--rtol, --atol only apply`` for several."""
-    return f"{', '.join(map(_flag, names))} only {'applies' if len(names) == 1 else 'apply'}"
-
-
 def explicit_settings(config: PPOConfig) -> set:
     """The fields set to something other than their default (what a Python caller chose)."""
     return {field.name for field in dataclasses.fields(PPOConfig)
@@ -113,19 +105,19 @@ def check_nothing_ignored(config: PPOConfig, explicit) -> None:
     if config.policy == "mlp":
         ignored = [name for name in NODE_ONLY if name in explicit]
         if ignored:
-            them = "it" if len(ignored) == 1 else "them"
-            raise BadRequest(f"{_flags_apply(ignored)} to --policy node (the neural-ODE torso); "
+            them = it_or_them(ignored)
+            raise BadRequest(f"{only_apply(map(flag, ignored))} to --policy node (the neural-ODE torso); "
                              f"--policy mlp would ignore {them}: drop {them} or use --policy node")
         return
     solver = _solver_info(config.solver)
     if not (solver.adaptive or solver.implicit):
         ignored = [name for name in TOLERANCES if name in explicit]
         if ignored:
-            raise BadRequest(f"{_flags_apply(ignored)} to adaptive or implicit solvers; "
+            raise BadRequest(f"{only_apply(map(flag, ignored))} to adaptive or implicit solvers; "
                              f"{config.solver} takes fixed steps (set --ode-steps instead)")
     for clip, switch in CLIP_NEEDS.items():
         if clip in explicit and not getattr(config, switch):
-            raise BadRequest(f"{_flag(clip)} only applies with {_flag(switch)}, which is off for this run")
+            raise BadRequest(f"{flag(clip)} only applies with {flag(switch)}, which is off for this run")
 
 
 def resolve_device(name: str) -> torch.device:

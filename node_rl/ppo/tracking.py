@@ -18,6 +18,7 @@ from pathlib import Path
 from .config import PPOConfig
 from .errors import BadRequest
 from .status import RunStatus
+from .wording import flag, it_or_them, only_apply
 
 INSTALL = "pip install 'node-rl[wandb]'"
 # The settings that only a tracked run reads (exp_name also names the default run folder).
@@ -51,10 +52,8 @@ def check_tracking(config: PPOConfig, explicit) -> None:
         if config.exp_name is not None and config.run_dir is not None and "exp_name" in explicit:
             ignored.append("exp_name")  # it names neither the folder (--run-dir does) nor a W&B run
         if ignored and not config.resume:  # a resume without --track may stop tracking a tracked run
-            flags = ", ".join("--" + name.replace("_", "-") for name in ignored)
-            verb, them = ("applies", "it") if len(ignored) == 1 else ("apply", "them")
-            raise BadRequest(f"{flags} only {verb} with --track (logging to Weights & Biases), which is off; "
-                             f"add --track or drop {them}")
+            raise BadRequest(f"{only_apply(map(flag, ignored))} with --track (logging to Weights & Biases), "
+                             f"which is off; add --track or drop {it_or_them(ignored)}")
         return
     _check_name("--wandb-project", config.wandb_project)
     if config.wandb_entity is not None:

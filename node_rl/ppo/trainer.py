@@ -57,7 +57,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
             config, observation_space, action_space = checked(config, explicit)
             check_budget_covers(config, state)
             if is_finished(config, state):
-                sys.stderr.write(nothing_to_train_notice(folder.path, config, state) + "\n")
+                _say(nothing_to_train_notice(folder.path, config, state))
                 saved = _summary_of(folder, state)
                 if saved is not None:  # before the session: no provenance segment, no empty events file
                     return saved
@@ -76,6 +76,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
 
 
 def _say(notice: Optional[str]) -> None:
+    """A budget notice on stderr, where the progress line and the refusals go; None says nothing."""
     if notice is not None:
         sys.stderr.write(notice + "\n")
 
