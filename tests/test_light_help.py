@@ -1,5 +1,6 @@
-"""``python -m node_rl.ppo --help`` and ``import node_rl`` load no torch, gymnasium or TensorBoard (seconds
-of imports that printing the flags does not need), while every public name still imports. Each check runs
+"""``python -m node_rl.ppo --help``, ``python -m node_rl.compare --help`` and ``import node_rl`` load no
+torch, gymnasium or TensorBoard (seconds of imports that printing the flags does not need), while every
+public name still imports. Each check runs
 in a fresh interpreter: this one has imported everything long ago."""
 
 import subprocess
@@ -31,6 +32,16 @@ def test_ppo_help_prints_every_flag_without_importing_torch():
     imported = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time")}
     assert "node_rl.ppo.config" in imported  # the import log is read right
     assert not imported & {"torch", "gymnasium", "tensorboard"}, sorted(imported & set(HEAVY))
+
+
+def test_compare_help_prints_every_flag_without_importing_torch():
+    """compare's modules read run records (provenance among them), which needs no torch until a run is read."""
+    done = run_python("-X", "importtime", "-m", "node_rl.compare", "--help")
+    assert "--runs" in done.stdout and "--set" in done.stdout
+    imported = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time")}
+    assert "node_rl.ppo.provenance" in imported  # the import log is read right
+    # gymnasium stays (compare checks env ids up front, from its registry; about 0.1 s); torch is seconds
+    assert not imported & {"torch", "tensorboard", "node_rl.solvers"}, sorted(imported & set(HEAVY))
 
 
 def test_every_public_name_still_imports():

@@ -22,12 +22,13 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
-from typing import Optional
-
-import torch
+from typing import TYPE_CHECKING, Optional
 
 from .checkpoint import read_json_object, write_json
 from .errors import BadRequest
+
+if TYPE_CHECKING:
+    import torch
 
 PROVENANCE_FILE = "provenance.json"
 FORMAT = 1
@@ -66,7 +67,15 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def _torch():
+    """torch, imported when this machine is asked about: reading and comparing records needs none of it, and
+    ``compare``'s modules import this one, so its ``--help`` would wait seconds for torch."""
+    import torch
+    return torch
+
+
 def _device_name(device: torch.device) -> str:
+    torch = _torch()
     if device.type == "cuda":
         index = device.index if device.index is not None else torch.cuda.current_device()
         return f"cuda {torch.cuda.get_device_name(index)}"
@@ -96,6 +105,7 @@ def code_commit() -> Optional[str]:
 
 def this_machine(device: Optional[torch.device] = None) -> dict:
     """This process's record: versions, build, CPU, threads, OS and ``device`` (default: the CPU)."""
+    torch = _torch()
     return {**_installed(), "torch_threads": torch.get_num_threads(),
             "device": _device_name(device if device is not None else torch.device("cpu"))}
 
@@ -104,6 +114,7 @@ def this_machine(device: Optional[torch.device] = None) -> dict:
 def _installed() -> dict:
     """What cannot change while the process runs (read once: git and the metadata take milliseconds, and
     ``compare --runs`` asks for every run)."""
+    torch = _torch()
     return {
         "python": platform.python_version(),
         "torch": torch.__version__,
