@@ -2,7 +2,8 @@
 
 Scores are matrices of runs x tasks, as rliable takes them; a task here is one environment at
 one budget. Every interval is rliable's stratified bootstrap (runs resampled within each task),
-95%, percentile method, and every point estimate is rliable's own metric on the scores.
+95%, percentile method, and every point estimate is rliable's metric by its definition (computed
+here, and checked against rliable's own code by the tests; rliable itself is a test dependency only).
 
 The bootstrap is computed here, vectorized over the resamples, rather than by rliable's
 ``get_interval_estimates``: that calls the metric once per resample in Python (through arch), which
