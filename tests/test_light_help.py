@@ -26,19 +26,24 @@ def test_building_the_ppo_command_line_imports_nothing_heavy():
     assert loaded_after("import node_rl, node_rl.ppo; node_rl.ppo.PPOConfig(); node_rl.__version__") == []
 
 
-def test_ppo_help_prints_every_flag_without_importing_torch():
-    done = run_python("-X", "importtime", "-m", "node_rl.ppo", "--help")
-    assert "--total-timesteps" in done.stdout and "--track" in done.stdout
+def help_and_imports(module: str) -> tuple[str, set]:
+    """``python -m MODULE --help``'s output, and the modules it imported (from ``-X importtime``'s log)."""
+    done = run_python("-X", "importtime", "-m", module, "--help")
     imported = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time")}
+    return done.stdout, imported
+
+
+def test_ppo_help_prints_every_flag_without_importing_torch():
+    shown, imported = help_and_imports("node_rl.ppo")
+    assert "--total-timesteps" in shown and "--track" in shown
     assert "node_rl.ppo.config" in imported  # the import log is read right
     assert not imported & {"torch", "gymnasium", "tensorboard"}, sorted(imported & set(HEAVY))
 
 
 def test_compare_help_prints_every_flag_without_importing_torch():
     """compare's modules read run records (provenance among them), which needs no torch until a run is read."""
-    done = run_python("-X", "importtime", "-m", "node_rl.compare", "--help")
-    assert "--runs" in done.stdout and "--set" in done.stdout
-    imported = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time")}
+    shown, imported = help_and_imports("node_rl.compare")
+    assert "--runs" in shown and "--set" in shown
     assert "node_rl.ppo.provenance" in imported  # the import log is read right
     # gymnasium stays (compare checks env ids up front, from its registry; about 0.1 s); torch is seconds
     assert not imported & {"torch", "tensorboard", "node_rl.solvers"}, sorted(imported & set(HEAVY))
