@@ -29,7 +29,7 @@ def _controls(name, dtype):
             return dict(rtol=1e-7, atol=1e-8), 5e-4
         # Low orders pay many steps for tight tolerances; their global error is checked looser. At rtol 1e-8
         # the second-order pairs take 23,000 steps on linear_expm (adaptive_heun, 15 s a solve); at 1e-7,
-        # 7,000, with errors up to 2.4e-5 (fehlberg2) and 1.3e-7 (adaptive_heun).
+        # 7,000, with errors up to 2.4e-5 (fehlberg2) and 8.1e-7 (adaptive_heun).
         if record.order and record.order <= 2:
             return dict(rtol=1e-7, atol=1e-9), 1e-4
         if record.order == 3:
