@@ -330,3 +330,11 @@ def test_compare_refuses_ray_sizes_without_ray(tmp_path, capsys, flags, said):
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and said in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_grid_progress_counts_the_steps_each_run_trains_not_the_budget_asked(tmp_path):
+    """80 steps at 32 a batch train 64 (two updates): the overall line counts 64 per run, and reaches its total."""
+    _, lines = tiny_grid(tmp_path / "grid", 80, seeds=(1, 2))
+    overall = [line for line in lines if line.startswith("grid: ")]
+    assert overall and all("/128 steps" in line for line in overall), overall
+    assert "2/2 runs done" in overall[-1] and "| 128/128 steps |" in overall[-1], overall

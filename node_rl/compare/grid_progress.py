@@ -80,7 +80,7 @@ class GridProgress:
         self.running.discard(run)
         if outcome.status is Ended.FINISHED:
             self.done.add(run)
-            self.steps[run], self.sps[run] = run.budget, _summary_numbers(run.folder)[1]
+            self.steps[run], self.sps[run] = run.steps_to_train, _summary_numbers(run.folder)[1]
             shown = "-" if outcome.final_return is None else f"{outcome.final_return:.2f}"
             self.event(run, f"finished, return {shown}")
         elif outcome.status is Ended.FAILED:
@@ -112,15 +112,15 @@ class GridProgress:
             return math.inf
         per_run = sum(known) / len(known)
         at_once = min(self.parallel or max(len(self.running), 1), len(left))
-        steps_left = sum(max(run.budget - self.steps[run], 0) for run in left)
+        steps_left = sum(max(run.steps_to_train - self.steps[run], 0) for run in left)
         return steps_left / (per_run * at_once)
 
     def line(self) -> str:
         total = len(self.runs)
         failed = f" ({len(self.failed)} failed)" if self.failed else ""
         waiting = total - len(self.done) - len(self.running)
-        steps = sum(min(self.steps[run], run.budget) for run in self.runs)
-        budget = sum(run.budget for run in self.runs)
+        steps = sum(min(self.steps[run], run.steps_to_train) for run in self.runs)
+        budget = sum(run.steps_to_train for run in self.runs)
         return (f"grid: {len(self.done)}/{total} runs done{failed}, {len(self.running)} running, {waiting} waiting "
                 f"| {steps:,}/{budget:,} steps | ETA {clock_time(self.eta_s())}")
 
