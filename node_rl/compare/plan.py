@@ -49,7 +49,7 @@ class GridRun:
     config: PPOConfig  # run_dir is the run's folder
     budget: int  # the steps it trains to (resolved: --total-timesteps, else the paper's or the preset's)
     budget_given: bool  # --total-timesteps was given
-    steps_to_train: int  # the budget in whole updates, what the trainer trains (15,000,000 is 14,999,552 at 2,048)
+    steps_to_train: int  # the resolved config's: the budget in whole updates, what the trainer trains
     overrides: dict  # the run's settings beyond env and seed: the model's, the grid's --set and launch flags
 
     @property
@@ -139,7 +139,7 @@ def plan_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] 
                     _new_run(env_id, model, seed, run_dir(out, env_id, model, seed), total_timesteps, progress,
                              overrides),
                     resolved[env_id, model].total_timesteps, total_timesteps is not None,
-                    resolved[env_id, model].num_iterations * resolved[env_id, model].batch_size,
+                    resolved[env_id, model].steps_to_train,
                     run_settings(model, overrides))
             for env_id in env_ids for model in models for seed in seeds]
     for run in runs:

@@ -19,7 +19,7 @@ def rounding_notice(config: PPOConfig) -> Optional[str]:
     updates = config.num_iterations
     return (f"--total-timesteps {config.total_timesteps:,} is not a whole number of {config.batch_size:,}-step "
             f"updates ({_plural(config.num_envs, 'env')} x {_plural(config.num_steps, 'step')}): training "
-            f"{updates * config.batch_size:,} steps ({_plural(updates, 'update')})")
+            f"{config.steps_to_train:,} steps ({_plural(updates, 'update')})")
 
 
 def is_finished(config: PPOConfig, state: dict) -> bool:

@@ -217,6 +217,11 @@ class PPOConfig:
     def num_iterations(self) -> int:
         return self.total_timesteps // self.batch_size
 
+    @property
+    def steps_to_train(self) -> int:
+        """The budget in whole updates, the steps training takes: 15,000,000 is 14,999,552 at 2,048 a batch."""
+        return self.num_iterations * self.batch_size
+
 
 def _check_saved_type(name: str, value, annotation, source: str) -> None:
     kind, optional = base_type(annotation)

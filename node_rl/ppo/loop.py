@@ -49,7 +49,7 @@ def iteration(session: TrainingSession) -> None:
 def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -> dict:
     """Trains to the budget, or until a stop request; returns the summary."""
     config = session.config
-    progress = Progress(config.num_iterations * config.batch_size, config.progress)
+    progress = Progress(config.steps_to_train, config.progress)
     try:
         with StopRequests() as stop:
             while session.iteration < config.num_iterations:

@@ -12,7 +12,6 @@ exactly. ``node_rl.solve`` is the library's own API and is unaffected.
 
 from __future__ import annotations
 
-
 from ..backends.real_torchdiffeq import real_torchdiffeq
 from . import adaptive, grid
 
@@ -57,4 +56,4 @@ def odeint_event(func, y0, t0, *, event_fn, reverse_time=False, odeint_interface
     returns ``(event_t, solution)``, with gradients through the event time (implicit function
     theorem). ``odeint_interface`` is ``odeint`` or ``odeint_adjoint``."""
     return real_torchdiffeq().odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
-                                    odeint_interface=odeint_interface, **kwargs)
+                                           odeint_interface=odeint_interface, **kwargs)
