@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..ppo.run_files import write_figure
 from . import reliable
 from .curves import episode_series
 
@@ -35,7 +36,7 @@ def _tasks(count: int) -> str:
 
 def _save(plt, figure, path: Path) -> Path:
     figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    write_figure(path, figure, dpi=110)
     plt.close(figure)
     return path
 

@@ -11,6 +11,7 @@ each task left out because its scores cannot be normalized.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..ppo.run_files import write_text
 from . import random_policy, reliable
 from .models import BASELINE
 from .records import RunRecord
@@ -128,12 +130,13 @@ def markdown(task_list: list[Task], model_summaries, left_out, problems) -> str:
 
 
 def write_csv(path: Path, model_summaries) -> None:
-    with path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        parts = [f"{column}_{part}" for column in COLUMNS for part in ("mean", "low", "high")]
-        writer.writerow(["model", "runs_per_task", *parts])
-        for model, summary in model_summaries.items():
-            writer.writerow([model, runs_per_task(summary), *csv_fields(summary.get(c) for c in COLUMNS)])
+    stream = io.StringIO(newline="")
+    writer = csv.writer(stream)
+    parts = [f"{column}_{part}" for column in COLUMNS for part in ("mean", "low", "high")]
+    writer.writerow(["model", "runs_per_task", *parts])
+    for model, summary in model_summaries.items():
+        writer.writerow([model, runs_per_task(summary), *csv_fields(summary.get(c) for c in COLUMNS)])
+    write_text(path, stream.getvalue())
 
 
 def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
@@ -144,7 +147,7 @@ def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
     model_summaries = summaries(matrices)
     out = Path(out)
     md_path, csv_path = out / "aggregates.md", out / "aggregates.csv"
-    md_path.write_text(markdown(task_list, model_summaries, left_out, problems))
+    write_text(md_path, markdown(task_list, model_summaries, left_out, problems))
     write_csv(csv_path, model_summaries)
     if not matrices:
         return md_path, csv_path

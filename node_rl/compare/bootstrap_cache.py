@@ -20,6 +20,9 @@ from typing import Optional
 
 import numpy as np
 
+from ..ppo.errors import BadRequest
+from ..ppo.run_files import read_json_object, write_text
+
 FILE = "bootstrap_cache.json"
 VERSION = 1
 
@@ -28,15 +31,15 @@ class _Cache:
     def __init__(self, path: Path):
         self.path = path
         try:
-            entries = json.loads(path.read_text())["entries"]
-            self.entries = entries if isinstance(entries, dict) else {}
-        except (OSError, ValueError, KeyError, TypeError):
-            self.entries = {}
+            entries = read_json_object(path).get("entries")
+        except BadRequest:  # none yet, or not a cache (a link, a FIFO, garbage, nesting too deep): start afresh
+            entries = None
+        self.entries = entries if isinstance(entries, dict) else {}
         self.used: dict = {}
 
     def save(self) -> None:
         try:
-            self.path.write_text(json.dumps({"version": VERSION, "entries": self.used}))
+            write_text(self.path, json.dumps({"version": VERSION, "entries": self.used}))
         except OSError:  # a read-only --out: the results are still right, only not cached
             pass
 

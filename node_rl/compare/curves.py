@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..ppo.run_files import write_figure
 from .episode_record import episode_series
 from .models import BASELINE
 from .records import RunRecord
@@ -58,7 +59,7 @@ def seed_band(series: list[tuple[np.ndarray, np.ndarray]]):
 def plot(records: list[RunRecord], tag: str, ylabel: str, path: Path) -> Path:
     figure = figure_of(records, tag, ylabel)
     import matplotlib.pyplot as plt  # after figure_of has chosen the Agg back end
-    figure.savefig(path, dpi=110)
+    write_figure(path, figure, dpi=110)
     plt.close(figure)
     return path
 

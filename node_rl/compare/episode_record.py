@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..ppo.checkpoint import read_json_object
+from ..ppo.run_files import TEXT_LIMIT, opened, read_json_object, real_folder, write_text
 from ..ppo.errors import BadRequest
 from .events import event_series
 
@@ -50,7 +50,8 @@ def recorded_until(folder: Path, kind: str = "episodes") -> int:
 
 def _read_chunk(path: Path, columns: tuple) -> np.ndarray:
     try:
-        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        with opened(path, TEXT_LIMIT) as stream:
+            table = np.loadtxt(stream, delimiter=",", skiprows=1, ndmin=2)
     except (OSError, ValueError) as error:
         raise BadRequest(f"{path} is not a chunk of the episode record: {error}") from None
     if table.size and table.shape[1] != 1 + len(columns):
@@ -95,10 +96,10 @@ def export(folder: Path) -> list[Path]:
             continue
         table = np.column_stack([steps[new], *(values[new] for _, values in series)])
         path = folder / RECORD / f"{kind}-{int(table[0, 0])}-{int(table[-1, 0])}.csv"
-        path.parent.mkdir(exist_ok=True)
+        real_folder(path.parent)
         # repr-exact floats: the tables recomputed from the record equal those from the events
         lines = [",".join(("step", *columns))] + [",".join([str(int(row[0]))] + [repr(float(v)) for v in row[1:]])
                                                    for row in table]
-        path.write_text("\n".join(lines) + "\n")
+        write_text(path, "\n".join(lines) + "\n")
         written.append(path)
     return written

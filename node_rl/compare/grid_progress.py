@@ -13,7 +13,8 @@ import sys
 import time
 from typing import Optional
 
-from ..ppo.checkpoint import is_json_number, read_json_object
+from ..ppo.checkpoint import is_json_number
+from ..ppo.run_files import read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.progress import clock_time
 from .worker import Ended

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from ..ppo.checkpoint import read_json_object
+from ..ppo.run_files import read_json_object
 from ..ppo.config import PPOConfig
 from ..ppo.errors import BadRequest
 from .settings import learning_settings

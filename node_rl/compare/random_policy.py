@@ -18,7 +18,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..ppo.checkpoint import is_json_number, read_json_object, write_json
+from ..ppo.checkpoint import is_json_number, write_json
+from ..ppo.run_files import read_json_object
 from ..ppo.errors import BadRequest
 
 EPISODES = 100

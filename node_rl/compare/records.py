@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Optional
 
 from ..ppo import provenance
-from ..ppo.checkpoint import is_json_int, is_json_number, read_json_object
+from ..ppo.checkpoint import is_json_int, is_json_number
+from ..ppo.run_files import CHECKPOINT_LIMIT, FileMissing, opened, read_json_object
 from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
 from ..ppo.status import RunStatus
@@ -79,10 +80,10 @@ def read_summary(folder: Path) -> dict:
 def checkpoint_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     try:
-        with Path(path).open("rb") as stream:
+        with opened(path, CHECKPOINT_LIMIT) as stream:
             for block in iter(lambda: stream.read(1 << 20), b""):
                 digest.update(block)
-    except FileNotFoundError:
+    except FileMissing:
         raise BadRequest(f"{path} is missing: the run has no policy to evaluate (--no-eval skips evaluation)") from None
     except OSError as error:
         raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from collections import deque
 
-from ..ppo.checkpoint import is_json_int, read_json_object
+from ..ppo.checkpoint import is_json_int
+from ..ppo.run_files import read_json_object
 from ..ppo.errors import BadRequest
 from ..ppo.interrupt import StopRequests
 from .plan import GridResult, Held, folder_state

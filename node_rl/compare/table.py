@@ -10,11 +10,13 @@ the same environment and step count (blank where there is none).
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections import OrderedDict
 from pathlib import Path
 from typing import Optional
 
+from ..ppo.run_files import write_text
 from .models import BASELINE
 from . import reliable
 from .records import RunRecord
@@ -140,15 +142,16 @@ def write(table_rows: list[dict], out: Path, failures=(), provenance_text: str =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     md_path, csv_path = out / "table.md", out / "table.csv"
-    md_path.write_text(markdown(table_rows, failures, provenance_text))
-    with csv_path.open("w", newline="") as stream:
-        writer = csv.writer(stream)
-        header = ["environment", "model", "seeds", "steps", "final_return_by_seed"]
-        for field in MEASURES:
-            header += [f"{field}_mean", f"{field}_low", f"{field}_high"]
-        writer.writerow(header)
-        for row in table_rows:
-            line = [row["env_id"], row["model"], " ".join(map(str, row["seeds"])), " ".join(map(str, row["steps"])),
-                    " ".join(map(repr, row["by_seed"]))]
-            writer.writerow(line + csv_fields(row.get(field) for field in MEASURES))
+    write_text(md_path, markdown(table_rows, failures, provenance_text))
+    stream = io.StringIO(newline="")
+    writer = csv.writer(stream)
+    header = ["environment", "model", "seeds", "steps", "final_return_by_seed"]
+    for field in MEASURES:
+        header += [f"{field}_mean", f"{field}_low", f"{field}_high"]
+    writer.writerow(header)
+    for row in table_rows:
+        line = [row["env_id"], row["model"], " ".join(map(str, row["seeds"])), " ".join(map(str, row["steps"])),
+                " ".join(map(repr, row["by_seed"]))]
+        writer.writerow(line + csv_fields(row.get(field) for field in MEASURES))
+    write_text(csv_path, stream.getvalue())
     return md_path, csv_path

@@ -1,4 +1,4 @@
-"""A run's files: written atomically (a temporary file in the same folder, then a rename), read strictly.
+"""A run's checkpoint and JSON records, in the forms node-rl writes them (the files are opened by ``run_files``).
 
 A crash or a second Ctrl-C while writing leaves the previous checkpoint intact,
 never a truncated one. Reading a file that is not what it should be is a one-line
@@ -9,15 +9,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pickle
-import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import BadRequest
+from .run_files import CHECKPOINT_LIMIT, FileMissing, opened, write_atomically, write_text
 
 # torch is imported by the functions that need it: config.py reads this module's JSON helpers, and building
 # the command line (python -m node_rl.ppo --help) must not wait seconds for torch.
@@ -31,39 +30,6 @@ FORMAT = 2
 # What every checkpoint holds; a file without these keys is not one of ours.
 REQUIRED_KEYS = ("format", "config", "iteration", "global_step", "elapsed_s", "model", "optimizer", "obs_normalizer",
                  "reward_scaler", "episodes", "rng", "env_replay", "raw_obs", "obs")
-
-
-# mkstemp makes files private (0600); run files get the usual rw-r--r--. Set on the file itself: reading
-# the umask means changing it for a moment, which races other threads (TensorBoard's writer) that create files.
-FILE_MODE = 0o644
-
-
-def _write_atomically(path: Path, write: Callable[[Any], None], mode: str) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, mode) as stream:
-            write(stream)
-            stream.flush()
-            os.fchmod(stream.fileno(), FILE_MODE)
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    _fsync_folder(path.parent)
-
-
-def _fsync_folder(folder: Path) -> None:
-    """Makes the rename itself durable: until the folder's entry is on disk, a power cut can bring back the
-    old file (or none)."""
-    try:
-        descriptor = os.open(folder, os.O_RDONLY)
-    except OSError:  # a platform whose folders cannot be opened (Windows): the rename is all there is
-        return
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
 
 
 def tensors_not_arrays(value):
@@ -93,7 +59,7 @@ def array_of(value) -> np.ndarray:
 def save_checkpoint(path: Path, state: dict) -> None:
     import torch
     state = tensors_not_arrays({"format": FORMAT, **state})
-    _write_atomically(Path(path), lambda stream: torch.save(state, stream), "wb")
+    write_atomically(Path(path), lambda stream: torch.save(state, stream), "wb")
 
 
 def _strict(value):
@@ -108,8 +74,7 @@ def _strict(value):
 
 
 def write_json(path: Path, data: dict) -> None:
-    text = json.dumps(_strict(data), indent=2, sort_keys=True, allow_nan=False) + "\n"
-    _write_atomically(Path(path), lambda stream: stream.write(text), "w")
+    write_text(path, json.dumps(_strict(data), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def is_json_int(value) -> bool:
@@ -120,41 +85,20 @@ def is_json_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean",
-              type(None): "null"}
-
-
-def read_json_object(path: Path) -> dict:
-    """The JSON object in ``path``; BadRequest naming the file for anything else."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise BadRequest(f"{path} is missing") from None
-    except OSError as error:
-        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
-    try:
-        value = json.loads(data)
-    except UnicodeDecodeError as error:
-        raise BadRequest(f"{path} is not JSON text (an undecodable byte at offset {error.start})") from None
-    except json.JSONDecodeError as error:
-        raise BadRequest(f"{path} is not valid JSON ({error.msg}, line {error.lineno} column {error.colno})") from None
-    if not isinstance(value, dict):
-        raise BadRequest(f"{path} holds a JSON {JSON_TYPES[type(value)]}, not an object")
-    return value
-
-
 def load_checkpoint(path: Path) -> dict:
     """The checkpoint's state; BadRequest for a missing file or one that is not a node-rl checkpoint.
 
     ``weights_only=True``: the unpickler builds tensors and plain containers only, so a crafted file
     cannot run code (it fails to load instead)."""
     path = Path(path)
-    if not path.is_file():
-        raise BadRequest(f"no checkpoint at {path}")
     import torch
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with opened(path, CHECKPOINT_LIMIT) as stream:
+            state = torch.load(stream, map_location="cpu", weights_only=True)
+    except FileMissing:
+        raise BadRequest(f"no checkpoint at {path}") from None
+    except BadRequest:  # a link, a FIFO, an oversized file: refused in its own words
+        raise
     except Exception as error:  # truncated, foreign, damaged or crafted: unpickling fails in many ways
         if isinstance(error, pickle.UnpicklingError) and "not an allowed global" in str(error):
             # an object the file would build by calling code; torch's own text goes on to advise loading

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from typing import Optional
 
 from ..dataclass_cli import base_type
-from .checkpoint import JSON_TYPES, is_json_int, is_json_number
+from .checkpoint import is_json_int, is_json_number
+from .run_files import JSON_TYPES
 from .errors import BadRequest
 
 POLICIES = ("mlp", "node")

@@ -24,7 +24,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
-from .checkpoint import read_json_object, write_json
+from .checkpoint import write_json
+from .run_files import FileMissing, read_json_object
 from .errors import BadRequest
 
 if TYPE_CHECKING:
@@ -142,9 +143,10 @@ def read(folder: Path) -> Optional[list[dict]]:
     """The run's segments, oldest first; None for a run that records none (trained before node-rl recorded
     provenance). A file that is there but not a record is a BadRequest naming it."""
     path = Path(folder) / PROVENANCE_FILE
-    if not path.exists():
+    try:
+        segments = read_json_object(path).get("segments")
+    except FileMissing:
         return None
-    segments = read_json_object(path).get("segments")
     if not (isinstance(segments, list) and segments and all(_is_segment(s) for s in segments)):
         raise BadRequest(f"{path} is not a provenance record (a non-empty list 'segments' of objects, each with "
                          "'from_step' and 'machine')")

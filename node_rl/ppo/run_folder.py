@@ -5,12 +5,14 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import secrets
 import socket
 import time
 from pathlib import Path
 from typing import Optional
 
-from .checkpoint import CHECKPOINT, load_checkpoint, read_json_object, write_json
+from .checkpoint import CHECKPOINT, load_checkpoint, write_json
+from .run_files import FileMissing, open_lock, read_json_object
 from .config import PPOConfig
 from .errors import BadRequest
 from .model_names import model_name
@@ -66,9 +68,9 @@ class RunFolder:
         drops the lock when the process ends, however it ends (kill -9 included)."""
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            handle = open(self.path / LOCK_FILE, "a+")
         except OSError as error:
             raise BadRequest(f"cannot write the run folder {self.path}: {error.strerror or error}") from None
+        handle = open_lock(self.path / LOCK_FILE)  # never through a link: the holder's note is written into it
         try:
             if fcntl is not None:  # not on Windows: there, nothing stops a second process
                 try:
@@ -98,14 +100,18 @@ class RunFolder:
     def summary_file(self) -> Path:
         return self.path / "summary.json"
 
-    def create(self, config: PPOConfig) -> None:
-        """Makes the folder for a new run and writes its config; refuses one holding a run's checkpoint
-        (nothing gets overwritten). A folder whose run failed before its first checkpoint can be reused."""
-        if self.checkpoint.exists():
+    def check_holds_no_run(self) -> None:
+        """Refuses a folder holding a run's checkpoint (or anything at its name): nothing gets overwritten. A
+        folder whose run failed before its first checkpoint can be reused."""
+        if os.path.lexists(self.checkpoint):
             raise BadRequest(f"{self.path} already holds a run; continue it with --resume {self.path} "
                              "or choose another --run-dir")
+
+    def create(self, config: PPOConfig) -> None:
+        """Writes a new run's config in the folder this process holds (checked again under the lock: another
+        process may have started a run here since)."""
+        self.check_holds_no_run()
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
             self._forget_failed_run()
             self.write_config(config)
         except OSError as error:
@@ -134,12 +140,33 @@ class RunFolder:
             raise BadRequest(f"{self.path} does not exist")
         if not self.path.is_dir():
             raise BadRequest(f"{self.path} is a file, not a run folder")
-        if not self.config_file.is_file():
-            raise BadRequest(f"{self.path} is not a run folder (no config.json)")
-        return PPOConfig.from_saved(read_json_object(self.config_file), str(self.config_file))
+        try:
+            saved = read_json_object(self.config_file)
+        except FileMissing:
+            raise BadRequest(f"{self.path} is not a run folder (no config.json)") from None
+        return PPOConfig.from_saved(saved, str(self.config_file))
 
     def load_checkpoint(self) -> dict:
         return load_checkpoint(self.checkpoint)
+
+    def load_checkpoint_as_read(self) -> tuple[dict, tuple]:
+        """The checkpoint's state, and the file's identity when it was read (``check_checkpoint_unchanged``)."""
+        before = self._checkpoint_identity()
+        return self.load_checkpoint(), before
+
+    def _checkpoint_identity(self) -> Optional[tuple]:
+        try:
+            found = os.lstat(self.checkpoint)
+        except OSError:
+            return None
+        return found.st_dev, found.st_ino, found.st_size, found.st_mtime_ns  # a new checkpoint is a new inode
+
+    def check_checkpoint_unchanged(self, identity: tuple) -> None:
+        """Refuses to go on from a checkpoint that another process replaced after this one read it (a resume
+        reads and checks before it takes the lock, so that a refusal writes nothing)."""
+        if self._checkpoint_identity() != identity:
+            raise FolderInUse(f"{self.checkpoint} changed while this resume was starting: another process trained "
+                              "in this folder; resume again to continue from its checkpoint")
 
     def write_summary(self, summary: dict) -> None:
         write_json(self.summary_file, summary)
@@ -148,4 +175,6 @@ class RunFolder:
         # Imported here: TensorBoard's import is slow and only training needs it.
         from torch.utils.tensorboard import SummaryWriter
         # purge_step hides events a previous session logged at or after that step.
-        return SummaryWriter(log_dir=str(self.path), purge_step=purge_step)
+        # A random suffix: TensorBoard opens its file by a name made of the time, host and pid, through any link
+        # planted there; a name no one can guess cannot have been planted.
+        return SummaryWriter(log_dir=str(self.path), purge_step=purge_step, filename_suffix=f".{secrets.token_hex(8)}")

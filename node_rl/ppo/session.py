@@ -66,9 +66,11 @@ class TrainingSession:
 
     # -- starting --------------------------------------------------------------------------
 
+    # ``start`` and ``load_state_dict`` work in memory only; ``open_log`` is the session's first write into the
+    # folder, once nothing can refuse the run any more (trainer.py).
+
     def start(self) -> None:
-        self._open_log()
-        self._saved_summary = self.summary()
+        """A new run's first observations."""
         raw_obs, _ = self.envs.reset(seed=self.config.seed)
         self.collector.start(raw_obs)
 
@@ -101,14 +103,16 @@ class TrainingSession:
         self.iteration = state["iteration"]
         self.global_step, self.elapsed_before = state["global_step"], state["elapsed_s"]
         self.resumes = [*state.get("resumes", []), self.global_step]  # checkpoints before the record have none
-        self._open_log(purge_after=self.global_step)
-        self.checkpointed_iteration, self._saved_summary = self.iteration, self.summary()  # what the file holds
+        self.checkpointed_iteration = self.iteration  # what the file holds
 
-    def _open_log(self, purge_after: Optional[int] = None) -> None:
+    def open_log(self) -> None:
+        """Opens the TensorBoard log and starts this session's clocks."""
+        resumed = self.checkpointed_iteration is not None
         # On resume, hide what the previous session logged after its checkpoint (its own update stays).
-        writer = self.folder.writer(purge_step=None if purge_after is None else purge_after + 1)
+        writer = self.folder.writer(purge_step=self.global_step + 1 if resumed else None)
         self.writer = self.tracker.mirror(writer)
         self._session_start, self._session_start_step = time.perf_counter(), self.global_step
+        self._saved_summary = self.summary()  # of the checkpoint resumed from, or of the start
 
     # -- clocks and records ----------------------------------------------------------------
 

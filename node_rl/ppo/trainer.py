@@ -18,7 +18,7 @@ import torch
 from . import loop, provenance
 from .agent import make_optimizer
 from .budget import is_finished, nothing_to_train_notice, rounding_notice
-from .checkpoint import read_json_object
+from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .collect import NonFiniteData
 from .config import PPOConfig
@@ -50,29 +50,28 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
                          "node_rl.ppo.resumed_config(run_dir, overrides)")
     if config.resume:
         folder = RunFolder(config.run_dir)
-        with folder.locked():
-            # The files first: an edited config.json is named as such, whatever it now says.
-            state = folder.load_checkpoint()
-            check_checkpoint_fits(config, state, folder)
-            config, observation_space, action_space = checked(config, explicit)
-            check_budget_covers(config, state)
-            if is_finished(config, state):
-                _say(nothing_to_train_notice(folder.path, config, state))
-                saved = _summary_of(folder, state)
-                if saved is not None:  # before the session: no provenance segment, no empty events file
-                    return saved
-                # summary.json is behind the checkpoint (a kill between the two writes): the session rewrites it
-            else:
-                _say(rounding_notice(config))
-            return _train_in(folder, config, observation_space, action_space, state, stop_after_iterations,
-                             on_session)
+        # The files first: an edited config.json is named as such, whatever it now says.
+        state, read_as = folder.load_checkpoint_as_read()
+        check_checkpoint_fits(config, state, folder)
+        config, observation_space, action_space = checked(config, explicit)
+        check_budget_covers(config, state)
+        if is_finished(config, state):
+            _say(nothing_to_train_notice(folder.path, config, state))
+            saved = _summary_of(folder, state)
+            if saved is not None:  # before the session: nothing written, no provenance segment, no events file
+                return saved
+            # summary.json is behind the checkpoint (a kill between the two writes): the session rewrites it
+        else:
+            _say(rounding_notice(config))
+        return _train_in(folder, config, observation_space, action_space, (state, read_as), stop_after_iterations,
+                         on_session)
     config, observation_space, action_space = checked(config, explicit)
     _say(rounding_notice(config))
+    if config.run_dir is not None:
+        RunFolder(config.run_dir).check_holds_no_run()  # before anything is made
     folder = RunFolder.claim_new(default_run_dir(config)) if config.run_dir is None else RunFolder(config.run_dir)
     config = dataclasses.replace(config, run_dir=str(folder.path))
-    with folder.locked():
-        folder.create(config)
-        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
+    return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
 
 
 def _say(notice: Optional[str]) -> None:
@@ -92,30 +91,46 @@ def _summary_of(folder: RunFolder, state: dict) -> Optional[dict]:
     return saved if current else None
 
 
-def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, state: Optional[dict],
+def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, resumed: Optional[tuple],
               stop_after_iterations: Optional[int], on_session: Optional[Callable]) -> dict:
-    """Runs a session in a folder this process holds; ``state`` is the checkpoint a resume continues."""
+    """Runs a session in ``folder``; ``resumed`` is ``(checkpoint state, FileIdentity as read)`` for a resume.
+
+    Whatever can refuse the request comes before the first write into the folder: the session is built and
+    the checkpoint loaded into it in memory, and the W&B run started (a project it cannot log to is refused);
+    only then is the folder made and locked, and provenance, config and the log written. So a refusal leaves
+    the folder as it was (docs/ppo.md's bad-input table checks every one)."""
     device = resolve_device(config.device)
     torch.set_num_threads(config.torch_threads)
+    state = None if resumed is None else resumed[0]
     if state is not None:
         provenance.warn_if_elsewhere(folder.path, device, "resuming")
-    segments = provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
     session = TrainingSession(config, device, folder, observation_space, action_space)
-    session.ran_elsewhere = provenance.ran_elsewhere(segments)
     try:
-        session.tracker = Tracker.start(config, folder.path)  # before the session opens its log, which W&B mirrors
+        first_observation_error = None
         try:
             if state is None:
                 session.start()
             else:
                 session.load_state_dict(state)
+        except NonFiniteData as error:  # the very first observation: nothing can be trained
+            first_observation_error = error
+        session.tracker = Tracker.start(config, folder.path)  # before the session opens its log, which W&B mirrors
+        with folder.locked():
+            if resumed is None:
+                folder.create(config)
+            else:
+                folder.check_checkpoint_unchanged(resumed[1])
                 folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
-        except NonFiniteData as error:  # the very first observation: nothing has been trained
-            session.status, session.stop_reason = RunStatus.DIVERGED, f"training could not start: {error}"
-            folder.write_summary(session.summary())
-            raise TrainingStopped(session.stop_reason) from error
-        if on_session is not None:
-            on_session(session)
-        return loop.run(session, stop_after_iterations)
+            segments = provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
+            session.ran_elsewhere = provenance.ran_elsewhere(segments)
+            session.open_log()
+            if first_observation_error is not None:
+                session.status = RunStatus.DIVERGED
+                session.stop_reason = f"training could not start: {first_observation_error}"
+                folder.write_summary(session.summary())
+                raise TrainingStopped(session.stop_reason) from first_observation_error
+            if on_session is not None:
+                on_session(session)
+            return loop.run(session, stop_after_iterations)
     finally:
         session.close()  # and finishes the W&B run
