@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Optional
 
 from .checkpoint import CHECKPOINT, load_checkpoint, write_json
-from .run_files import FileMissing, open_lock, read_json_object
+from .run_files import FileMissing, open_lock, opened, read_json_object
 from .config import PPOConfig
 from .errors import BadRequest
 from .model_names import model_name
@@ -72,14 +72,7 @@ class RunFolder:
             raise BadRequest(f"cannot write the run folder {self.path}: {error.strerror or error}") from None
         handle = open_lock(self.path / LOCK_FILE)  # never through a link: the holder's note is written into it
         try:
-            if fcntl is not None:  # not on Windows: there, nothing stops a second process
-                try:
-                    fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    handle.seek(0)
-                    holder = handle.read().strip() or "another process"
-                    raise FolderInUse(f"{self.path} is in use by another training process ({holder}); wait for it "
-                                     "to end, or stop it, before training in this folder") from None
+            self._take(handle, fcntl.LOCK_EX if fcntl is not None else 0)
             handle.seek(0)
             handle.truncate()
             handle.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
@@ -87,6 +80,33 @@ class RunFolder:
             yield self
         finally:
             handle.close()  # releases the lock
+
+    def _take(self, handle, mode: int) -> None:
+        """flock ``mode`` on the open lock file, without waiting: FolderInUse, naming the holder, when held."""
+        if fcntl is None:  # Windows: there, nothing stops a second process
+            return
+        try:
+            fcntl.flock(handle, mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            note = handle.read(200)
+            holder = (note.decode(errors="replace") if isinstance(note, bytes) else note).strip() or "another process"
+            raise FolderInUse(f"{self.path} is in use by another training process ({holder}); wait for it "
+                              "to end, or stop it, before training in this folder") from None
+
+    def check_not_in_use(self) -> None:
+        """Refuses a folder another process is training in, without writing anything: a shared lock on the
+        existing lock file, opened read-only (no lock file, no one training), released at once. Checked before
+        the request's other checks, so that a busy folder is named as such; ``locked`` holds the lock itself."""
+        try:
+            with opened(self.path / LOCK_FILE, 4096) as handle:
+                self._take(handle, fcntl.LOCK_SH if fcntl is not None else 0)
+        except FileMissing:
+            return
+        except FolderInUse:
+            raise
+        except BadRequest:  # a link or a FIFO at .lock: ``locked`` refuses it when this run comes to write
+            return
 
     @property
     def checkpoint(self) -> Path:
@@ -103,6 +123,10 @@ class RunFolder:
     def check_holds_no_run(self) -> None:
         """Refuses a folder holding a run's checkpoint (or anything at its name): nothing gets overwritten. A
         folder whose run failed before its first checkpoint can be reused."""
+        self.check_not_in_use()
+        self._refuse_a_checkpoint()
+
+    def _refuse_a_checkpoint(self) -> None:
         if os.path.lexists(self.checkpoint):
             raise BadRequest(f"{self.path} already holds a run; continue it with --resume {self.path} "
                              "or choose another --run-dir")
@@ -110,7 +134,7 @@ class RunFolder:
     def create(self, config: PPOConfig) -> None:
         """Writes a new run's config in the folder this process holds (checked again under the lock: another
         process may have started a run here since)."""
-        self.check_holds_no_run()
+        self._refuse_a_checkpoint()
         try:
             self._forget_failed_run()
             self.write_config(config)

@@ -50,6 +50,7 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
                          "node_rl.ppo.resumed_config(run_dir, overrides)")
     if config.resume:
         folder = RunFolder(config.run_dir)
+        folder.check_not_in_use()
         # The files first: an edited config.json is named as such, whatever it now says.
         state, read_as = folder.load_checkpoint_as_read()
         check_checkpoint_fits(config, state, folder)
