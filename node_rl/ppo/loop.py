@@ -48,31 +48,39 @@ def iteration(session: TrainingSession) -> None:
 
 def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -> dict:
     """Trains to the budget, or until a stop request; returns the summary."""
+    # The handlers stay installed to the end: a second Ctrl-C during the last summary.json waits for it too.
+    with StopRequests() as stop:
+        try:
+            _train(session, stop, stop_after_iterations)
+        except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
+            session.status = RunStatus.INTERRUPTED
+            raise
+        except (NonFiniteLoss, NonFiniteData, SolverError) as error:
+            session.status = RunStatus.DIVERGED
+            raise TrainingStopped(session.record_divergence(error)) from error
+        except BaseException as error:
+            session.status, session.stop_reason = RunStatus.FAILED, f"{type(error).__name__}: {error}"
+            raise
+        finally:
+            with stop.writing():
+                session.folder.write_summary(session.final_summary())
+    return session.final_summary()
+
+
+def _train(session: TrainingSession, stop: StopRequests, stop_after_iterations: Optional[int]) -> None:
+    """The loop proper; sets the status of a run that finished or stopped on request."""
     config = session.config
     progress = Progress(config.steps_to_train, config.progress)
-    try:
-        with StopRequests() as stop:
-            while session.iteration < config.num_iterations:
-                iteration(session)
-                last = session.iteration == config.num_iterations
-                progress.update(session.global_step, session.episodes.mean_return, session.sps(), final=last)
-                stopping = stop.requested or session.iteration == stop_after_iterations
-                if last or stopping or session.iteration % config.checkpoint_every == 0:
-                    session.checkpoint()
-                if stopping and not last:
-                    session.status = RunStatus.INTERRUPTED
-                    break
-            else:
-                session.status = RunStatus.FINISHED
-    except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
-        session.status = RunStatus.INTERRUPTED
-        raise
-    except (NonFiniteLoss, NonFiniteData, SolverError) as error:
-        session.status = RunStatus.DIVERGED
-        raise TrainingStopped(session.record_divergence(error)) from error
-    except BaseException as error:
-        session.status, session.stop_reason = RunStatus.FAILED, f"{type(error).__name__}: {error}"
-        raise
-    finally:
-        session.folder.write_summary(session.final_summary())
-    return session.final_summary()
+    while session.iteration < config.num_iterations:
+        iteration(session)
+        last = session.iteration == config.num_iterations
+        progress.update(session.global_step, session.episodes.mean_return, session.sps(), final=last)
+        stopping = stop.requested or session.iteration == stop_after_iterations
+        if last or stopping or session.iteration % config.checkpoint_every == 0:
+            with stop.writing():  # torch.save cut short by a KeyboardInterrupt fails the run (interrupt.py)
+                session.checkpoint()
+            stopping = stopping or stop.requested  # a request during the write: the checkpoint is already current
+        if stopping and not last:
+            session.status = RunStatus.INTERRUPTED
+            return
+    session.status = RunStatus.FINISHED
