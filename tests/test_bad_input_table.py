@@ -10,9 +10,11 @@ byte as the setup left it, and no path under OUT that the command names was crea
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import shutil
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -32,7 +34,6 @@ SECTION = "## Bad input: every refusal, one line each"
 HEADER = ["command", "setup", "message (one line on stderr)", "exit"]
 MIN_ROWS = 25
 MAINS = {"node_rl.ppo": ppo_main, "node_rl.evaluate": evaluate_main, "node_rl.compare": compare_main}
-IGNORED_IN_RUN = {".lock"}  # the training lock names the last process that held it: not part of the run
 
 
 @dataclass
@@ -181,6 +182,37 @@ def _taken_is_a_file(run: Path, out: Path) -> None:
     (out / "taken").write_text("a file, not a folder")
 
 
+VICTIM_TEXT = "a file of the user's\n"
+
+
+def _linked_to_a_victim(name: str):
+    """The setup that makes RUN/name a symbolic link to a file of the user's, OUT/victim.txt; its check after
+    the command is that the file is as it was."""
+    def setup(run: Path, out: Path):
+        victim = out / "victim.txt"
+        victim.write_text(VICTIM_TEXT)
+        (run / name).unlink(missing_ok=True)
+        (run / name).symlink_to(victim)
+
+        def victim_untouched():
+            assert victim.read_text() == VICTIM_TEXT, f"the command wrote through RUN/{name}"
+        return victim_untouched
+    return setup
+
+
+def _fifo_at(name: str):
+    def setup(run: Path, out: Path) -> None:
+        (run / name).unlink()
+        os.mkfifo(run / name)
+    return setup
+
+
+def _model_of_another_shape(run: Path, out: Path) -> None:
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["model"][next(iter(state["model"]))] = torch.zeros(3, 3, 3)
+    torch.save(state, run / "checkpoint.pt")
+
+
 # name in the table's setup cell -> function(RUN, OUT) returning None or a check to run after the command
 SETUPS: dict[str, Callable[[Path, Path], Optional[Callable[[], None]]]] = {
     "—": lambda run, out: None,
@@ -198,6 +230,13 @@ SETUPS: dict[str, Callable[[Path, Path], Optional[Callable[[], None]]]] = {
     "summary.json holds [1, 2]": _holds("summary.json", b"[1, 2]"),
     'summary.json has status "interrupted"': _with_status,
     "OUT/taken is a file": _taken_is_a_file,
+    ".lock is a link to OUT/victim.txt": _linked_to_a_victim(".lock"),
+    "checkpoint.pt is a link to OUT/victim.txt": _linked_to_a_victim("checkpoint.pt"),
+    "config.json is a FIFO": _fifo_at("config.json"),
+    "summary.json is a FIFO": _fifo_at("summary.json"),
+    "config.json nested 100,000 deep": _holds("config.json", b"[" * 100_000 + b"]" * 100_000),
+    "summary.json nested 100,000 deep": _holds("summary.json", b"[" * 100_000 + b"]" * 100_000),
+    "checkpoint.pt's model has a tensor of another shape": _model_of_another_shape,
 }
 
 
@@ -226,9 +265,18 @@ def named_out_paths(argv: list[str], out: Path) -> list[Path]:
     return [Path(word) for word in argv if word.startswith(str(out) + "/")]
 
 
-def snapshot(folder: Path) -> dict[str, bytes]:
-    return {str(path.relative_to(folder)): path.read_bytes() for path in sorted(folder.rglob("*"))
-            if path.is_file() and path.name not in IGNORED_IN_RUN}
+def snapshot(folder: Path) -> dict[str, object]:
+    """Every entry under ``folder`` as it is, the lock included, without following a link or opening a FIFO."""
+    entries = {}
+    for path in sorted(folder.rglob("*")):
+        mode = os.lstat(path).st_mode
+        if stat.S_ISLNK(mode):
+            entries[str(path.relative_to(folder))] = ("link", os.readlink(path))
+        elif stat.S_ISREG(mode):
+            entries[str(path.relative_to(folder))] = path.read_bytes()
+        elif not stat.S_ISDIR(mode):
+            entries[str(path.relative_to(folder))] = ("special", stat.S_IFMT(mode))
+    return entries
 
 
 def run_main(cli: str, argv: list[str]) -> int:
