@@ -17,6 +17,7 @@ would diverge again; delete its folder to train it afresh.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -27,6 +28,7 @@ from ..ppo.checkpoint import CHECKPOINT
 from ..ppo.checks import checked
 from ..ppo.envs import check_env_id
 from ..ppo.checks import NODE_ONLY
+from ..ppo.size_bounds import COUNT_CAPS
 from ..ppo.status import RunStatus
 from ..ppo.wording import only_apply
 from .held_settings import check_held_settings
@@ -36,8 +38,51 @@ from .variants import canonical, parse_model
 from .worker import RunTask
 
 
+# The longest file name, in bytes, where the file system will not say (Linux's, macOS's and NTFS's limit).
+DEFAULT_NAME_MAX = 255
+
+
 def run_dir(out: Path, env_id: str, model: str, seed: int) -> Path:
     return Path(out) / env_id / folder_name(model) / f"seed-{seed}"
+
+
+def name_max(out: Path) -> int:
+    """The longest file name, in bytes, that the file system ``out`` is (or would be) on allows."""
+    existing = Path(out).absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        limit = os.pathconf(existing, "PC_NAME_MAX")
+    except (AttributeError, ValueError, OSError):  # no pathconf (Windows), or a file system that does not say
+        return DEFAULT_NAME_MAX
+    return limit if limit > 0 else DEFAULT_NAME_MAX
+
+
+def _shown(name: str, width: int = 60) -> str:
+    return name if len(name) <= width else f"{name[:width - 3]}..."
+
+
+def check_folder_names(env_ids, models, seeds, out: Path) -> None:
+    """BadRequest for a run whose folder would have a name longer than the file system allows (a variant of
+    many settings: ``node-rk4@...`` of 537 characters), before anything trains.
+
+    Such a variant is refused, not given a short folder name (a hash, with config.json keeping the full
+    one): the folder name is the variant's identity everywhere (``variants.py``), so that a grid finds,
+    resumes and checks a run by its path alone, and a person reads the model off the path; a short name
+    would need a lookup in every run's config.json to know which folder is which model."""
+    limit = name_max(out)
+    longest_seed = max(seeds, key=lambda seed: len(str(seed)))
+    for env_id in env_ids:
+        for model in models:
+            for part in run_dir(out, env_id, model, longest_seed).relative_to(out).parts:
+                size = len(os.fsencode(part))
+                if size <= limit:
+                    continue
+                what, fix = (("the variant's folder name", "give the variant fewer settings")
+                             if part == folder_name(model) else
+                             (f"the folder name {_shown(part, 40)!r}", "use an environment id with a shorter name"))
+                raise BadRequest(f"{env_id} {_shown(model)}: {what} would be {size:,} bytes long, more than the "
+                                 f"{limit} that a file name may have under --out {out}; {fix}")
 
 
 @dataclass(frozen=True, eq=False)  # each run is itself (a dict key), whatever its config holds
@@ -112,9 +157,13 @@ def check_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int]
         _once_each(flag, list(values))
     if any(isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 for seed in seeds):
         raise BadRequest(f"--seeds must be non-negative integers; got {list(seeds)}")
+    most, why = COUNT_CAPS["seed"]  # one seed stands for all in the checks below: each is bounded here
+    if max(seeds) > most:
+        raise BadRequest(f"--seeds must be at most {most:,} ({why}); got {max(seeds):,}")
     _check_node_settings_apply(models, overrides or {})
     for env_id in env_ids:
         check_env_id(env_id)
+    check_folder_names(env_ids, models, seeds, out)
     # The device is the workers' to have (a GPU on the cluster's nodes): the driver checks on the CPU.
     overrides = {**(overrides or {}), "device": "cpu"}
     resolved = {}

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 from pathlib import Path
 
 import torch
@@ -18,6 +19,7 @@ from .config import DEVICES, LOCATION_FIELDS, POLICIES, VECTOR_MODES, PPOConfig
 from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
+from .size_bounds import check_counts, check_sizes
 from .tracking import check_tracking
 from .wording import flag, it_or_them, only_apply
 
@@ -33,8 +35,6 @@ NON_NEGATIVE_FLOATS = ("ent_coef", "vf_coef")
 
 
 DEFAULT_ODE_STEPS = 1
-# A budget beyond any run (a million steps a second for eleven days): a larger one is a typo, such as 1e26.
-MAX_TIMESTEPS = 10**12
 
 # Settings of the neural-ODE torso: an MLP run would ignore them.
 NODE_ONLY = ("solver", "latent_dim", "ode_hidden", "ode_steps", "ode_t1", "rtol", "atol", "adjoint",
@@ -64,11 +64,9 @@ def _check_numbers(config: PPOConfig) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise BadRequest(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
-    if config.total_timesteps > MAX_TIMESTEPS:
-        raise BadRequest(f"--total-timesteps must be at most {MAX_TIMESTEPS:,} (the paper's longest run is 30M); "
-                         f"got {config.total_timesteps:,}")
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         raise BadRequest(f"--seed must be a non-negative integer; got {config.seed!r}")
+    check_counts(config)  # the caps of counts whose size is time, not memory (size_bounds)
     for name in POSITIVE_FLOATS + NON_NEGATIVE_FLOATS + (("target_kl",) if config.target_kl is not None else ()):
         value = getattr(config, name)
         lower_ok = (value >= 0) if name in NON_NEGATIVE_FLOATS else (value > 0)
@@ -151,6 +149,8 @@ def checked(config: PPOConfig, explicit=None):
     resolve_device(config.device)
     observation_space, action_space = spaces_of(config.env_id, config.max_episode_steps)
     try:
+        # Before the networks are built: a size this machine cannot hold would fail in the building.
+        check_sizes(config, observation_space, action_space, explicit=explicit)
         build_agent(config, observation_space, action_space)  # unsupported spaces, bad ODE controls
     except (ValueError, TypeError) as error:
         raise BadRequest(str(error)) from None
@@ -197,7 +197,7 @@ def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
     """The saved config of the run in ``run_dir``, with the few settings that may change on resuming."""
     folder = RunFolder(run_dir)
     saved = folder.saved_config()
-    if not folder.checkpoint.is_file():
+    if not os.path.lexists(folder.checkpoint):  # anything else at the name (a link, a FIFO) is refused on reading
         raise BadRequest(f"{run_dir} has no checkpoint to resume from")
     for name, value in overrides.items():
         if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
