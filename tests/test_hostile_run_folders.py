@@ -306,3 +306,17 @@ def test_a_tracking_refusal_writes_nothing(tmp_path, monkeypatch, capsys):
                     "--wandb-project", "a/b", "--run-dir", run_dir]) == 2
     assert "Invalid project name 'a/b'" in one_error_line(capsys.readouterr().err, "node_rl.ppo")
     assert not (tmp_path / "OUT").exists()
+
+
+def test_a_grid_refuses_a_linked_folder_under_out(tmp_path, capsys):
+    """A grid makes OUT/<env>/<model>/seed-<s> and writes in it: a link at any of them would take the runs
+    elsewhere, so it is refused before anything trains."""
+    out, elsewhere = tmp_path / "grid", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (out / "CartPole-v1").symlink_to(elsewhere, target_is_directory=True)
+    assert compare_main(["--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "--total-timesteps", "64",
+                         *TINY_SET, "--no-progress", "--no-eval", "--out", str(out)]) == 2
+    assert f"{out}/CartPole-v1 is a symbolic link, not a folder" in one_error_line(capsys.readouterr().err,
+                                                                                    "node_rl.compare")
+    assert list(elsewhere.iterdir()) == []

@@ -28,6 +28,7 @@ from ..ppo.checkpoint import CHECKPOINT
 from ..ppo.checks import checked
 from ..ppo.envs import check_env_id
 from ..ppo.checks import NODE_ONLY
+from ..ppo.run_files import check_no_linked_folders
 from ..ppo.size_bounds import COUNT_CAPS
 from ..ppo.status import RunStatus
 from ..ppo.wording import only_apply
@@ -192,6 +193,7 @@ def plan_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] 
                     run_settings(model, overrides))
             for env_id in env_ids for model in models for seed in seeds]
     for run in runs:
+        check_no_linked_folders(out, run.folder)
         check_held_settings(run.folder, resolved[run.env_id, run.model])
     return runs
 

@@ -207,6 +207,23 @@ def real_folder(path: Path) -> Path:
     return path
 
 
+def check_no_linked_folders(top: Path, folder: Path) -> None:
+    """Refuses a link at any folder from ``top`` (exclusive: the user's own choice of place) down to ``folder``,
+    which the tools would make and write in: a grid's ``OUT/<env>/<model>/seed-<s>``."""
+    current = Path(top)
+    for part in Path(folder).relative_to(top).parts:
+        current = current / part
+        try:
+            mode = os.lstat(current).st_mode
+        except FileNotFoundError:
+            return  # made by the grid, as a real folder
+        except OSError as error:
+            raise BadRequest(f"cannot read {current}: {error.strerror or error}") from None
+        if not stat.S_ISDIR(mode):
+            raise BadRequest(f"{current} is {_kind(mode)}, not a folder; a grid writes its runs only into real "
+                             "folders under --out (remove it, and the grid makes it again)")
+
+
 def open_lock(path: Path) -> IO[str]:
     """The lock file ``path`` open for reading and writing, made if missing; never through a link."""
     path = Path(path)
