@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 from typing import Optional, Union
 
 import numpy as np
@@ -22,8 +21,10 @@ from gymnasium import spaces
 
 from .ppo import provenance
 from .ppo.agent import build_agent
+from .ppo.checkpoint_fields import check_fits_config, reward_scaler_problem
 from .ppo.checks import check_checkpoint_fits, checkpoint_must_fit, resolve_device
 from .ppo.config import PPOConfig
+from .ppo.size_bounds import check_sizes
 from .ppo.envs import check_env_id, spaces_of
 from .ppo.normalization import ObservationNormalizer, RewardScaler
 from .ppo.run_folder import RunFolder
@@ -50,16 +51,13 @@ def saved_reward_scaling(config: PPOConfig, state: dict, checkpoint) -> RewardSc
     only ``value(obs, units="env")`` is refused, not the whole policy."""
     if not config.normalize_reward:
         return RewardScaling(enabled=False, divisor=1.0)
-    scaler = RewardScaler(1, config.gamma, True, config.reward_clip)  # its epsilon is the trainer's
-    try:
-        scaler.load_state_dict(state["reward_scaler"])
-        divisor = scaler.divisor()
-    except (KeyError, TypeError, ValueError, IndexError):
-        divisor = None
-    if divisor is None or not math.isfinite(divisor) or divisor <= 0:
+    problem = reward_scaler_problem(state)
+    if problem is not None:
         return RewardScaling(enabled=True, problem=f"{checkpoint} holds no usable reward-scaling statistics "
-                                                   "(reward_scaler.stats.var)")
-    return RewardScaling(enabled=True, divisor=divisor)
+                                                   f"({problem})")
+    scaler = RewardScaler(1, config.gamma, True, config.reward_clip)  # its epsilon is the trainer's
+    scaler.load_state_dict(state["reward_scaler"])
+    return RewardScaling(enabled=True, divisor=scaler.divisor())  # finite and positive: var is finite, >= 0
 
 
 def load_trained(run_dir: str, device: torch.device, warn_if_elsewhere: bool = True):
@@ -74,6 +72,8 @@ def load_trained(run_dir: str, device: torch.device, warn_if_elsewhere: bool = T
     if warn_if_elsewhere:
         provenance.warn_if_elsewhere(folder.path, device, "loading")
     observation_space, action_space = spaces_of(config.env_id, config.max_episode_steps)
+    check_fits_config(state, folder.checkpoint, config, observation_space, action_space)
+    check_sizes(config, observation_space, action_space)  # an edited hidden=1e12 is one line, not an allocation
     with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: draw them from no one's RNG
         agent = build_agent(config, observation_space, action_space)
     with checkpoint_must_fit(folder.checkpoint):

@@ -10,6 +10,7 @@ byte as the setup left it, and no path under OUT that the command names was crea
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shlex
@@ -207,10 +208,17 @@ def _fifo_at(name: str):
     return setup
 
 
-def _model_of_another_shape(run: Path, out: Path) -> None:
-    state = torch.load(run / "checkpoint.pt", weights_only=True)
-    state["model"][next(iter(state["model"]))] = torch.zeros(3, 3, 3)
-    torch.save(state, run / "checkpoint.pt")
+def _rewritten_checkpoint(change: Callable[[dict], None]):
+    """The setup that loads RUN's checkpoint, changes its state in place, and saves it back."""
+    def setup(run: Path, out: Path) -> None:
+        state = torch.load(run / "checkpoint.pt", weights_only=True)
+        change(state)
+        torch.save(state, run / "checkpoint.pt")
+    return setup
+
+
+def _first_weight(state: dict) -> torch.Tensor:
+    return state["model"][next(iter(state["model"]))]
 
 
 # name in the table's setup cell -> function(RUN, OUT) returning None or a check to run after the command
@@ -236,7 +244,16 @@ SETUPS: dict[str, Callable[[Path, Path], Optional[Callable[[], None]]]] = {
     "summary.json is a FIFO": _fifo_at("summary.json"),
     "config.json nested 100,000 deep": _holds("config.json", b"[" * 100_000 + b"]" * 100_000),
     "summary.json nested 100,000 deep": _holds("summary.json", b"[" * 100_000 + b"]" * 100_000),
-    "checkpoint.pt's model has a tensor of another shape": _model_of_another_shape,
+    "checkpoint.pt's model has a tensor of another shape": _rewritten_checkpoint(
+        lambda state: state["model"].update({next(iter(state["model"])): torch.zeros(3, 3, 3)})),
+    "checkpoint.pt has obs_normalizer 'x'": _rewritten_checkpoint(lambda state: state.update(obs_normalizer="x")),
+    "checkpoint.pt has global_step -5": _rewritten_checkpoint(lambda state: state.update(global_step=-5)),
+    "checkpoint.pt has global_step 50 (2 updates of 32)": _rewritten_checkpoint(
+        lambda state: state.update(global_step=50)),
+    "checkpoint.pt has a nan model weight": _rewritten_checkpoint(
+        lambda state: _first_weight(state).view(-1)[0].fill_(math.nan)),
+    "checkpoint.pt has an rng state of 10 bytes": _rewritten_checkpoint(
+        lambda state: state["rng"].update(torch=torch.zeros(10, dtype=torch.uint8))),
 }
 
 

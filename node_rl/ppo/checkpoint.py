@@ -86,7 +86,8 @@ def is_json_number(value) -> bool:
 
 
 def load_checkpoint(path: Path) -> dict:
-    """The checkpoint's state; BadRequest for a missing file or one that is not a node-rl checkpoint.
+    """The checkpoint's state; BadRequest for a missing file, one that is not a node-rl checkpoint, or a field
+    of the wrong type or range (``checkpoint_fields.check_fields``, naming the field).
 
     ``weights_only=True``: the unpickler builds tensors and plain containers only, so a crafted file
     cannot run code (it fails to load instead)."""
@@ -119,6 +120,8 @@ def load_checkpoint(path: Path) -> dict:
     missing = [key for key in REQUIRED_KEYS if key not in state]
     if missing:
         raise BadRequest(f"{path} is not a complete node-rl checkpoint: it lacks {', '.join(missing)}")
+    from .checkpoint_fields import check_fields  # torch and gymnasium: not for the JSON helpers --help reads
+    check_fields(state, path)  # every field of the right type and range: a crafted one is refused here
     return state
 
 

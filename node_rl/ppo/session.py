@@ -75,6 +75,8 @@ class TrainingSession:
         self.collector.start(raw_obs)
 
     def state_dict(self) -> dict:
+        # checkpoint_fields.py holds each field's rule, checked on reading: a field added or changed here needs
+        # its rule there, or every reader refuses the checkpoints this writes.
         return {
             "config": dataclasses.asdict(self.config),  # what trained it: config.json is checked against it
             "iteration": self.iteration, "global_step": self.global_step, "elapsed_s": self.elapsed(),

@@ -20,6 +20,7 @@ from .agent import make_optimizer
 from .budget import is_finished, nothing_to_train_notice, rounding_notice
 from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
+from .checkpoint_fields import check_resumable
 from .collect import NonFiniteData
 from .config import PPOConfig
 from .errors import BadRequest, TrainingStopped
@@ -55,6 +56,9 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
         state, read_as = folder.load_checkpoint_as_read()
         check_checkpoint_fits(config, state, folder)
         config, observation_space, action_space = checked(config, explicit)
+        # Every field the session will load, before any is used (the budget checks below read the step count).
+        check_resumable(state, folder.checkpoint, config, observation_space, action_space,
+                        resolve_device(config.device))
         check_budget_covers(config, state)
         if is_finished(config, state):
             _say(nothing_to_train_notice(folder.path, config, state))
