@@ -217,6 +217,15 @@ def _rewritten_checkpoint(change: Callable[[dict], None]):
     return setup
 
 
+def _two_column_chunk(run: Path, out: Path) -> None:
+    (run / "record").mkdir()
+    (run / "record" / "episodes-0-64.csv").write_text("step,return\n24,12.0\n")
+
+
+def _fifo_event_file(run: Path, out: Path) -> None:
+    os.mkfifo(run / "events.out.tfevents.0.fifo")
+
+
 def _first_weight(state: dict) -> torch.Tensor:
     return state["model"][next(iter(state["model"]))]
 
@@ -252,6 +261,10 @@ SETUPS: dict[str, Callable[[Path, Path], Optional[Callable[[], None]]]] = {
         lambda state: state.update(global_step=50)),
     "checkpoint.pt has a nan model weight": _rewritten_checkpoint(
         lambda state: _first_weight(state).view(-1)[0].fill_(math.nan)),
+    'config.json has hidden "sixty-four" and total_timesteps "64"':
+        lambda run, out: _write_config(run, hidden="sixty-four", total_timesteps="64"),
+    "record/episodes-0-64.csv has 2 columns": _two_column_chunk,
+    "an event file is a FIFO": _fifo_event_file,
     "checkpoint.pt has an rng state of 10 bytes": _rewritten_checkpoint(
         lambda state: state["rng"].update(torch=torch.zeros(10, dtype=torch.uint8))),
 }

@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,9 @@ def tiny_grid(out, steps, env_ids=("CartPole-v1",), models=("ppo",), seeds=(1,),
 GOOD_SUMMARY = {"env_id": "CartPole-v1", "policy": "mlp", "solver": None, "seed": 1, "total_timesteps": 64,
                 "planned_timesteps": 64, "final_return": 20.0, "final_ep_len": 20.0, "episodes": 3, "elapsed_s": 1.5,
                 "sps": 42.0, "iterations": 2, "status": "finished"}
-GOOD_CONFIG = {"env_id": "CartPole-v1", "policy": "mlp", "solver": "rk4", "seed": 1, "total_timesteps": 64}
+# Every field of a run's config, as compare --runs checks it (evaluate's checks: PPOConfig.from_saved).
+GOOD_CONFIG = json.loads(json.dumps(asdict(PPOConfig(env_id="CartPole-v1", policy="mlp", solver="rk4", seed=1,
+                                                     total_timesteps=64))))
 
 
 def fake_run(folder, summary=None, config=None, **changes):
@@ -254,7 +257,7 @@ def test_compare_runs_fails_when_every_folder_is_bad(tmp_path, capsys):
 
 # -- the whole grid is checked before anything trains -----------------------------------------------
 
-BAD_GRIDS = {  # extra flags (the last of a flag wins): what the one-line error must say
+BAD_GRIDS = {  # flags in place of the base grid's (each list flag is given once): what the one-line error must say
     "unknown second env": (["--env-id", "CartPole-v1", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
     "second env's batch over the budget": (["--env-id", "CartPole-v1", "HalfCheetah-v5"],
                                            "HalfCheetah-v5 ppo: --total-timesteps 1024 is less than one batch (2048"),
@@ -270,8 +273,9 @@ BAD_GRIDS = {  # extra flags (the last of a flag wins): what the one-line error 
 def test_a_bad_cell_anywhere_in_the_grid_is_refused_before_anything_trains(tmp_path, capsys, case):
     flags, message = BAD_GRIDS[case]
     out = tmp_path / "out"
-    argv = ["--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "--total-timesteps", "1024", "--no-progress",
-            "--out", str(out), *flags]
+    base = {"--env-id": ["CartPole-v1"], "--models": ["ppo"], "--seeds": ["1"], "--total-timesteps": ["1024"]}
+    argv = [*(word for name, values in base.items() if name not in flags for word in (name, *values)),
+            "--no-progress", "--out", str(out), *flags]
     assert main(argv) == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("python -m node_rl.compare: error: ") and message in lines[0], lines

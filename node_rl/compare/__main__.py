@@ -12,15 +12,26 @@ normalized scores (``aggregates.md``, ``aggregates.csv``, ``performance_profile.
 ``sample_efficiency.png``; the random policy's returns are cached in ``random_policy.json``).
 A run that fails for its own reason (it diverged, it cannot be trained) is listed in table.md with
 its reason while the rest of the grid goes on, and the command then exits with status 1.
-With ``--runs``, a folder that cannot be tabulated (unreadable summary.json or config.json,
-an unfinished run, a policy that cannot be evaluated) is skipped with a one-line warning;
-when none is left, the command fails (status 2).
+With ``--runs``, a folder that cannot be tabulated (unreadable summary.json or config.json, a
+config.json that ``python -m node_rl.evaluate`` would refuse, an unfinished run, a chunk of its
+episode record or an event file that cannot be read, a policy that cannot be evaluated) is skipped
+with a one-line warning before anything is written, and the rest is tabulated, curves and
+aggregates included; when none is left, the command fails (status 2). A grid's finished run that
+cannot be tabulated gets the same warning, and is listed in table.md as failed (status 1).
+
+``--env-id``, ``--models``, ``--seeds`` and ``--runs`` take all their values after one flag: a second
+``--models`` is refused (status 2) rather than left to argparse, which would keep the last and drop
+the first without a word (``--models ppo --models node-rk4`` would compare node-rk4 alone), and
+rather than merged, which would train a grid that a command line meant to replace the first list
+never asked for. ``--set`` and ``--allow-import`` may be given more than once: their values add up.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -38,26 +49,54 @@ from .stats import RESAMPLES, using_resamples
 PROG = "python -m node_rl.compare"
 
 
+class GivenOnce(argparse.Action):
+    """A list flag (nargs="+") given once: a second one is refused, naming the list the user may have meant.
+
+    The flags that use it default to None (see GRID_DEFAULTS), so a value already there was given."""
+
+    def __init__(self, *args, items: str, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.items = items
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        before = getattr(namespace, self.dest)
+        if before is not None:
+            both = " ".join(shlex.quote(str(value)) for value in (*before, *values))
+            parser.error(f"{option_string} was given twice; give all {self.items} after one {option_string}: "
+                         f"{option_string} {both}")
+        setattr(namespace, self.dest, values)
+
+
+ONCE = " (once, every value after the flag)"
+REPEATS = ("--env-id, --models, --seeds and --runs are given once each, every value after the flag: a second one "
+           "is refused (argparse would keep the last alone). --set and --allow-import may be repeated: their values "
+           "add up.")
+
+
 def parser() -> OneLineErrorParser:
     p = OneLineErrorParser(prog=PROG, description="Compare PPO and NODE-PPO models over seeds (the paper's Table 1).",
-                           allow_abbrev=False)
+                           epilog=REPEATS, allow_abbrev=False)
     # The grid's flags default to None here, so that --runs can tell they were given (see GRID_DEFAULTS).
-    p.add_argument("--env-id", nargs="+", default=None, help="environments [default: Acrobot-v1]")
-    p.add_argument("--models", nargs="+", default=None,
+    p.add_argument("--env-id", nargs="+", default=None, action=GivenOnce, items="environments",
+                   help=f"environments{ONCE} [default: Acrobot-v1]")
+    p.add_argument("--models", nargs="+", default=None, action=GivenOnce, items="models",
                    help="'ppo' and any 'node-<solver>' (node-euler, node-rk4, node-dopri5...), and variants of them "
                         "with settings of their own, NAME@KEY=VALUE[,KEY=VALUE...] (node-rk4@ode_steps=4, "
                         "node-rk4@latent_dim=32,hidden=128): a variant is a model of its own, with its own "
-                        "folders and table row [default: ppo node-rk4]")
+                        f"folders and table row{ONCE} [default: ppo node-rk4]")
     p.add_argument("--set", nargs="+", action="extend", default=None, metavar="KEY=VALUE",
                    help="training settings for every model of the grid, KEY a field of python -m node_rl.ppo's "
                         "config (learning_rate=1e-3 num_envs=4 ...); those of the neural-ODE torso (latent_dim, "
-                        "ode_steps...) go to the NODE models only, and a variant's own settings win over these")
-    p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds [default: 1 2 3]")
+                        "ode_steps...) go to the NODE models only, and a variant's own settings win over these. "
+                        "May be given more than once: the settings add up, each key once")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, action=GivenOnce, items="seeds",
+                   help=f"seeds{ONCE} [default: 1 2 3]")
     p.add_argument("--total-timesteps", type=int, default=None,
                    help="steps per run [default: the paper's budget for each environment]")
     p.add_argument("--out", default="runs/compare", help="folder of the runs and the outputs [default: runs/compare]")
-    p.add_argument("--runs", nargs="+", default=None,
-                   help="tabulate the finished runs under these folders instead of training a grid")
+    p.add_argument("--runs", nargs="+", default=None, action=GivenOnce, items="run folders",
+                   help=f"tabulate the finished runs under these folders instead of training a grid{ONCE}; a "
+                        "folder that cannot be tabulated is skipped with a warning saying why")
     p.add_argument("--bootstrap-resamples", type=int, default=None, metavar="N",
                    help="resamples of every bootstrap interval of the tables and plots; more give steadier last "
                         f"digits, in more time (cached in --out) [default: {RESAMPLES:,}]")
@@ -180,14 +219,23 @@ def _write_outputs(records: list[RunRecord], out: Path, failures=(), resamples: 
         raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
 
 
-def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
-    """The records of the folders that can be read; a one-line warning on stderr for each of the others."""
-    records = []
+def read_runs(folders, evaluate: bool) -> tuple[list[RunRecord], list[tuple[Path, str]]]:
+    """``(records, skipped)``: the records of the folders that can be read (their curves with them), and the
+    ``(folder, reason)`` of the others, each with a one-line warning on stderr."""
+    records, skipped = [], []
     for folder in folders:
         try:
             records.append(read_run(folder, evaluate=evaluate))
         except BadRequest as error:
-            _warn(f"skipped {folder}: {' '.join(str(error).split())}")
+            reason = " ".join(str(error).split())
+            _warn(f"skipped {folder}: {reason}")
+            skipped.append((folder, reason))
+    return records, skipped
+
+
+def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
+    """The records of the folders that can be read; a one-line warning on stderr for each of the others."""
+    records, _ = read_runs(folders, evaluate)
     if not records:
         raise BadRequest(f"none of the {len(folders)} run folders under {', '.join(map(str, roots))} could be "
                          "tabulated (see the warnings above)")
@@ -210,8 +258,13 @@ def train_and_read(args, out: Path, log):
                         run_overrides(args), log, lambda: make_pool(args, log), args.retries)
     if result.interrupted:
         return None
-    records = [read_run(run.folder, evaluate=not args.no_eval) for run in result.finished]
-    return records, [(run.env_id, run.model, run.seed, reason) for run, reason in result.failed.items()]
+    failures = [(run.env_id, run.model, run.seed, reason) for run, reason in result.failed.items()]
+    finished = {run.folder: run for run in result.finished}
+    records, skipped = read_runs(list(finished), evaluate=not args.no_eval)
+    # A cell of the grid missing from the table is listed with the failed runs, and the command exits with 1.
+    failures += [(finished[folder].env_id, finished[folder].model, finished[folder].seed,
+                  f"trained, but cannot be tabulated: {reason}") for folder, reason in skipped]
+    return records, failures
 
 
 def main(argv=None) -> int:

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..ppo.run_files import write_figure
 from . import reliable
-from .curves import episode_series
+from .curves import episode_series, series_of
+from .records import RETURNS
 
 THRESHOLDS = np.linspace(0.0, 1.0, 101)
 FRACTIONS = np.linspace(0.05, 1.0, 20)
@@ -57,7 +58,11 @@ def performance_profiles(matrices, path: Path) -> Path:
 def returns_through_training(folder: Path, steps: int) -> np.ndarray:
     """The mean of the last ``FINAL_EPISODES`` episodes' returns at each fraction of the budget (nan before the
     first episode ends)."""
-    episode_steps, returns = episode_series(folder, "charts/episodic_return")
+    return returns_at_fractions(*episode_series(folder, RETURNS), steps)
+
+
+def returns_at_fractions(episode_steps: np.ndarray, returns: np.ndarray, steps: int) -> np.ndarray:
+    """``returns_through_training`` of a run's series of episodic returns."""
     cumulative = np.concatenate([[0.0], np.cumsum(returns)])
     ends = np.searchsorted(episode_steps, FRACTIONS * steps, side="right")  # episodes ended by each point
     starts = np.maximum(ends - FINAL_EPISODES, 0)
@@ -71,7 +76,8 @@ def normalized_curves(records, task_list, model: str) -> np.ndarray:
     for task in task_list:
         runs = sorted((r for r in records if (r.model, r.env_id, r.steps) == (model, task.env_id, task.steps)),
                       key=lambda r: r.seed)
-        columns.append(np.stack([task.normalize(returns_through_training(r.path, r.steps)) for r in runs]))
+        columns.append(np.stack([task.normalize(returns_at_fractions(*series_of(r, RETURNS), r.steps))
+                                 for r in runs]))
     return np.stack(columns, axis=1)
 
 
@@ -88,5 +94,6 @@ def sample_efficiency(records, task_list, models, path: Path) -> Path:
     axis.set_xlabel("fraction of the training budget")
     axis.set_ylabel("IQM normalized return")
     axis.set_title(f"Sample efficiency over {_tasks(len(task_list))}")
-    axis.legend(fontsize=8)
+    if axis.lines:  # none when no model has a point where every one of its runs has finished an episode
+        axis.legend(fontsize=8)
     return _save(plt, figure, path)

@@ -5,7 +5,9 @@ As in the paper's Figure 4, each run's episodes are smoothed by a rolling mean o
 mean with a band from the lowest to the highest seed. One panel per environment; runs
 of different budgets are separate curves, as they are separate rows of the table.
 
-Each run's series comes from its episode record's chunks and its TensorBoard events after them
+Each run's series comes from its episode record's chunks and its TensorBoard events after them,
+as ``read_run`` read them (``RunRecord.series``), so that a run whose curves cannot be read was
+skipped before the table was written; a record made without them reads its folder
 (``episode_record.episode_series``).
 """
 
@@ -21,10 +23,16 @@ from .episode_record import episode_series
 from .models import BASELINE
 from .records import RunRecord
 
-__all__ = ["episode_series", "figure_of", "rolling_mean", "seed_band", "step_unit", "write", "write_nfe"]
+__all__ = ["episode_series", "figure_of", "rolling_mean", "seed_band", "series_of", "step_unit", "write", "write_nfe"]
 
 WINDOW = 25
 GRID_POINTS = 200
+
+
+def series_of(record: RunRecord, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, values)`` of the run's tag: those read with the run, else from its folder."""
+    kept = record.series.get(tag)
+    return kept if kept is not None else episode_series(record.path, tag)
 
 
 def step_unit(last_step: int) -> tuple[float, str]:
@@ -78,7 +86,7 @@ def figure_of(records: list[RunRecord], tag: str, ylabel: str):
         several_budgets = len({steps for _, steps in models}) > 1
         divisor, xlabel = step_unit(max(steps for _, steps in models))
         for (model, steps), runs in models.items():
-            band = seed_band([episode_series(r.path, tag) for r in runs])
+            band = seed_band([series_of(r, tag) for r in runs])
             if band is None:
                 continue
             grid, mean, low, high = band

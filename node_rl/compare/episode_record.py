@@ -10,7 +10,8 @@ tables and plots read, each chunk the rows logged since the previous one and nam
 ``export`` (``python -m node_rl.compare.record RUN_OR_GRID...``) adds a chunk with what the
 events hold after the last chunk, up to the run's last checkpoint, and never rewrites one.
 ``episode_series`` reads the chunks, then the events after them: a new machine with the chunks and a
-checkpoint (and no events of earlier sessions) draws the same curves.
+checkpoint (and no events of earlier sessions) draws the same curves. ``run_series`` reads several tags
+the same way, each kind's chunks once.
 """
 
 from __future__ import annotations
@@ -61,16 +62,39 @@ def _read_chunk(path: Path, columns: tuple) -> np.ndarray:
 
 def episode_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """``(steps, values)`` of one tag: the record's chunks, then the events logged after them."""
-    if tag not in TAGS:
-        return event_series(folder, tag)
-    kind, column = TAGS[tag]
-    rows = [_read_chunk(path, COLUMNS[kind]) for _, _, path in _chunks(folder, kind)]
-    recorded = np.concatenate(rows) if rows else np.zeros((0, 1 + len(COLUMNS[kind])))
-    until = recorded_until(folder, kind)
-    steps, values = event_series(folder, tag)
-    later = steps > until
-    index = 1 + COLUMNS[kind].index(column)
-    return (np.concatenate([recorded[:, 0], steps[later]]), np.concatenate([recorded[:, index], values[later]]))
+    return run_series(folder, (tag,))[tag]
+
+
+def run_series(folder: Path, tags) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{tag: (steps, values)}`` of several tags, as ``episode_series`` reads each, with each kind's chunks
+    read once for all its tags (a paper-budget run's chunks are megabytes)."""
+    series = {tag: event_series(folder, tag) for tag in tags if tag not in TAGS}
+    for kind, columns in COLUMNS.items():
+        wanted = [tag for tag in tags if TAGS.get(tag, (None,))[0] == kind]
+        if not wanted:
+            continue
+        table, until = _recorded(folder, kind)
+        for tag in wanted:
+            steps, values = event_series(folder, tag)
+            later = steps > until
+            index = 1 + columns.index(TAGS[tag][1])
+            series[tag] = (np.concatenate([table[:, 0], steps[later]]),
+                           np.concatenate([table[:, index], values[later]]))
+    return series
+
+
+def recorded(folder: Path, kind: str = "episodes") -> np.ndarray:
+    """The kind's chunks alone, as one table in step order (``step`` then ``COLUMNS[kind]``): what a commit
+    holds of the run, without the events a training run may be writing."""
+    return _recorded(folder, kind)[0]
+
+
+def _recorded(folder: Path, kind: str) -> tuple[np.ndarray, int]:
+    """``(the kind's chunks as one table, the last step they cover or -1)``."""
+    chunks = _chunks(folder, kind)
+    rows = [_read_chunk(path, COLUMNS[kind]) for _, _, path in chunks]
+    table = np.concatenate(rows) if rows else np.zeros((0, 1 + len(COLUMNS[kind])))
+    return table, chunks[-1][1] if chunks else -1
 
 
 def _checkpointed_step(folder: Path) -> int:
@@ -89,7 +113,9 @@ def export(folder: Path) -> list[Path]:
     written = []
     for kind, columns in COLUMNS.items():
         until = recorded_until(folder, kind)
-        series = [episode_series(folder, tag) for tag, (k, _) in TAGS.items() if k == kind]
+        kind_tags = [tag for tag, (k, _) in TAGS.items() if k == kind]  # in the order of the kind's columns
+        by_tag = run_series(folder, kind_tags)
+        series = [by_tag[tag] for tag in kind_tags]
         steps = series[0][0]
         new = (steps > until) & (steps <= stop)
         if not new.any():

@@ -2,7 +2,11 @@
 
 ``summary.json`` and ``config.json`` are checked as they are read: a file that is not
 JSON, not an object, or lacks a field the table needs (or holds one of the wrong type)
-is a ``BadRequest`` naming the file and what is wrong, never a traceback.
+is a ``BadRequest`` naming the file and what is wrong, never a traceback. config.json gets
+the checks ``python -m node_rl.evaluate`` gives it (``PPOConfig.from_saved``), so that compare
+never tabulates a run that evaluate refuses. The learning curves (the episode record's chunks and
+the events after them) are read here too, once, and kept in the record: a run whose curves cannot
+be read is refused with the rest, before the table or a plot is written.
 """
 
 from __future__ import annotations
@@ -13,16 +17,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
+
 from ..ppo import provenance
 from ..ppo.checkpoint import is_json_int, is_json_number
+from ..ppo.config import PPOConfig
 from ..ppo.run_files import CHECKPOINT_LIMIT, FileMissing, opened, read_json_object
 from ..ppo.envs import check_import_allowed
 from ..ppo.errors import BadRequest
 from ..ppo.status import RunStatus
-from .episode_record import episode_series
+from .episode_record import run_series
 from .variants import model_of_run
 
 EVALUATION_EPISODES = 10
+RETURNS, LENGTHS, NFE = "charts/episodic_return", "charts/episodic_length", "ode/nfe"
+NO_SERIES = (np.zeros(0), np.zeros(0))  # an MLP run logs no NFE
 
 
 KINDS = {"a string": lambda v: isinstance(v, str), "an integer": is_json_int, "a number": is_json_number,
@@ -56,6 +65,8 @@ class RunRecord:
     # provenance.json's segments, oldest first; None for a run trained before node-rl recorded them
     segments: Optional[list] = field(default=None, compare=False)
     settings: dict = field(default_factory=dict, compare=False)  # config.json, for telling duplicates apart
+    # tag -> (steps, values) of the curves the plots draw, read with the run; empty for a record made by hand
+    series: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def name(self) -> str:
@@ -124,9 +135,11 @@ def _evaluation(folder: Path, steps: int) -> dict:
 
 
 def _config(folder: Path) -> dict:
-    """A run's config.json, checked to name a model and to hold a valid episode limit."""
+    """A run's config.json, checked as evaluate checks it (every field there, each of its type), and to name a
+    model and hold a valid episode limit."""
     path = folder / "config.json"
     config = read_json_object(path)
+    PPOConfig.from_saved(config, str(path))  # evaluate's checks; the table keeps the file's dict, as read
     limit = config.get("max_episode_steps")
     if limit is not None and not (is_json_int(limit) and limit > 0):
         raise BadRequest(f"{path}: 'max_episode_steps' should be a positive integer or null, not {_shown(limit)}")
@@ -138,16 +151,29 @@ def _config(folder: Path) -> dict:
     return config
 
 
+def curves_of(folder: Path, policy: str) -> dict:
+    """The series the table and the plots read, each kind's chunks once; BadRequest for a chunk or an event
+    file that cannot be read (the message names it)."""
+    try:
+        series = run_series(folder, (RETURNS, LENGTHS, NFE) if policy == "node" else (RETURNS, LENGTHS))
+    except OSError as error:
+        raise BadRequest(f"cannot read the learning curves of {folder}: {error.strerror or error}") from None
+    return {NFE: NO_SERIES, **series}
+
+
 def mean_nfe(folder: Path) -> float:
     """The mean over training of the ``ode/nfe`` the trainer logs each update (field evaluations per forward
     pass); nan when the run logged none."""
-    _, values = episode_series(folder, "ode/nfe")
+    return _mean(run_series(folder, (NFE,))[NFE][1])
+
+
+def _mean(values: np.ndarray) -> float:
     return float(values.mean()) if len(values) else float("nan")
 
 
 def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
-    """The table's record of a finished run; BadRequest, naming the file and the problem, for a folder that
-    cannot be read (or whose policy cannot be evaluated)."""
+    """The table's record of a finished run, with its curves; BadRequest, naming the file and the problem, for a
+    folder that cannot be read (or whose policy cannot be evaluated)."""
     folder = Path(folder)
     summary = read_summary(folder)
     config = _config(folder)
@@ -160,13 +186,13 @@ def read_run(folder: Path, evaluate: bool = True) -> RunRecord:
     if summary["status"] != RunStatus.FINISHED:
         raise BadRequest(f"{folder} has not finished (status {summary['status']!r}); resume it first")
     steps = summary["total_timesteps"]
+    series = curves_of(folder, config["policy"])  # before evaluating: a run refused here costs no episodes
     eval_return = _evaluation(folder, steps)["mean_return"] if evaluate else float("nan")
     return RunRecord(path=folder, env_id=summary["env_id"], model=model, seed=summary["seed"], steps=steps,
                      final_return=_number(summary["final_return"]), final_ep_len=_number(summary["final_ep_len"]),
                      elapsed_s=float(summary["elapsed_s"]), eval_return=eval_return,
-                     max_episode_steps=config.get("max_episode_steps"),
-                     mean_nfe=mean_nfe(folder) if config["policy"] == "node" else float("nan"),
-                     segments=provenance.read(folder), settings=config)
+                     max_episode_steps=config.get("max_episode_steps"), mean_nfe=_mean(series[NFE][1]),
+                     segments=provenance.read(folder), settings=config, series=series)
 
 
 def _number(value) -> float:
