@@ -8,6 +8,7 @@
 #   bash docs/results/paper_budget.sh record   # add each run's episode-record chunk (commit these, not events)
 #   bash docs/results/paper_budget.sh status   # the grid's last progress lines
 #   bash docs/results/paper_budget.sh progress # each run's steps (from its checkpoint) and the grid's total
+#   bash docs/results/paper_budget.sh reading ENV [SEED]  # one seed's milestones and plots, from the record
 #
 # start resumes what is there: finished runs are read, stopped ones resumed, from the same pinned commit.
 # The first start records the commit in results/paper-budget/pinned-commit and the venv's packages in
@@ -102,7 +103,11 @@ for env in ("Humanoid-v5", "HalfCheetah-v5"):
 print(f"grid: {done:,} of {12 * budget:,} steps ({100 * done / (12 * budget):.1f}%)")
 PY
     ;;
+  reading)  # the one-seed reading of docs/results.md: plots into docs/results/paper-budget, Markdown on stdout
+    python docs/results/paper_budget_reading.py "${2:?name the environment: Humanoid-v5 or HalfCheetah-v5}" \
+      --seed "${3:-1}"
+    ;;
   *)
-    sed -n 2,19p "$0"; exit 2
+    sed -n 2,20p "$0"; exit 2
     ;;
 esac

@@ -1,0 +1,127 @@
+"""A reading of the paper-budget grid before all its seeds are in: one seed's ppo and node-rk4 on one task.
+
+    python docs/results/paper_budget_reading.py Humanoid-v5 [--seed 1] [--out docs/results/paper-budget]
+
+From the committed run folders alone (results/paper-budget/<env>/<model>/seed-<s>: their record chunks and
+summary.json; it trains nothing and needs no TensorBoard events), it writes the paper's two plots for the
+task, as the paper draws them (a rolling mean over 25 episodes against environment steps in millions):
+
+    <out>/<env>-seed<s>-return.png    Figure 4's panel: episodic return
+    <out>/<env>-seed<s>-ep_len.png    Figure 10 (Humanoid-v5) or 9 (HalfCheetah-v5): episode length
+
+and prints, as Markdown, the mean return and length of the last 100 episodes finished by 1M, 3M, 5M, 10M and
+15M steps (the definition of summary.json's final_return, taken at each milestone), and the run's final
+figures beside the paper's Table 1 row. A milestone a run has not reached yet is shown as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from node_rl.compare.curves import rolling_mean
+from node_rl.compare.episode_record import recorded
+from node_rl.ppo.run_files import read_json_object, write_figure
+
+REPO = Path(__file__).resolve().parents[2]
+GRID = REPO / "results" / "paper-budget"
+MODELS = ("ppo", "node-rk4")
+MILESTONES = (1_000_000, 3_000_000, 5_000_000, 10_000_000, 15_000_000)
+LAST_EPISODES = 100  # what final_return and final_ep_len average (the trainer's episode statistics)
+WINDOW = 25  # the paper's rolling mean
+# Table 1 of the paper: (steps, final return, final ep_len, elapsed hours) per model
+PAPER = {
+    "Humanoid-v5": {"ppo": (15_001_600, 530.1929, 104.06, 2.34), "node-rk4": (15_001_600, 3468.7671, 617.37, 13.44)},
+    "HalfCheetah-v5": {"ppo": (15_007_744, 1990.3373, 1000, 18.42 / 60),
+                       "node-rk4": (15_007_744, 5812.5371, 1000, 3.563)},
+}
+LENGTH_FIGURE = {"Humanoid-v5": "Figure 10", "HalfCheetah-v5": "Figure 9"}
+
+
+def episodes(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(steps, returns, lengths)`` of every episode in the run's committed record chunks, in step order (not
+    its events: a run training now writes those while they are read)."""
+    table = recorded(folder, "episodes")
+    return table[:, 0], table[:, 1], table[:, 2]
+
+
+def at_milestone(steps: np.ndarray, values: np.ndarray, milestone: int, finished: bool):
+    """The mean of the last ``LAST_EPISODES`` values finished by ``milestone``; None before the record gets
+    there. A finished run has reached every milestone: the last, 15M, is its budget rounded to whole updates
+    (14,999,552 steps)."""
+    if not finished and (not len(steps) or steps[-1] < milestone):
+        return None
+    finished = values[steps <= milestone]
+    return float(finished[-LAST_EPISODES:].mean()) if len(finished) else None
+
+
+def plot(runs: dict, column: int, ylabel: str, title: str, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figure, axis = plt.subplots(figsize=(6, 4))
+    for model, (steps, *series) in runs.items():
+        axis.plot(steps / 1e6, rolling_mean(series[column], WINDOW), label=model, linewidth=1)
+    axis.set_xlabel("environment steps (millions)")
+    axis.set_ylabel(f"{ylabel} (rolling mean of {WINDOW} episodes)")
+    axis.set_title(title)
+    axis.legend()
+    figure.tight_layout()
+    write_figure(path, figure, dpi=110)
+    plt.close(figure)
+
+
+def _cell(value, digits: int) -> str:
+    return "not reached" if value is None else f"{value:,.{digits}f}"
+
+
+def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
+    folders = {model: grid / env_id / model / f"seed-{seed}" for model in MODELS}
+    runs = {model: episodes(folder) for model, folder in folders.items()}
+    # What the record holds, not what the run has trained since (a run training now is ahead of its commit).
+    finished = {model: read_json_object(folder / "summary.json")["status"] == "finished"
+                for model, folder in folders.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    name = f"{env_id}-seed{seed}"
+    plot(runs, 0, "episodic return", f"{env_id}, seed {seed}: return (Figure 4)", out / f"{name}-return.png")
+    plot(runs, 1, "episode length", f"{env_id}, seed {seed}: episode length ({LENGTH_FIGURE.get(env_id, '')})",
+         out / f"{name}-ep_len.png")
+    lines = [f"One seed (seed {seed}) of each model; the mean over the last {LAST_EPISODES} training episodes "
+             "finished by each step count (return / episode length).", "",
+             "| model | recorded to step | " + " | ".join(f"{m // 1_000_000}M" for m in MILESTONES) + " |",
+             "|---|---:|" + "---:|" * len(MILESTONES)]
+    for model, (steps, returns, lengths) in runs.items():
+        cells = [f"{_cell(at_milestone(steps, returns, m, finished[model]), 0)} / "
+                 f"{_cell(at_milestone(steps, lengths, m, finished[model]), 0)}" for m in MILESTONES]
+        cells = [cell if "not reached" not in cell else "not reached" for cell in cells]
+        lines.append(f"| {model} | {int(steps[-1]):,} | " + " | ".join(cells) + " |")
+    if env_id in PAPER:
+        lines += ["", "| model | recorded to step | last 100 return | last 100 ep_len | the paper's steps | "
+                      "the paper's return | the paper's ep_len |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for model, (steps, returns, lengths) in runs.items():
+            paper_steps, paper_return, paper_length, _ = PAPER[env_id][model]
+            lines.append(f"| {model} | {int(steps[-1]):,} | {returns[-LAST_EPISODES:].mean():,.1f} | "
+                         f"{lengths[-LAST_EPISODES:].mean():,.1f} | {paper_steps:,} | {paper_return:,.1f} | "
+                         f"{paper_length:,.1f} |")
+    lines += ["", f"![{env_id} seed {seed}: return]({out.name}/{name}-return.png) "
+                  f"![{env_id} seed {seed}: episode length]({out.name}/{name}-ep_len.png)"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("env_id", choices=sorted(PAPER))
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--grid", type=Path, default=GRID, help="the grid's --out [default: results/paper-budget]")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "paper-budget",
+                        help="where the plots go [default: docs/results/paper-budget]")
+    args = parser.parse_args(argv)
+    sys.stdout.write(reading(args.env_id, args.seed, args.grid, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,63 @@
+"""docs/results/paper_budget_reading.py, the one-seed reading of the paper-budget grid, on a grid of record chunks
+made up here, whose milestone means are known in closed form."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper_budget_reading.py"
+EPISODE_STEPS = 1_000  # one episode finishes every 1,000 steps
+
+
+@pytest.fixture(scope="module")
+def reading_module():
+    spec = importlib.util.spec_from_file_location("paper_budget_reading", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(grid: Path, model: str, last_step: int, status: str, chunk_at: int) -> None:
+    """A run whose k-th episode ends at step 1,000 k with return k and length 2 k, in two record chunks."""
+    folder = grid / "Humanoid-v5" / model / "seed-1"
+    (folder / "record").mkdir(parents=True)
+    episodes = np.arange(1, last_step // EPISODE_STEPS + 1)
+    for part in (episodes[episodes * EPISODE_STEPS <= chunk_at], episodes[episodes * EPISODE_STEPS > chunk_at]):
+        lines = ["step,return,length"] + [f"{k * EPISODE_STEPS},{float(k)!r},{2 * k}" for k in part]
+        name = f"episodes-{part[0] * EPISODE_STEPS}-{part[-1] * EPISODE_STEPS}.csv"
+        (folder / "record" / name).write_text("\n".join(lines) + "\n")
+    (folder / "summary.json").write_text(json.dumps({"status": status, "total_timesteps": last_step}))
+
+
+def test_milestones_plots_and_the_papers_row(reading_module, tmp_path):
+    grid, out = tmp_path / "grid", tmp_path / "plots"
+    _run(grid, "ppo", 14_999_000, "finished", chunk_at=4_000_000)
+    _run(grid, "node-rk4", 6_000_000, "interrupted", chunk_at=2_500_000)
+    text = reading_module.reading("Humanoid-v5", 1, grid, out)
+
+    def mean_of_last_100_by(step):  # episodes k = step/1000 - 99 ... step/1000: their mean is k_last - 49.5
+        return step / EPISODE_STEPS - 49.5
+
+    milestones_table = text.split("\n\n")[1]
+    rows = {line.split(" | ")[0].strip("| "): line for line in milestones_table.splitlines()}
+    ppo_milestones = [f"{mean_of_last_100_by(m):,.0f} / {2 * mean_of_last_100_by(m):,.0f}"
+                      for m in (1_000_000, 3_000_000, 5_000_000, 10_000_000)]
+    # the finished run has reached 15M: its budget, whole updates short of 15,000,000, ends at 14,999,000
+    ppo_milestones.append(f"{mean_of_last_100_by(14_999_000):,.0f} / {2 * mean_of_last_100_by(14_999_000):,.0f}")
+    assert rows["ppo"] == "| ppo | 14,999,000 | " + " | ".join(ppo_milestones) + " |"
+    node_milestones = [f"{mean_of_last_100_by(m):,.0f} / {2 * mean_of_last_100_by(m):,.0f}"
+                       for m in (1_000_000, 3_000_000, 5_000_000)] + ["not reached", "not reached"]
+    assert rows["node-rk4"] == "| node-rk4 | 6,000,000 | " + " | ".join(node_milestones) + " |"
+    paper_rows = [line for line in text.splitlines() if "| 15,001,600 |" in line]
+    assert paper_rows == [f"| ppo | 14,999,000 | {mean_of_last_100_by(14_999_000):,.1f} | "
+                          f"{2 * mean_of_last_100_by(14_999_000):,.1f} | 15,001,600 | 530.2 | 104.1 |",
+                          f"| node-rk4 | 6,000,000 | {mean_of_last_100_by(6_000_000):,.1f} | "
+                          f"{2 * mean_of_last_100_by(6_000_000):,.1f} | 15,001,600 | 3,468.8 | 617.4 |"]
+    for name in ("Humanoid-v5-seed1-return.png", "Humanoid-v5-seed1-ep_len.png"):
+        assert (out / name).read_bytes().startswith(b"\x89PNG")
+        assert f"plots/{name}" in text
