@@ -173,6 +173,52 @@ def test_compare_writes_no_output_through_a_link(run, tmp_path, capsys):
         assert stat.S_ISREG(os.lstat(link).st_mode), f"{link} is still a link"
 
 
+def _plant_links(folder: Path, names, victims: Path) -> dict:
+    """A link at each ``folder/name`` to a file of the user's of its own; returns {link: victim}."""
+    planted = {}
+    for name in names:
+        victim = victims / f"victim-{name}"
+        victim.write_text(VICTIM_TEXT)
+        (folder / name).unlink(missing_ok=True)
+        (folder / name).symlink_to(victim)
+        planted[folder / name] = victim
+    return planted
+
+
+def _nothing_written_through(planted: dict) -> None:
+    for link, victim in planted.items():
+        assert victim.read_text() == VICTIM_TEXT, f"written through {link}"
+        assert stat.S_ISREG(os.lstat(link).st_mode), f"{link} is still a link"
+
+
+def test_a_grid_writes_nothing_through_links_at_every_name_it_writes(tmp_path, capsys):
+    """A grid of both kinds of model, its run folders laid out beforehand with a link at every name a run
+    writes (a run that failed before its first checkpoint leaves such a folder), then the table of the same
+    runs into an --out holding a link at every name compare writes there: no link is written through."""
+    victims, grid = tmp_path / "victims", tmp_path / "grid"
+    victims.mkdir()
+    run_names = ["config.json", "summary.json", "provenance.json", "evaluation.json", "worker.json"]
+    planted = {}
+    for model in ("ppo", "node-rk4"):
+        folder = grid / "CartPole-v1" / model / "seed-1"
+        folder.mkdir(parents=True)
+        (victims / model).mkdir()
+        planted.update(_plant_links(folder, run_names, victims / model))
+    args = ["--env-id", "CartPole-v1", "--models", "ppo", "node-rk4", "--seeds", "1", "--total-timesteps", "64",
+            *TINY_SET, "--no-progress", "--bootstrap-resamples", "200"]
+    assert compare_main([*args, "--out", str(grid)]) == 0
+    _nothing_written_through(planted)
+    out_names = sorted(path.name for path in grid.iterdir() if path.is_file())
+    assert {"table.md", "table.csv", "curves.png", "ep_len.png", "nfe.png", "aggregates.md", "aggregates.csv",
+            "bootstrap_cache.json", "random_policy.json"} <= set(out_names)
+    out = tmp_path / "out"
+    out.mkdir()
+    (victims / "out").mkdir()
+    planted = _plant_links(out, out_names, victims / "out")
+    assert compare_main(["--runs", str(grid), "--out", str(out), "--bootstrap-resamples", "200"]) == 0
+    _nothing_written_through(planted)
+
+
 def test_the_record_export_refuses_a_linked_record_folder(run, tmp_path, capsys):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
