@@ -59,13 +59,13 @@ def two_column_chunk(run) -> str:
 def fifo_events(run) -> str:
     fifo = run / "events.out.tfevents.1.fifo"
     os.mkfifo(fifo)
-    return f"{fifo} is not a regular file (a link, a FIFO or a device)"
+    return f"{fifo} is a FIFO (named pipe), not a regular file"
 
 
 def linked_events(run) -> str:
     link = run / "events.out.tfevents.1.link"
     link.symlink_to(next(run.glob("events.out.tfevents.*")))
-    return f"{link} is not a regular file (a link, a FIFO or a device)"
+    return f"{link} is a symbolic link, not a regular file"
 
 
 BAD_CURVES = {"a 2-column episodes chunk": two_column_chunk, "an event file that is a FIFO": fifo_events,

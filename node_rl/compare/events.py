@@ -9,14 +9,12 @@ failed before its first checkpoint) and are skipped.
 
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from ..ppo.errors import BadRequest
+from ..ppo.run_files import regular_file_at
 
 EVENT_FILES = "events.out.tfevents.*"
 HEADER_EVENTS = 4  # a writer's first events: its file version, and the restart marker of a resumed session
@@ -36,25 +34,11 @@ def _opening(path: Path) -> tuple[Optional[float], Optional[int]]:
     return first_time, resumed_from
 
 
-def _regular(path: Path) -> bool:
-    """True for an event file to read; BadRequest for a link (TensorBoard's reader opens it by name, and would
-    follow one anywhere), a FIFO (which would block the reader) or anything else that is not a regular file."""
-    try:
-        mode = os.lstat(path).st_mode
-    except FileNotFoundError:  # gone since the listing
-        return False
-    except OSError as error:
-        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
-    if not stat.S_ISREG(mode):
-        raise BadRequest(f"{path} is not a regular file (a link, a FIFO or a device); a run's event files must be "
-                         "the files TensorBoard wrote")
-    return True
-
-
 def event_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """``(steps, values)`` of one scalar tag of a run, from its current run's event files only."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    files = [(*_opening(path), path) for path in Path(folder).glob(EVENT_FILES) if _regular(path)]
+    files = [(*_opening(path), path) for path in Path(folder).glob(EVENT_FILES)
+             if regular_file_at(path)]  # a link or a FIFO refused: TensorBoard's reader would follow or block
     files = sorted((f for f in files if f[0] is not None), key=lambda f: (f[0], f[2].name))  # empty files: none
     events: list = []
     for _, resumed_from, path in files:

@@ -75,6 +75,20 @@ def _not_regular(path: Path, mode: int) -> BadRequest:
                       "in a run folder (replace it with the file itself)")
 
 
+def regular_file_at(path: Path) -> bool:
+    """True for a regular file at ``path``, False for nothing there; BadRequest for anything else. For a reader
+    that opens the file by its name itself (TensorBoard's), which would follow a link or block on a FIFO."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return False
+    except OSError as error:
+        raise BadRequest(f"cannot read {path}: {error.strerror or error}") from None
+    if not stat.S_ISREG(mode):
+        raise _not_regular(path, mode)
+    return True
+
+
 def _open_regular(path: Path, limit: int) -> int:
     """A read-only descriptor of the regular file ``path``, at most ``limit`` bytes; BadRequest otherwise."""
     try:
