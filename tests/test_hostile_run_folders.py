@@ -366,3 +366,16 @@ def test_a_grid_refuses_a_linked_folder_under_out(tmp_path, capsys):
     assert f"{out}/CartPole-v1 is a symbolic link, not a folder" in one_error_line(capsys.readouterr().err,
                                                                                     "node_rl.compare")
     assert list(elsewhere.iterdir()) == []
+
+
+def test_a_tracking_refusal_leaves_no_default_run_folder(tmp_path, monkeypatch, capsys):
+    """Without --run-dir the run claims runs/<env>__<model>__<seed>__<time> first (so that two runs started in
+    the same second never share one); a refusal after the claim takes it back."""
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
+    monkeypatch.chdir(tmp_path)
+    assert run_cli(["--env-id", "CartPole-v1", "--policy", "mlp", *TINY, "--total-timesteps", "64", "--track",
+                    "--wandb-project", "a/b"]) == 2
+    assert "Invalid project name 'a/b'" in one_error_line(capsys.readouterr().err, "node_rl.ppo")
+    assert list((tmp_path / "runs").iterdir()) == []

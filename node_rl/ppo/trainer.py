@@ -8,6 +8,7 @@ end, so that ``--resume`` continues exactly where the run stopped.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 from pathlib import Path
@@ -73,10 +74,17 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
     config, observation_space, action_space = checked(config, explicit)
     _say(rounding_notice(config))
     if config.run_dir is not None:
-        RunFolder(config.run_dir).check_holds_no_run()  # before anything is made
-    folder = RunFolder.claim_new(default_run_dir(config)) if config.run_dir is None else RunFolder(config.run_dir)
-    config = dataclasses.replace(config, run_dir=str(folder.path))
-    return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
+        folder = RunFolder(config.run_dir)
+        folder.check_holds_no_run()  # before anything is made
+        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
+    folder = RunFolder.claim_new(default_run_dir(config))  # made now, so that two runs never share one
+    try:
+        return _train_in(folder, dataclasses.replace(config, run_dir=str(folder.path)), observation_space,
+                         action_space, None, stop_after_iterations, on_session)
+    except BadRequest:  # refused before the first write (the W&B project, say): the claim is undone
+        with contextlib.suppress(OSError):
+            folder.path.rmdir()  # only if still empty
+        raise
 
 
 def _say(notice: Optional[str]) -> None:
@@ -98,7 +106,8 @@ def _summary_of(folder: RunFolder, state: dict) -> Optional[dict]:
 
 def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, resumed: Optional[tuple],
               stop_after_iterations: Optional[int], on_session: Optional[Callable]) -> dict:
-    """Runs a session in ``folder``; ``resumed`` is ``(checkpoint state, FileIdentity as read)`` for a resume.
+    """Runs a session in ``folder``; ``resumed`` is ``(checkpoint state, the file's identity when it was read)``
+    for a resume (``RunFolder.load_checkpoint_as_read``).
 
     Whatever can refuse the request comes before the first write into the folder: the session is built and
     the checkpoint loaded into it in memory, and the W&B run started (a project it cannot log to is refused);
