@@ -16,8 +16,9 @@ from dataclasses import replace
 
 import torch
 
+from . import registry
 from .backends import torchdiffeq_options
-from .backends.torchdiffeq_options import _ADAPTIVE_OPTIONS, _check_options, _checked_norm
+from .backends.torchdiffeq_options import _ADAPTIVE_OPTIONS, TIME_GRADIENT_MODES, _check_options, _checked_norm
 from .registry import Method, MethodInfo, SolveConfig
 from .validation import check_adjoint_tolerance, refuse_dtypes
 from .explicit.adaptive_adjoint import AdjointSolve, adjoint_norm
@@ -36,6 +37,10 @@ _STEPPED_AS_GIVEN = ("first_step", "min_step", "max_step", "safety", "ifactor", 
 PAIRS = {"dopri5": (DOPRI5, "Dormand-Prince 5(4), torchdiffeq's rules and steps, run in-house"),
          "bosh3": (BOSH3, "Bogacki-Shampine 3(2), torchdiffeq's rules and steps, run in-house"),
          "tsit5": (TSIT5, "Tsitouras 5(4), with torchdiffeq's step-size rules, run in-house")}
+# Each pair's torchdiffeq counterpart, which serves what the stepper does not (torchdiffeq 0.2.5 has no tsit5).
+# Named here rather than looked up, so that registering the pairs does not import torchdiffeq; a test holds
+# the names to torchdiffeq's solvers.
+TORCHDIFFEQ_COUNTERPARTS = {"dopri5": "torchdiffeq:dopri5", "bosh3": "torchdiffeq:bosh3", "tsit5": None}
 
 
 def control_of(config: SolveConfig) -> StepControl:
@@ -81,10 +86,16 @@ def _check_per_row(y0: torch.Tensor, config: SolveConfig) -> None:
                          "options['norm']")
 
 
-def in_house_method(name: str, fallback: Method | None) -> Method:
-    """The registry Method of one pair; ``fallback`` (torchdiffeq's own) serves what the stepper does not."""
+def in_house_method(name: str) -> Method:
+    """The registry Method of one pair; its torchdiffeq counterpart (looked up when first needed, which imports
+    torchdiffeq) serves what the stepper does not."""
     pair, description = PAIRS[name]
     stepper = AdaptiveRK(pair)
+    fallback_name = TORCHDIFFEQ_COUNTERPARTS[name]
+    has_fallback = fallback_name is not None
+
+    def fallback() -> Method:
+        return registry.get(fallback_name)
 
     def check(y0, config):
         _check_per_row(y0, config)
@@ -92,7 +103,7 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
         refuse_dtypes(config.method, y0, (torch.float16, torch.bfloat16),
                       "its step-size control underflows in float16 and crawls in bfloat16, whose values cannot "
                       "meet its tolerances")
-        if fallback is None:
+        if not has_fallback:
             refuse_dtypes(config.method, y0, ("complex",), "the in-house stepper has no complex arithmetic")
 
     def solved(func, y0, t, config, keep_outputs):
@@ -102,21 +113,21 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
                       method=config.method)
 
     def integrate(func, y0, t, config):
-        if fallback is not None and not served_in_house(y0, t, config):
-            return fallback.integrate(func, y0, t, for_torchdiffeq(config))
+        if has_fallback and not served_in_house(y0, t, config):
+            return fallback().integrate(func, y0, t, for_torchdiffeq(config))
         outputs, stats = solved(func, y0, t, config, keep_outputs=True)
         return torch.stack(outputs), stats
 
     def final(func, y0, t, config):
-        if fallback is not None and not served_in_house(y0, t, config):
-            ys, stats = fallback.integrate(func, y0, t, for_torchdiffeq(config))
+        if has_fallback and not served_in_house(y0, t, config):
+            ys, stats = fallback().integrate(func, y0, t, for_torchdiffeq(config))
             return ys[-1], stats
         outputs, stats = solved(func, y0, t, config, keep_outputs=False)
         return outputs[-1], stats
 
     def backsolve(func, y0, t, config, params):
-        if fallback is not None and not served_in_house(y0, t, config):
-            return fallback.backsolve(func, y0, t, for_torchdiffeq(config), params)
+        if has_fallback and not served_in_house(y0, t, config):
+            return fallback().backsolve(func, y0, t, for_torchdiffeq(config), params)
         check(y0, config)
         if config.options.get("per_row"):
             raise ValueError(f"{config.method}: options['per_row'] works with adjoint=None and adjoint='checkpoint', "
@@ -129,7 +140,7 @@ def in_house_method(name: str, fallback: Method | None) -> Method:
 
     info = MethodInfo(
         name=name, backend="node_rl", order=pair.tableau.order, adaptive=True,
-        options=_ADAPTIVE_OPTIONS + ("per_row",) if fallback is not None else IN_HOUSE_OPTIONS,
-        time_gradient_modes=fallback.info.time_gradient_modes if fallback is not None else (),
+        options=_ADAPTIVE_OPTIONS + ("per_row",) if has_fallback else IN_HOUSE_OPTIONS,
+        time_gradient_modes=TIME_GRADIENT_MODES["adaptive"] if has_fallback else (),
         description=description, budget=("max_num_steps", DEFAULT_MAX_NUM_STEPS))
     return Method(info=info, integrate=integrate, final=final, backsolve=backsolve)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 from torch.utils.checkpoint import checkpoint
 
+from .fields_with_autograd import differentiates_inside
 from .registry import Method, SolveConfig
 from .stats import SolveStats
 from .validation import check_adjoint_tolerance
@@ -92,7 +93,17 @@ class _Backsolve(torch.autograd.Function):
 
 def backsolve(method: Method, func, y0, t, config: SolveConfig, params: tuple):
     if method.backsolve is not None:
-        return method.backsolve(func, y0, t, config, params)
+        try:
+            return method.backsolve(func, y0, t, config, params)
+        except RuntimeError as error:
+            # A method's own adjoint that is another library's (torchdiffeq's) solves forward without
+            # gradients, and cannot be made to give them to a field that needs them: said in one line.
+            if not differentiates_inside(func, t[0], y0):
+                raise
+            raise ValueError(f"{config.method}: func differentiates inside its forward (torch.autograd.grad), and "
+                             f"adjoint='backsolve' of {config.method} solves forward without gradients; use "
+                             "adjoint=None or 'checkpoint', an in-house method (dopri5, bosh3, tsit5, rk4, radau5, "
+                             "kvaerno5, ...), or enable gradients inside func") from error
     if method.info.adaptive:
         check_adjoint_tolerance(config)
     stats_out: list = []

@@ -2,8 +2,16 @@
 
 A method is an ``integrate`` function plus a :class:`MethodInfo` record. The
 public ``solve`` looks the name up here, checks the request against the record
-(options, adjoint mode), and calls ``integrate``. Backends register themselves
-when ``node_rl.solvers`` is imported; users add their own with :func:`register`.
+(options, adjoint mode), and calls ``integrate``. The built-in methods are declared
+when ``node_rl.solvers`` is imported (``builtin_methods``); users add their own with
+:func:`register`.
+
+A method whose module is slow to import (another library's: torchdiffeq, torchode and
+scipy take most of a second each; the stiff methods, which load scipy's LAPACK) is
+declared by a :class:`Provider`: the names it serves and a ``load`` that imports the
+module and builds them, called when one of those names is first asked for. A listing
+(``available()``) or an unknown name loads every provider, so what is registered never
+depends on what was asked before.
 """
 
 from __future__ import annotations
@@ -90,7 +98,50 @@ class Method:
     final: Optional[Callable] = None
 
 
+@dataclass(frozen=True)
+class Provider:
+    """Methods built on first use: ``load()`` imports their module and returns them. They are the ``names``
+    declared, and every name that starts with ``prefix`` (for a library whose list is its own)."""
+
+    load: Callable[[], list]
+    names: tuple = ()
+    prefix: Optional[str] = None
+
+    def provides(self, name: str) -> bool:
+        return name in self.names or (self.prefix is not None and name.startswith(self.prefix))
+
+
 _METHODS: dict[str, Method] = {}
+_PENDING: list[Provider] = []
+
+
+def provide(load: Callable[[], list], *, names: tuple = (), prefix: Optional[str] = None) -> None:
+    """Declares the methods ``load()`` builds, to be loaded when one of them is first asked for."""
+    _PENDING.append(Provider(load, tuple(names), prefix))
+
+
+def pending() -> tuple:
+    """The providers not loaded yet."""
+    return tuple(_PENDING)
+
+
+def _load(wanted: Callable[[Provider], bool]) -> None:
+    for provider in [p for p in _PENDING if wanted(p)]:
+        if provider not in _PENDING:
+            continue  # loaded meanwhile, by a load that asked for one of its methods
+        methods = provider.load()  # an ImportError leaves the provider pending, and says so at the next use too
+        _PENDING.remove(provider)
+        for method in methods:
+            add(method)
+
+
+def _load_for(name: str) -> None:
+    _load(lambda provider: provider.provides(name))
+
+
+def load_all() -> None:
+    """Loads every pending provider (a listing needs them all)."""
+    _load(lambda provider: True)
 
 
 def add(method: Method, *, replace: bool = False) -> None:
@@ -98,6 +149,7 @@ def add(method: Method, *, replace: bool = False) -> None:
     name = method.info.name
     if not isinstance(name, str) or not name or name != name.strip():
         raise ValueError(f"method name must be a non-empty string without surrounding spaces, got {name!r}")
+    _load_for(name)  # a built-in declared under this name is registered first, so that it is never replaced
     if name in _METHODS:
         if _METHODS[name].info.backend != "user":
             raise ValueError(f"{name!r} is a built-in {_METHODS[name].info.backend} method and cannot be replaced")
@@ -113,18 +165,23 @@ def get(name: str) -> Method:
     """The registered method called ``name``; ValueError listing what exists otherwise."""
     if not isinstance(name, str):
         raise TypeError(f"method must be a string naming a registered method, got {type(name).__name__}")
-    try:
-        return _METHODS[name]
-    except KeyError:
+    method = _METHODS.get(name)
+    if method is None:
+        _load_for(name)
+        method = _METHODS.get(name)
+    if method is None:
+        load_all()
+        method = _METHODS.get(name)
+    if method is None:
         close = close_names(name)
         hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-        raise ValueError(
-            f"unknown method {name!r}.{hint} Available methods: {', '.join(available())}"
-        ) from None
+        raise ValueError(f"unknown method {name!r}.{hint} Available methods: {', '.join(available())}")
+    return method
 
 
 def close_names(name: str) -> list[str]:
     """Up to three registered names close to ``name``, ignoring case ('RK4' -> 'rk4')."""
+    load_all()
     by_lower: dict[str, list[str]] = {}
     for registered in _METHODS:
         by_lower.setdefault(registered.lower(), []).append(registered)
@@ -142,6 +199,7 @@ def unregister(name: str) -> None:
 
 def available() -> list[str]:
     """Names of every registered method, sorted."""
+    load_all()
     return sorted(_METHODS)
 
 

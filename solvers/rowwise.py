@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import torch
 
+from .fields_with_autograd import first_evaluation
 from .validation import check_derivative
 
 
@@ -48,6 +49,9 @@ class RowwiseField:
         self.method = method
         self.per_row_time = per_row_time
         self._checked = False
+        # Whether a graph-free call has decided how func is called (fields_with_autograd): from then on
+        # ``self.func`` is the user's own, or, for a field that differentiates inside, it in GradientsInside.
+        self._graph_free_known = False
         self.broadcasts: bool | None = None  # over a leading dimension; None: not known yet
 
     def user_arguments(self, t, y):
@@ -63,11 +67,20 @@ class RowwiseField:
 
     def __call__(self, t, y):
         t_user, y_user = self.user_arguments(t, y)
-        dy = self.func(t_user, y_user)
+        dy = self.func(t_user, y_user) if self._graph_free_known else self._undecided_call(t_user, y_user)
+        return dy.reshape(y.shape)
+
+    def _undecided_call(self, t_user, y_user):
+        """``func(t_user, y_user)`` until a graph-free call has decided whether func differentiates inside its
+        forward and must be given gradients there (``first_evaluation``); the first call is checked."""
+        if self._checked and torch.is_grad_enabled():
+            return self.func(t_user, y_user)
+        self.func, dy = first_evaluation(self.func, t_user, y_user, self.method)
+        self._graph_free_known = not torch.is_grad_enabled()
         if not self._checked:
             check_derivative(dy, y_user, self.method)
             self._checked = True
-        return dy.reshape(y.shape)
+        return dy
 
     def one_row_time(self, t: float) -> torch.Tensor:
         """The time ``t`` as ``func`` takes it for one row (0-d, or ``(1, 1, ...)`` with per-row times in a batch),
@@ -81,10 +94,7 @@ class RowwiseField:
         reuses it through a stage's Newton iterations: there each tensor op costs as much as a small
         field's arithmetic."""
         y_user = y.view(((1,) if self.batched else ()) + tuple(self.state_shape))
-        dy = self.func(t_user, y_user)
-        if not self._checked:
-            check_derivative(dy, y_user, self.method)
-            self._checked = True
+        dy = self.func(t_user, y_user) if self._graph_free_known else self._undecided_call(t_user, y_user)
         return dy.reshape(-1)
 
     def evaluate_many(self, times, states: torch.Tensor) -> torch.Tensor:

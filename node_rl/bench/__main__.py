@@ -8,7 +8,8 @@ import sys
 # name -> (module, what it measures). Listed by hand rather than by importing each module, so that the
 # list prints at once (the benches import torch, gymnasium, SB3 or scipy).
 BENCHES = {
-    "solvers": ("node_rl.bench.solvers", "node_rl.odeint against torchdiffeq.odeint on an MLP field: time, memory"),
+    "solvers": ("node_rl.bench.solvers", "node_rl.odeint against torchdiffeq.odeint on an MLP field: time, memory; "
+                "odeint_event on the bouncing ball"),
     "stiff": ("node_rl.bench.stiff", "radau5 and kvaerno5/3 against scipy's Radau and BDF: steps, nfe, wall time"),
     "stiff-latent": ("node_rl.bench.stiff_latent", "the stiff neural-ODE case of 'stiff' on its own"),
     "block": ("node_rl.bench.block", "LatentODEBlock's forward against its bare parts run by hand"),

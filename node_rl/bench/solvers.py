@@ -5,9 +5,10 @@ thread, for a 2-layer tanh MLP vector field (batch 64, dim 16, hidden 64) and 16
 rk4 steps over [0, 1] (64 evaluations). ``node_rl.odeint`` is timed against
 ``torchdiffeq.odeint`` on the same field, with the same call: rk4, euler and
 midpoint with ``step_size`` 1/16; the adaptive pairs' measures (the spiral neural ODE,
-dopri5 forward and through ``odeint_adjoint``) are ``adaptive``'s. Timings interleave the contenders and
-report the median over rounds of the ratio within each round, so a noisy
-machine moves both sides alike.
+dopri5 forward and through ``odeint_adjoint``) are ``adaptive``'s, and the events row
+(torchdiffeq's bouncing-ball example through ``odeint_event``, with its backward pass) is
+``bouncing_ball``'s. Timings interleave the contenders and report the median over rounds of
+the ratio within each round, so a noisy machine moves both sides alike.
 Peak memory comes from the PyTorch profiler's allocation events (real CPU
 allocator bytes), not from timings.
 """
@@ -29,7 +30,7 @@ import torchdiffeq
 from torch.profiler import ProfilerActivity, profile
 
 from ..solvers import solve
-from . import adaptive
+from . import adaptive, bouncing_ball
 from ..solvers.torchdiffeq_api.odeint import odeint as node_rl_odeint
 
 BATCH, DIM, HIDDEN, STEPS = 64, 16, 64, 16
@@ -108,6 +109,14 @@ def peak_bytes(fn) -> int:
     return peak
 
 
+def measure_row(name, value, target=None):
+    """``(name, value, target, met)`` as the table prints it; ``target`` is ``"<= x"``, ``">= x"`` or None."""
+    if target is None:
+        return name, value, "-", None
+    bound = float(target.split()[1])
+    return name, value, target, value <= bound if target.startswith("<=") else value >= bound
+
+
 def hand_unrolled_rk4(field, y0, eval_times, h):
     """Classical RK4 written out by hand with the same fused operations: the floor any
     solver with this arithmetic can reach (no registry, no checks, no time grid)."""
@@ -172,12 +181,7 @@ def run(repeats: int, inner: int, spiral_iterations: int):
     backsolve_memory = peak_bytes(gradient(1000, "backsolve")) / peak_bytes(gradient(10, "backsolve"))
     backprop_memory = peak_bytes(gradient(1000, None)) / peak_bytes(gradient(10, None))
 
-    def row(name, value, target=None):
-        if target is None:
-            return name, value, "-", None
-        bound = float(target.split()[1])
-        return name, value, target, value <= bound if target.startswith("<=") else value >= bound
-
+    row = measure_row
     rows = [
         row("rk4 forward / 64 bare f-evals (no grad)", paired_ratio(forward, "rk4", "bare"), "<= 1.20"),
         row("  (reference) hand-unrolled rk4 / 64 bare f-evals", paired_ratio(forward, "hand_rk4", "bare")),
@@ -192,6 +196,7 @@ def run(repeats: int, inner: int, spiral_iterations: int):
         *adaptive.mlp_rows(field, y0, t, interleaved_seconds, paired_ratio, repeats, inner, row),
         *adaptive.per_row_rows(interleaved_seconds, paired_ratio, repeats, row),
         *(adaptive.spiral_rows(spiral_iterations, row) if spiral_iterations else []),
+        *bouncing_ball.rows(interleaved_seconds, paired_ratio, repeats, row),
     ]
     medians = {f"{group}:{name}": statistics.median(values) for group, table in
                (("fwd", forward), ("odeint", odeint_seconds), ("fwd+bwd", backward))

@@ -23,19 +23,18 @@ from __future__ import annotations
 from dataclasses import replace
 
 import torch
-from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_SOLVERS
 
 from ..errors import SolverError
 from ..registry import Method, MethodInfo, SolveConfig
 from ..stats import SolveStats
 from ..validation import check_adjoint_tolerance, check_outputs_finite, gradient_needed, refuse_dtypes
-from .real_torchdiffeq import real_torchdiffeq
+from .real_torchdiffeq import impl_module, real_torchdiffeq
 from .torchdiffeq_errors import STIFF_HINT, raise_translated, raised_inside, with_translated_backward
 from .torchdiffeq_observer import (MAX_NON_FINITE_EVALUATIONS, _BudgetExhausted, _NonFiniteAgain, _ObservedAdaptive,
                                    _ObservedFixedGrid, _ObservedFunc)
 from .torchdiffeq_options import (_ADAMS_OPTIONS, _ADAPTIVE_OPTIONS, _EXPLICIT_ADAMS_OPTIONS, _FIXED_OPTIONS,
-                                  _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, _check_options, _kind,
-                                  _torchdiffeq_kwargs)
+                                  _SCIPY_OPTIONS, DEFAULT_MAX_NFE, DEFAULT_MAX_NUM_STEPS, TIME_GRADIENT_MODES,
+                                  _check_options, _kind, _torchdiffeq_kwargs)
 
 # Plain names that mean the torchdiffeq implementation. dopri5 and bosh3 are in-house
 # (explicit/adaptive_methods), with torchdiffeq's under their torchdiffeq: names.
@@ -153,7 +152,7 @@ def _make_method(name: str, solver_class) -> Method:
         adaptive=kind != "fixed",
         adjoint_modes=adjoint_modes,
         options=options,
-        time_gradient_modes=() if kind == "scipy" else (None, "backsolve"),
+        time_gradient_modes=TIME_GRADIENT_MODES[kind],
         description=description,
         budget=budget,
     )
@@ -161,8 +160,8 @@ def _make_method(name: str, solver_class) -> Method:
 
 
 def methods() -> list[Method]:
-    """A Method for every torchdiffeq solver, plus the design's plain-name aliases."""
-    out = [_make_method(name, cls) for name, cls in TORCHDIFFEQ_SOLVERS.items()]
+    """A Method for every torchdiffeq solver, plus the design's plain-name aliases (this imports torchdiffeq)."""
+    out = [_make_method(name, cls) for name, cls in impl_module("odeint").SOLVERS.items()]
     by_name = {m.info.name: m for m in out}
     for plain in PLAIN_NAMES:
         prefixed = by_name[f"torchdiffeq:{plain}"]

@@ -9,10 +9,10 @@ torchdiffeq 0.2.5.
 from __future__ import annotations
 
 import torch
-from torchdiffeq._impl.solvers import AdaptiveStepsizeODESolver
 
 from ..registry import SolveConfig
 from ..validation import check_numeric_options
+from .real_torchdiffeq import impl_module
 
 # Options each kind of torchdiffeq solver understands (torchdiffeq 0.2.5).
 _ADAPTIVE_OPTIONS = ("norm", "min_step", "max_step", "first_step", "step_t", "jump_t",
@@ -31,6 +31,8 @@ DEFAULT_MAX_NUM_STEPS = 100_000
 # scipy_solver goes through solve_ivp, which has no step budget: a bound on evaluations
 # of func stands in for one (as for the scipy:* methods).
 DEFAULT_MAX_NFE = 200_000
+# The adjoint modes under which gradients reach t, for each kind: torchdiffeq's scipy wrapper goes through numpy.
+TIME_GRADIENT_MODES = {"adaptive": (None, "backsolve"), "fixed": (None, "backsolve"), "scipy": ()}
 
 
 def _check_options(config: SolveConfig) -> None:
@@ -68,7 +70,7 @@ def _check_options(config: SolveConfig) -> None:
 def _kind(solver_class) -> str:
     if solver_class.__name__ == "ScipyWrapperODESolver":
         return "scipy"
-    if issubclass(solver_class, AdaptiveStepsizeODESolver):
+    if issubclass(solver_class, impl_module("solvers").AdaptiveStepsizeODESolver):
         return "adaptive"
     return "fixed"
 

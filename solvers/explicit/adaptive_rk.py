@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ..errors import SolverError
+from ..fields_with_autograd import first_evaluation
 from ..stats import SolveStats
 from ..validation import all_finite, check_derivative
 from .embedded_tableaux import EmbeddedTableau
@@ -63,13 +64,14 @@ class AdaptiveRK:
         clock = _Clock(dtype, self._nodes[1:])
         t0 = times[0]
         start = torch.tensor(t0, dtype=dtype, device=device)
-        f0 = func(start, y0)
+        # Decides, for a graph-free solve, whether func differentiates inside (fields_with_autograd).
+        func, f0 = first_evaluation(func, start, y0, method)
         check_derivative(f0, y0, method)
         if not all_finite(f0):
             raise SolverError(method, t0, "the derivative at the initial state is nan or inf")
         nfe = 1
         if control.first_step is None:
-            dt = clock.rounded(control.initial_step(func, start, y0, f0, self.order, direction))
+            dt = control.initial_step(func, t0, y0, f0, self.order, direction)
             nfe += 1
         else:
             dt = control.first_step
@@ -165,10 +167,6 @@ class _Clock:
         self.scalar = {torch.float32: np.float32, torch.float16: np.float16}.get(dtype)
         if self.scalar is not None:
             self.nodes_in_dtype = tuple(self.scalar(c) for c in nodes)
-
-    def rounded(self, value: float) -> float:
-        """``value`` as the state's dtype holds it (torchdiffeq's first step is computed in that dtype)."""
-        return value if self.scalar is None else float(self.scalar(value))
 
     def stage_times(self, t0: float, h: float, t1: float) -> list:
         """``t_i = t0 + c_i h`` for the stages after the first; ``t1`` is ``t0 + h`` in float64."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import SolverError
+from ..fields_with_autograd import first_evaluation
 from ..stats import SolveStats
 from ..validation import all_finite, check_derivative
 from .adaptive_rk import STIFF_HINT, AdaptiveRK
@@ -49,7 +50,10 @@ class _Rows:
             d0, d1 = _row_rms(y0 / scale), _row_rms(f0 / scale)
             h0 = torch.where((d0 < 1e-5) | (d1 < 1e-5), torch.full_like(d0, 1e-6), 0.01 * d0 / d1).abs()
             step = (direction * h0).to(y0.dtype).view(row_shape)
-            f1 = func(t0 + step, y0 + step * f0)
+        # The probe is evaluated as torchdiffeq evaluates its own: in the caller's grad mode, at a state in
+        # y0's graph, so that a field that differentiates inside its forward can; only its value is kept.
+        f1 = func(t0 + step, y0 + step * f0).detach()
+        with torch.no_grad():
             d2 = (_row_rms((f1 - f0) / scale) / h0).abs()
             flat = (d1 <= 1e-15) & (d2 <= 1e-15)
             h1 = torch.where(flat, torch.maximum(torch.full_like(h0, 1e-6), h0 * 1e-3),
@@ -66,7 +70,8 @@ def solve_per_row(stepper: AdaptiveRK, func, y0: torch.Tensor, times: list, cont
     rows = _Rows(control, stepper.order)
     wanted = torch.tensor(times, dtype=torch.float64, device=device)
     t0 = torch.full((batch,), times[0], dtype=torch.float64, device=device)
-    f0 = func(t0.to(dtype).view(row_shape), y0)
+    # Decides, for a graph-free solve, whether func differentiates inside (fields_with_autograd).
+    func, f0 = first_evaluation(func, t0.to(dtype).view(row_shape), y0, method)
     check_derivative(f0, y0, method)
     if not all_finite(f0):
         raise SolverError(method, times[0], "the derivative at the initial state is nan or inf")

@@ -22,6 +22,7 @@ from dataclasses import replace
 import torch
 
 from ..errors import SolverError
+from ..fields_with_autograd import first_evaluation
 from ..registry import SolveConfig
 from ..stats import SolveStats
 from .tableaux import ButcherTableau
@@ -105,7 +106,14 @@ class FixedGridRK:
         y = y0
         for i, n in enumerate(counts):
             y_start = y
-            y = self.advance(func, y, times[i], times[i + 1], n, t, check_first=(i == 0), method=config.method)
+            grid = self._grid(times[i], times[i + 1], n, t.dtype, t.device)
+            k0 = None
+            if i == 0:
+                # The first slope is checked, and decides, for a graph-free solve, whether func differentiates
+                # inside (fields_with_autograd).
+                func, k0 = first_evaluation(func, grid[0][0], y, config.method)
+                check_derivative(k0, y, config.method)
+            y = self._steps(func, y, n, grid, k0)
             # One finiteness check per output keeps the hot loop free of syncs;
             # the failing step is located only when something went wrong.
             if not all_finite(y):
@@ -124,9 +132,9 @@ class FixedGridRK:
         key = (tuple(times), config.step_size, config.options.get("steps"), config.options.get("max_steps"))
         return _cached(self._plans, key, plan)
 
-    def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor, *, check_first=False, method=""):
+    def advance(self, func, y, ta: float, tb: float, n: int, like: torch.Tensor):
         """``n`` equal steps from ``ta`` to ``tb``; ``like`` gives dtype/device of the times passed to ``func``."""
-        return self._steps(func, y, n, self._grid(ta, tb, n, like.dtype, like.device), check_first, method)
+        return self._steps(func, y, n, self._grid(ta, tb, n, like.dtype, like.device))
 
     def traced_advance(self, func, y: torch.Tensor, ta: float, tb: float, n: int) -> torch.Tensor:
         """``advance`` for ``torch.compile`` to trace (``LatentODEBlock`` under PPO's ``--compile``): the grid
@@ -134,18 +142,15 @@ class FixedGridRK:
         would hold what the graph made, such as inference tensors from a rollout's trace, which a later
         training pass cannot use."""
         grid = (_grid_times(ta, tb, n, self._nodes, y.dtype, y.device), *self.scaled_plans((tb - ta) / n))
-        return self._steps(func, y, n, grid, False, "")
+        return self._steps(func, y, n, grid)
 
-    def _steps(self, func, y, n, grid, check_first, method):
+    def _steps(self, func, y, n, grid, k0=None):
+        """``n`` steps on ``grid``; ``k0``, when given, is the first step's first slope."""
         stage_times, later_stages, weights = grid
         stages = self.stages
         for step in range(n):
-            times = stage_times[step * stages:(step + 1) * stages]
+            y = self.step(func, y, stage_times[step * stages:(step + 1) * stages], later_stages, weights, k0)
             k0 = None
-            if check_first and step == 0:
-                k0 = func(times[0], y)
-                check_derivative(k0, y, method)
-            y = self.step(func, y, times, later_stages, weights, k0)
         return y
 
     def step(self, func, y, times, later_stages, weights, k0=None):
@@ -173,14 +178,15 @@ class FixedGridRK:
                        lambda: (_stage_times(ta, tb, n, self._nodes, dtype, device), *self.scaled_plans((tb - ta) / n)))
 
     def _raise_non_finite(self, func, y, ta, tb, n, like, method):
+        # Stepped again as the interval was, in the same grad mode: a field that differentiates inside its
+        # forward needs the graph it had there (under no_grad it would fail with autograd's error, not this one).
         h = (tb - ta) / n
-        with torch.no_grad():
-            for step in range(n):
-                y = self.advance(func, y, ta + step * h, ta + (step + 1) * h, 1, like)
-                if not all_finite(y):
-                    raise SolverError(method, ta + (step + 1) * h,
-                                      "the state became non-finite (nan or inf) in the step from "
-                                      f"t={ta + step * h:.10g}")
+        for step in range(n):
+            y = self.advance(func, y, ta + step * h, ta + (step + 1) * h, 1, like)
+            if not all_finite(y):
+                raise SolverError(method, ta + (step + 1) * h,
+                                  "the state became non-finite (nan or inf) in the step from "
+                                  f"t={ta + step * h:.10g}")
         raise SolverError(method, tb, "the state became non-finite (nan or inf)")
 
 

@@ -114,6 +114,14 @@ class JacobianSource:
         return apply
 
     def __call__(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        if torch.is_inference_mode_enabled():
+            # Inference tensors cannot enter a graph, and without one every Jacobian would come out zero
+            # (Newton's iteration degraded to a fixed-point one): made outside inference mode, on copies.
+            with torch.inference_mode(False):
+                return self._matrix(t.clone(), y.clone())
+        return self._matrix(t, y)
+
+    def _matrix(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         self.evaluations += 1
         if self.path == USER:
             return self._from_user(t, y)

@@ -2,7 +2,10 @@
 adaptive stepper, for ``node_rl.odeint``.
 
 The stepper follows torchdiffeq's step-size rules (``explicit/step_control``), so a served call takes
-torchdiffeq's steps; its arithmetic is what makes it faster (``explicit/adaptive_rk``). A tuple state
+torchdiffeq's steps; its arithmetic is what makes it faster (``explicit/adaptive_rk``). In float32 at
+tight tolerances, where the error estimate is mostly rounding, the steps are torchdiffeq's only as far
+as the rounding is: the controller's is torchdiffeq's to the bit, the stages' not yet (issue 39), so
+such a solve may make more or fewer evaluations than torchdiffeq's. A tuple state
 is joined into one tensor as torchdiffeq joins it, with torchdiffeq's default norm for it (the
 largest of the parts' RMS norms) or the user's ``norm`` given the tuple.
 

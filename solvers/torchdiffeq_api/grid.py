@@ -23,6 +23,7 @@ import torch
 
 from ..explicit.runge_kutta import FixedGridRK
 from ..explicit.tableaux import EULER, HEUN2, HEUN3, MIDPOINT, RK4_THREE_EIGHTHS
+from ..fields_with_autograd import first_evaluation
 from .plain_request import as_odeint_returns, flattened, plain_call
 
 # torchdiffeq's fixed-grid method names and the tableaux that step as they do.
@@ -123,8 +124,13 @@ def schedule(request: GridRequest) -> Optional[Schedule]:
         cached = _SCHEDULES.get(key)
         if cached is not None:
             return cached
-    with torch.inference_mode(False), torch.no_grad():
+    if request.grid_constructor is not None:
+        # The user's constructor is given func and y0, as torchdiffeq gives them, in the caller's grad mode:
+        # it may evaluate a field that differentiates inside its forward. Its grid is never kept.
         grid = time_grid(request)
+    with torch.inference_mode(False), torch.no_grad():
+        if request.grid_constructor is None:
+            grid = time_grid(request)
         if grid is None:
             return None
         made = _make_schedule(request.stepper, request.t, grid)
@@ -164,11 +170,14 @@ def _make_schedule(stepper: FixedGridRK, t: torch.Tensor, grid: torch.Tensor) ->
 
 def integrate(request: GridRequest, plan_: Schedule):
     """The solution at every ``t``, torchdiffeq's layout (a tuple for a tuple state)."""
-    stepper, func = request.stepper, request.func
+    stepper = request.stepper
     solution = [request.y0]
     y0, times, stages = request.y0, plan_.stage_times, stepper.stages
+    # Under no_grad, a field that differentiates inside its forward is given gradients (fields_with_autograd).
+    func, k0 = first_evaluation(request.func, times[0], y0, "odeint") if plan_.plans else (request.func, None)
     for step, (scaled, reached) in enumerate(zip(plan_.plans, plan_.outputs)):
-        y1 = stepper.step(func, y0, times[step * stages:(step + 1) * stages], *scaled)
+        y1 = stepper.step(func, y0, times[step * stages:(step + 1) * stages], *scaled, k0)
+        k0 = None
         for where in reached:
             solution.append(y0 if where == "start" else y1 if where == "end" else y0 + where * (y1 - y0))
         y0 = y1

@@ -4,16 +4,21 @@ The signatures, defaults, method names and results are torchdiffeq's. Where an i
 stepper gives the same result, it serves the call: the fixed-grid methods (``euler``,
 ``midpoint``, ``rk4`` as torchdiffeq's 3/8 rule, ``heun2``, ``heun3``) on their grid, with
 ``step_size`` or ``grid_constructor`` (see ``grid``), and the adaptive ``dopri5`` (the default),
-``bosh3`` and ``tsit5`` with torchdiffeq's steps (see ``adaptive``).
-Every other call (other methods, adjoints, events, perturbed or cubic grids, scipy)
-goes to torchdiffeq itself, unchanged, so its semantics and its errors are kept
-exactly. ``node_rl.solve`` is the library's own API and is unaffected.
+``bosh3`` and ``tsit5`` with torchdiffeq's steps (see ``adaptive``). ``odeint_event`` runs
+torchdiffeq's own steps without its wrappers, to the same bits (see ``event``).
+Every other call (other methods, adjoints, ``odeint(event_fn=...)``, perturbed or cubic
+grids, scipy) goes to torchdiffeq itself, unchanged, so its semantics and its errors are
+kept exactly; torchdiffeq is imported when the first such call comes.
+``node_rl.solve`` is the library's own API and is unaffected.
 """
 
 from __future__ import annotations
 
+import torch
+
 from ..backends.real_torchdiffeq import real_torchdiffeq
-from . import adaptive, grid
+from ..fields_with_autograd import differentiates_inside
+from . import adaptive, event, grid
 
 
 def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
@@ -31,8 +36,20 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
     adaptive_request = adaptive.plan(func, y0, t, rtol, atol, method, options, event_fn)
     if adaptive_request is not None:
         return adaptive.integrate(adaptive_request)
-    return real_torchdiffeq().odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options,
-                                     event_fn=event_fn)
+    try:
+        return real_torchdiffeq().odeint(func, y0, t, rtol=rtol, atol=atol, method=method, options=options,
+                                         event_fn=event_fn)
+    except RuntimeError as error:
+        if not _differentiates_inside(func, y0, t):
+            raise
+        if torch.is_grad_enabled():
+            cause = "on states outside the autograd graph (y0 does not require grad); pass y0.requires_grad_()"
+        else:
+            cause = ("under torch.no_grad(), as called; call it with gradients enabled, use a method served in-house "
+                     "(dopri5, bosh3, tsit5; euler, midpoint, rk4, heun2, heun3 on a plain grid)")
+        raise ValueError(f"odeint: func differentiates with respect to y inside its forward (torch.autograd.grad), "
+                         f"and torchdiffeq, which serves this call (method={method!r}), evaluates it {cause}, "
+                         "or enable gradients inside func") from error
 
 
 def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None,
@@ -45,15 +62,32 @@ def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=No
                                    adjoint_method, adjoint_options, adjoint_params)
     if served is not None:
         return adaptive.integrate_adjoint(*served)
-    return real_torchdiffeq().odeint_adjoint(
-        func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn,
-        adjoint_rtol=adjoint_rtol, adjoint_atol=adjoint_atol, adjoint_method=adjoint_method,
-        adjoint_options=adjoint_options, adjoint_params=adjoint_params)
+    try:
+        return real_torchdiffeq().odeint_adjoint(
+            func, y0, t, rtol=rtol, atol=atol, method=method, options=options, event_fn=event_fn,
+            adjoint_rtol=adjoint_rtol, adjoint_atol=adjoint_atol, adjoint_method=adjoint_method,
+            adjoint_options=adjoint_options, adjoint_params=adjoint_params)
+    except RuntimeError as error:
+        if not _differentiates_inside(func, y0, t):
+            raise
+        raise ValueError(f"odeint_adjoint: func differentiates inside its forward (torch.autograd.grad), and "
+                         f"torchdiffeq's odeint_adjoint, which serves this call (method={method!r}), solves forward "
+                         "without gradients; enable them inside func, call odeint, or use dopri5, bosh3 or tsit5 "
+                         "with the options served in-house, whose adjoint gives such a field gradients") from error
 
 
 def odeint_event(func, y0, t0, *, event_fn, reverse_time=False, odeint_interface=odeint, **kwargs):
     """``torchdiffeq.odeint_event``: solves from ``t0`` until ``event_fn(t, y)`` crosses zero and
     returns ``(event_t, solution)``, with gradients through the event time (implicit function
     theorem). ``odeint_interface`` is ``odeint`` or ``odeint_adjoint``."""
+    request = event.plan(func, y0, t0, event_fn, reverse_time, odeint_interface, kwargs, odeint)
+    if request is not None:
+        return event.integrate(request)
     return real_torchdiffeq().odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
                                            odeint_interface=odeint_interface, **kwargs)
+
+
+def _differentiates_inside(func, y0, t) -> bool:
+    """Whether torchdiffeq's RuntimeError is a field that differentiates inside it, met without gradients
+    (checked at ``t[0]``, with one or two more evaluations, once the call has failed)."""
+    return isinstance(t, torch.Tensor) and t.dim() == 1 and len(t) > 0 and differentiates_inside(func, t[0], y0)

@@ -11,14 +11,21 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
-from torchdiffeq._impl.misc import _all_adjoint_callback_names, _all_callback_names
 
-_CALLBACKS = tuple(_all_callback_names) + tuple(_all_adjoint_callback_names)
+# torchdiffeq 0.2.5's step callbacks on func (misc._all_callback_names and their _adjoint forms), written out
+# so that checking a call does not import torchdiffeq (and scipy with it); a test holds them to torchdiffeq's.
+STEP_CALLBACKS = ("callback_step", "callback_accept_step", "callback_reject_step")
+CALLBACKS = STEP_CALLBACKS + tuple(f"{name}_adjoint" for name in STEP_CALLBACKS)
+
+
+def has_callbacks(func) -> bool:
+    """Whether ``func`` carries any of torchdiffeq's step callbacks (which only torchdiffeq calls)."""
+    return any(hasattr(func, name) for name in CALLBACKS)
 
 
 def plain_call(func, y0, t, *, complex_ok: bool) -> bool:
     """Whether ``func``, ``y0`` and ``t`` are a call an in-house path may serve (see the module's list)."""
-    if any(hasattr(func, name) for name in _CALLBACKS):
+    if has_callbacks(func):
         return False
     if not (isinstance(t, torch.Tensor) and t.dim() == 1 and t.is_floating_point() and not t.requires_grad):
         return False
