@@ -33,6 +33,7 @@ from typing import Callable, Optional
 import torch
 
 from .explicit.runge_kutta import budgeted_steps
+from .fields_with_autograd import first_evaluation
 from .registry import Method, SolveConfig
 from .run import run_checked
 from .torchdiffeq_api.grid import step_size_grid
@@ -303,7 +304,8 @@ def with_time_gradient(fn, func, rows: Rows, times, state, fired):
         dt, dy = (torch.autograd.grad(value.sum(), (t_var, y_var), allow_unused=True) if value.requires_grad
                   else (None, None))
     with torch.no_grad():
-        slope = func(tau_view, state.detach())
+        # a field that differentiates inside (a Hamiltonian network) is given gradients for this one slope
+        _, slope = first_evaluation(func, tau_view, state.detach(), "event")
         rate = torch.zeros(rows.count, dtype=dtype, device=state.device)
         if dt is not None:
             rate = rate + dt.reshape(rows.count) if rows.batched else rate + dt.reshape(1)

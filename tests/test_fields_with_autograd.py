@@ -18,7 +18,7 @@ import torchdiffeq
 from torch import nn
 
 import node_rl
-from node_rl.solvers import SolverError
+from node_rl.solvers import Event, SolverError
 
 DTYPE = torch.float64
 TIMES = torch.linspace(0.0, 1.0, 5, dtype=DTYPE)
@@ -374,3 +374,68 @@ def test_implicit_jacobians_under_inference_mode_are_made():
     with torch.inference_mode():
         _, stats_inference = node_rl.solve(lambda t, y: y @ matrix.T, y0, TIMES, "radau5", return_stats=True)
     assert stats_inference.steps.tolist() == stats.steps.tolist()
+
+
+# Events: the time gradient's slope, and the calls torchdiffeq's steps serve.
+
+def _event_solution(field, y0, method):
+    """The times at which each row's squared distance from its start reaches 0.0015 (between t = 0.5 and 1 for
+    these rows), their gradients (with the held states') for y0 and the field's parameters."""
+    start = y0.detach().clone()
+    ys, stats = node_rl.solve(field, y0, TIMES, method, return_stats=True,
+                              event=Event(lambda t, y: (y - start).pow(2).sum(-1) - 0.0015, direction=1))
+    times = stats.event.times
+    assert bool(stats.event.fired.all())
+    inputs = (y0, *field.parameters())
+    grads = torch.autograd.grad(times.sum() + ys[-1].sum(), inputs, allow_unused=True)
+    return times.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(grads, inputs)]
+
+
+@pytest.mark.parametrize("method", ["dopri5", "rk4", "radau5"])
+def test_event_times_and_their_gradients_with_a_field_that_differentiates_inside(method):
+    """The event time's gradient takes the field's slope at the event: the bare field gives what the same field
+    written to enable gradients itself gives."""
+    y0 = torch.tensor([[0.9, 0.1], [0.7, -0.3], [1.1, 0.4]], dtype=DTYPE, requires_grad=True)
+    got = _event_solution(HNN(), y0, method)
+    want = _event_solution(SelfEnablingHNN(), y0, method)
+    torch.testing.assert_close(got[0], want[0], rtol=0, atol=0)
+    for grad, grad_want in zip(got[1], want[1], strict=True):
+        torch.testing.assert_close(grad, grad_want, rtol=1e-12, atol=1e-14)
+
+
+def _moved(start: torch.Tensor):
+    """An event that fires once the state is 0.1 from ``start`` (every orbit of the field gets there)."""
+    start = start.detach().clone()
+    return lambda t, y: (y - start).pow(2).sum() - 0.01
+
+
+def test_odeint_event_takes_torchdiffeqs_values_and_gradients():
+    """torchdiffeq's gradient through the event time evaluates the field once with gradients off, so it can
+    only run the field written to enable them itself; node_rl runs the bare field, to the same bits."""
+    event = _moved(initial_state(rows=1))
+
+    def solved(odeint_event, odeint, field):
+        """The event time and state, and their gradients for y0 and the field's parameters."""
+        def time_and_state(field, y0):
+            t, ys = odeint_event(field, y0, torch.tensor(0.0, dtype=DTYPE), event_fn=event,
+                                 odeint_interface=odeint)
+            return torch.cat([t.reshape(1), ys[-1].reshape(-1)])
+        return values_and_gradients(time_and_state, field, initial_state(rows=1))
+
+    assert_close(solved(node_rl.odeint_event, node_rl.odeint, HNN()),
+                 solved(torchdiffeq.odeint_event, torchdiffeq.odeint, SelfEnablingHNN()), rtol=0, atol=0)
+
+
+def test_odeint_event_under_no_grad_gives_the_values_with_gradients():
+    y0 = initial_state(rows=1)
+    with_gradients = node_rl.odeint_event(HNN(), y0, torch.tensor(0.0, dtype=DTYPE), event_fn=_moved(y0))
+    with torch.no_grad():
+        without = node_rl.odeint_event(HNN(), y0, torch.tensor(0.0, dtype=DTYPE), event_fn=_moved(y0))
+    for got, want in zip(without, with_gradients, strict=True):
+        torch.testing.assert_close(got, want.detach(), rtol=0, atol=0)
+
+
+def test_a_torchdiffeq_solve_under_no_grad_refuses_in_one_line():
+    with torch.no_grad(), pytest.raises(ValueError, match="under torch.no_grad") as error:
+        node_rl.solve(HNN(), initial_state(rows=1), TIMES, "torchdiffeq:dopri5")
+    assert "torch.autograd.grad" in one_line(error)

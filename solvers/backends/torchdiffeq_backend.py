@@ -25,6 +25,7 @@ from dataclasses import replace
 import torch
 
 from ..errors import SolverError
+from ..fields_with_autograd import differentiates_inside
 from ..registry import Method, MethodInfo, SolveConfig
 from ..stats import SolveStats
 from ..validation import check_adjoint_tolerance, check_outputs_finite, gradient_needed, refuse_dtypes
@@ -71,6 +72,14 @@ def _run(adjoint: bool, func, y0, t, config: SolveConfig, kind: str, **extra):
             # solve_ivp giving up, e.g. on nan values (func's, which the diagnosis then names).
             raise SolverError(config.method, observer.time_reached(),
                               f"scipy.integrate.solve_ivp failed: {error}") from error
+        if isinstance(error, RuntimeError) and differentiates_inside(func, t.detach()[0], y0):
+            raise ValueError(f"{config.method}: func differentiates with respect to y inside its forward "
+                             "(torch.autograd.grad), and torchdiffeq, which runs this solve, evaluates it "
+                             + ("under torch.no_grad(), as called; solve with gradients enabled, or use an in-house "
+                                "method (dopri5, bosh3, tsit5, rk4, radau5, kvaerno5, ...)"
+                                if not torch.is_grad_enabled() else
+                                "on states outside the autograd graph; pass y0.requires_grad_()")
+                             + ", or enable gradients inside func") from error
         if not raised_inside(error, ("torchdiffeq",)):
             raise  # the user's own error inside func, or ours
         if isinstance(error, RuntimeError) and y0.is_complex():

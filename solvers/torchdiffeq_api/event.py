@@ -38,6 +38,7 @@ from typing import Callable, Optional
 import torch
 
 from ..backends.real_torchdiffeq import impl_module
+from ..fields_with_autograd import first_evaluation
 from .plain_request import has_callbacks
 
 # The options torchdiffeq's adaptive Runge-Kutta solvers take, besides a float64 time dtype.
@@ -123,8 +124,18 @@ class Field:
 
     def __init__(self, func, state: Optional[TupleState], time_dtype: torch.dtype):
         self.func, self.state, self.time_dtype = func, state, time_dtype
+        self.decided = False  # whether a graph-free call has shown how func must be called without gradients
         misc = impl_module("misc")
         self.perturb, self.nextafter = misc.Perturb, misc._nextafter
+
+    def _call(self, t, y):
+        # The gradient rerouting's backward evaluates func once with gradients off (torchdiffeq's too): a field
+        # that differentiates inside is given them there, as every graph-free solve of node_rl's gives them.
+        if not self.decided and not torch.is_grad_enabled():
+            self.decided = True
+            self.func, slope = first_evaluation(self.func, t, y, "odeint_event")
+            return slope
+        return self.func(t, y)
 
     def __call__(self, t, y, *, perturb=None):
         t = t.to(self.time_dtype)
@@ -133,8 +144,8 @@ class Field:
         elif perturb is self.perturb.PREV:
             t = self.nextafter(t, t - 1)
         if self.state is None:
-            return self.func(t, y)
-        slopes = self.func(t, self.state.parts(y))
+            return self._call(t, y)
+        slopes = self._call(t, self.state.parts(y))
         return torch.cat([s if isinstance(s, torch.Tensor) and s.dim() == 1 else s.reshape(-1) for s in slopes])
 
     @staticmethod

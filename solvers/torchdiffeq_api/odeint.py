@@ -42,14 +42,8 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
     except RuntimeError as error:
         if not _differentiates_inside(func, y0, t):
             raise
-        if torch.is_grad_enabled():
-            cause = "on states outside the autograd graph (y0 does not require grad); pass y0.requires_grad_()"
-        else:
-            cause = ("under torch.no_grad(), as called; call it with gradients enabled, use a method served in-house "
-                     "(dopri5, bosh3, tsit5; euler, midpoint, rk4, heun2, heun3 on a plain grid)")
-        raise ValueError(f"odeint: func differentiates with respect to y inside its forward (torch.autograd.grad), "
-                         f"and torchdiffeq, which serves this call (method={method!r}), evaluates it {cause}, "
-                         "or enable gradients inside func") from error
+        raise _refusal("odeint", method, "use a method served in-house (dopri5, bosh3, tsit5; euler, midpoint, "
+                       "rk4, heun2, heun3 on a plain grid)") from error
 
 
 def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None,
@@ -81,10 +75,29 @@ def odeint_event(func, y0, t0, *, event_fn, reverse_time=False, odeint_interface
     returns ``(event_t, solution)``, with gradients through the event time (implicit function
     theorem). ``odeint_interface`` is ``odeint`` or ``odeint_adjoint``."""
     request = event.plan(func, y0, t0, event_fn, reverse_time, odeint_interface, kwargs, odeint)
-    if request is not None:
-        return event.integrate(request)
-    return real_torchdiffeq().odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
-                                           odeint_interface=odeint_interface, **kwargs)
+    try:
+        if request is not None:
+            return event.integrate(request)  # torchdiffeq's own steps, as below
+        return real_torchdiffeq().odeint_event(func, y0, t0, event_fn=event_fn, reverse_time=reverse_time,
+                                               odeint_interface=odeint_interface, **kwargs)
+    except RuntimeError as error:
+        if not (isinstance(t0, torch.Tensor) and t0.numel() == 1 and differentiates_inside(func, t0.reshape(()),
+                                                                                            y0)):
+            raise
+        raise _refusal("odeint_event", kwargs.get("method")) from error  # its steps are torchdiffeq's for every method
+
+
+def _refusal(call: str, method, alternative: str = "") -> ValueError:
+    """The one line for a field that differentiates inside, met without gradients in a solve torchdiffeq's
+    steps run (``alternative``: what else the user may do)."""
+    if torch.is_grad_enabled():
+        cause = "on states outside the autograd graph (y0 does not require grad); pass y0.requires_grad_()"
+    else:
+        cause = "under torch.no_grad(), as called; call it with gradients enabled" + (
+            f", {alternative}" if alternative else "")
+    return ValueError(f"{call}: func differentiates with respect to y inside its forward (torch.autograd.grad), "
+                      f"and torchdiffeq, which serves this call (method={method!r}), evaluates it {cause}, "
+                      "or enable gradients inside func")
 
 
 def _differentiates_inside(func, y0, t) -> bool:
