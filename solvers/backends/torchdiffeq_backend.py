@@ -72,7 +72,8 @@ def _run(adjoint: bool, func, y0, t, config: SolveConfig, kind: str, **extra):
             # solve_ivp giving up, e.g. on nan values (func's, which the diagnosis then names).
             raise SolverError(config.method, observer.time_reached(),
                               f"scipy.integrate.solve_ivp failed: {error}") from error
-        if isinstance(error, RuntimeError) and differentiates_inside(func, t.detach()[0], y0):
+        # (odeint_adjoint's forward solve runs without gradients whatever the call's mode: adjoint.py says so)
+        if not adjoint and isinstance(error, RuntimeError) and differentiates_inside(func, t.detach()[0], y0):
             raise ValueError(f"{config.method}: func differentiates with respect to y inside its forward "
                              "(torch.autograd.grad), and torchdiffeq, which runs this solve, evaluates it "
                              + ("under torch.no_grad(), as called; solve with gradients enabled, or use an in-house "
