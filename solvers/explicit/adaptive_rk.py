@@ -7,16 +7,23 @@ One step, with ``h`` signed (negative for a decreasing solve) and ``t_i = t0 + c
     k_i = f(t_i, y0 + h sum_j a_ij k_j)                 i = 1 .. s-1; the last input is y1
     err = h sum_i e_i k_i,  ratio = norm(err / (atol + rtol max(|y0|, |y1|)))
 
-The step is accepted when ``ratio <= 1``; the outputs it covers are
-``y0 + h sum_i w_i(theta) k_i`` (``y1`` itself at its end). Stages at ``c_i = 1`` are evaluated
-one float below the step's end (toward its start), as torchdiffeq does, so that a field with a
-jump there sees the side the step came from.
+The step is accepted when ``ratio <= 1``; the outputs it covers are interpolated (``y1`` itself at its
+end, for the pairs whose interpolant is not torchdiffeq's). Stages at ``c_i = 1`` are evaluated one
+float below the step's end (toward its start), as torchdiffeq does, so that a field with a jump there
+sees the side the step came from.
+
+In float32 the sums are formed with torchdiffeq 0.2.5's rounding (``stage_sums``: each weight and ``h``
+rounded to float32, each product rounded, the terms added in ``torch.sum``'s order over torchdiffeq's
+stacked stages), and dopri5's interpolant is fitted and evaluated as torchdiffeq's
+(``interp._interp_fit``, ``_interp_evaluate``): at tight tolerances the error estimate is mostly rounding,
+and then every step, and every output, is torchdiffeq's to the bit. float64 keeps the faster fused adds
+(``AdaptiveRK.stage_sums`` says why).
 
 Why this is written here rather than handed to torchdiffeq, which has the same rules: its step is
 about a hundred small tensor operations (tensor time arithmetic and comparisons, a stacked stage
-buffer, an interpolant fitted at every step, finiteness checks that sync); here each non-zero
-tableau coefficient costs one fused operation, the time arithmetic is on floats, the step's one
-sync is the error ratio, and the interpolant is built only for steps that hold an output.
+buffer, an interpolant fitted at every step, finiteness checks that sync); here the time arithmetic is
+on floats, the step's one sync is the error ratio, and the interpolant is fitted only for steps that
+hold an output.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from ..fields_with_autograd import first_evaluation
 from ..stats import SolveStats
 from ..validation import all_finite, check_derivative
 from .embedded_tableaux import EmbeddedTableau
+from .stage_sums import FusedSums, in_dtype, torchdiffeq_sums
 from .step_control import StepControl
 
 STIFF_HINT = "if the problem is stiff, an implicit method (radau5, kvaerno5, scipy:BDF) needs far fewer steps"
@@ -49,6 +57,13 @@ class AdaptiveRK:
         self._error_terms = _terms(pair.error)
         # Per stage with a non-zero interpolant: (stage, coefficients of theta**1 .. theta**P).
         self._dense = [(i, tuple(float(w) for w in row)) for i, row in enumerate(pair.dense) if any(row)]
+        # The weights of every sum a step forms (``stage_sums``): a_1 .. a_{s-1} (a_i has i weights, zeros included,
+        # as torchdiffeq's beta), the error's, and the midpoint of torchdiffeq's quartic where the pair has one.
+        self._rows = [tuple(float(w) for w in row) for row in tableau.a[1:]] + [tuple(float(e) for e in pair.error)]
+        self._quartic = pair.midpoint is not None
+        if self._quartic:
+            self._rows.append(tuple(float(m) for m in pair.midpoint))
+        self._stage_sums: dict = {}  # per (dtype, device)
 
     def solve(self, func, y0: torch.Tensor, times: list, control: StepControl, *, keep_outputs: bool = True,
               method: str = "") -> tuple[list, SolveStats]:
@@ -62,6 +77,7 @@ class AdaptiveRK:
             return [y0], SolveStats(nfe=0, steps=0, rejected=0)
         direction = 1.0 if times[-1] > times[0] else -1.0
         clock = _Clock(dtype, self._nodes[1:])
+        sums = self.stage_sums(dtype, device)
         t0 = times[0]
         start = torch.tensor(t0, dtype=dtype, device=device)
         # Decides, for a graph-free solve, whether func differentiates inside (fields_with_autograd).
@@ -88,9 +104,8 @@ class AdaptiveRK:
             t1 = t0 + h
             if t1 == t0:
                 raise SolverError(method, t0, f"step size underflow (dt={dt:.3g}); {STIFF_HINT}", finite=True)
-            k = self._stages(func, y, f0, h, clock.stage_times(t0, h, t1))
-            y1 = k.pop()  # the last stage's input: FSAL
-            ratio = self._error_ratio(k, h, y, y1, control)
+            k, y1, weights = self._stages(func, y, f0, h, clock.stage_times(t0, h, t1), sums)
+            ratio = self._error_ratio(k, weights, y, y1, control, sums)
             attempts += 1
             if math.isnan(ratio):
                 raise _non_finite(method, t0, t1)
@@ -100,10 +115,16 @@ class AdaptiveRK:
                 # not depend on y gives a zero error): one check per step that holds an output catches it.
                 if (times[index] - t1) * direction <= 0 and not all_finite(y1):
                     raise _non_finite(method, t0, t1)
+                interpolant = None
                 while index < last and (times[index] - t1) * direction <= 0:
                     if keep_outputs or index == last - 1:
                         at = times[index]
-                        outputs.append(y1 if at == t1 else self._dense_output(y, k, h, (at - t0) / h))
+                        if interpolant is None:
+                            interpolant = self._interpolant(y, y1, k, weights, h, sums)
+                        if at == t1 and interpolant is None:
+                            outputs.append(y1)
+                        else:  # torchdiffeq evaluates its quartic at the step's end too
+                            outputs.append(self._dense_output(y, k, interpolant, h, t0, t1, at))
                     index += 1
                     attempts = 0
                 y, f0, t0 = y1, k[-1], t1
@@ -113,29 +134,48 @@ class AdaptiveRK:
         nfe += (accepted + rejected) * (self.stages - 1)
         return outputs, SolveStats(nfe=nfe, steps=accepted, rejected=rejected)
 
-    def _stages(self, func, y, f0, h: float, stage_times: list) -> list:
-        """``[k_0, ..., k_{s-1}, y1]`` of one step."""
+    def stage_sums(self, dtype: torch.dtype, device: torch.device):
+        """How this pair's stage sums are formed for a state of ``dtype`` on ``device`` (``stage_sums``).
+
+        float32 takes torchdiffeq's rounding: at tight tolerances it decides the steps. float64 keeps the fused
+        adds, where the rounding moves the times by some 1e-11 and no evaluation: in-process A/B runs on a loaded
+        2-core machine found torchdiffeq's rounding 10 to 50% slower there (dopri5 solves of MLP fields, batch 1 to
+        256), and a faster solve is what the in-house stepper is for.
+        """
+        key = (dtype, device)
+        if key not in self._stage_sums:
+            exact = dtype == torch.float32
+            self._stage_sums[key] = torchdiffeq_sums(self._rows, dtype, device) if exact else FusedSums(self._rows)
+        return self._stage_sums[key]
+
+    def _stages(self, func, y, f0, h: float, stage_times: list, sums) -> tuple:
+        """``(k, y1, weights)``: the stages ``[k_0, ..., k_{s-1}]`` of one step, its result and the step's weights."""
+        weights = sums.weights(h)
         times = torch.tensor(stage_times, dtype=y.dtype, device=y.device).unbind(0)
         k = [f0]
-        y_stage = y
-        for time, (j, coef, rest) in zip(times, self._stage_terms):
-            y_stage = y.add(k[j], alpha=coef * h)
-            for j, coef in rest:
-                y_stage.add_(k[j], alpha=coef * h)
+        for row, time in enumerate(times):
+            y_stage = sums.stage(y, k, row, weights)
             k.append(func(time, y_stage))
-        k.append(y_stage)
-        return k
+        return k, y_stage, weights
 
-    def _error_ratio(self, k: list, h: float, y0, y1, control: StepControl) -> float:
+    def _error_ratio(self, k: list, weights, y0, y1, control: StepControl, sums) -> float:
         with torch.no_grad():  # the controller's input only: no graph
-            j, coef, rest = self._error_terms
-            error = k[j].mul(coef * h)
-            for j, coef in rest:
-                error.add_(k[j], alpha=coef * h)
-            return control.error_ratio(error, y0, y1)
+            return control.error_ratio(sums.total(k, self.stages - 1, weights), y0, y1)
 
-    def _dense_output(self, y0, k: list, h: float, theta: float) -> torch.Tensor:
-        """``y0 + h sum_i w_i(theta) k_i`` inside the step just accepted."""
+    def _interpolant(self, y0, y1, k: list, weights, h: float, sums):
+        """What the outputs inside the step just accepted are evaluated from: torchdiffeq's quartic, fitted as it
+        fits it, where the sums are torchdiffeq's (``_dense_output`` otherwise takes the stage weights)."""
+        if self._quartic and sums.torchdiffeq_bits:
+            y_mid = sums.total(k, self.stages, weights).add_(y0)
+            return _quartic_fit(y0, y1, y_mid, k[0], k[-1], float(in_dtype(y0.dtype, h)))
+        return None
+
+    def _dense_output(self, y0, k: list, interpolant, h: float, t0: float, t1: float, at: float) -> torch.Tensor:
+        """The state at ``at`` inside the step from ``t0`` to ``t1``: torchdiffeq's quartic as it evaluates it, or
+        ``y0 + h sum_i w_i(theta) k_i``."""
+        if interpolant is not None:
+            return _quartic_at(interpolant, in_dtype(y0.dtype, (at - t0) / (t1 - t0)))
+        theta = (at - t0) / h
         out = y0
         for i, powers in self._dense:
             weight, power = 0.0, 1.0
@@ -144,6 +184,35 @@ class AdaptiveRK:
                 weight += coef * power
             out = out.add(k[i], alpha=h * weight) if out is y0 else out.add_(k[i], alpha=h * weight)
         return out
+
+
+def _quartic_fit(y0, y1, y_mid, f0, f1, dt: float) -> list:
+    """torchdiffeq 0.2.5's ``_interp_fit``, rounded where it rounds (``dt`` is a float of the state's dtype):
+    ``[e, d, c, b, a]`` of ``a x^4 + b x^3 + c x^2 + d x + e`` on ``x`` in ``[0, 1]``, from::
+
+        a = 2 dt (f1 - f0) - 8 (y1 + y0) + 16 y_mid
+        b = dt (5 f0 - 3 f1) + 18 y0 + 14 y1 - 32 y_mid
+        c = dt (f1 - 4 f0) - 11 y0 - 5 y1 + 16 y_mid,   d = dt f0,   e = y0
+
+    each product and sum rounded once, in that order. A product by a power of two is exact, so it rides an
+    ``add``'s ``alpha`` (``x - 8 s`` rounds once whether or not the add is fused), and ``5 f0`` is ``f0 + 4 f0``
+    rounded once: the same bits in fewer operations than the expression as written."""
+    a = torch.sub(f1, f0).mul_(2 * dt).sub_(y1 + y0, alpha=8).add_(y_mid, alpha=16)
+    b = (torch.add(f0, f0, alpha=4).sub_(torch.add(f1, f1, alpha=2)).mul_(dt).add_(y0 * 18).add_(y1 * 14)
+         .sub_(y_mid, alpha=32))
+    c = torch.sub(f1, f0, alpha=4).mul_(dt).sub_(y0 * 11).sub_(torch.add(y1, y1, alpha=4)).add_(y_mid, alpha=16)
+    return [y0, f0 * dt, c, b, a]
+
+
+def _quartic_at(coefficients: list, x):
+    """torchdiffeq 0.2.5's ``_interp_evaluate`` at ``x`` (a numpy scalar of the state's dtype): the powers of
+    ``x`` rounded in that dtype, the terms added from the lowest."""
+    total = coefficients[0] + float(x) * coefficients[1]
+    power = x
+    for coefficient in coefficients[2:]:
+        power = power * x
+        total = total + float(power) * coefficient
+    return total
 
 
 def _non_finite(method: str, t0: float, t1: float) -> SolverError:

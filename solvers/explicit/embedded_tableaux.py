@@ -11,23 +11,34 @@ evaluations of ``func``.
 
 Dense output: dopri5 uses the quartic torchdiffeq 0.2.5 fits through ``y0``, ``y1``, ``f0``,
 ``f1`` and the midpoint of Shampine's continuous extension, so that ``node_rl.odeint``
-interpolates as torchdiffeq does; that quartic is linear in the stages, which is what
-``quartic_fit`` works out. tsit5 uses Tsitouras' own interpolant. bosh3 has none of its own:
-it uses the cubic Hermite through ``y0``, ``y1``, ``f0``, ``f1`` (third order), where
-torchdiffeq fits its quartic through a second-order midpoint (``y0 + h k_1 / 2``), whose
-error between steps is of order h^3 globally; the steps are the same either way.
+interpolates as torchdiffeq does: its ``midpoint`` weights are kept, for the stepper to fit and
+evaluate the quartic in torchdiffeq's own arithmetic; that quartic is also linear in the stages,
+which is what ``quartic_fit`` works out (for the per-row stepper). tsit5 uses Tsitouras' own
+interpolant. bosh3 has none of its own: it uses the cubic Hermite through ``y0``, ``y1``, ``f0``,
+``f1`` (third order), where torchdiffeq fits its quartic through a second-order midpoint
+(``y0 + h k_1 / 2``), whose error between steps is of order h^3 globally; the steps are the same
+either way.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Optional
 
 import numpy as np
 
 from .tableaux import ButcherTableau
 
 _F = Fraction
+
+
+def torchdiffeq_differences(b: tuple, b_hat: tuple) -> tuple:
+    """The error weights ``b - b_hat`` as torchdiffeq's tableaux compute them: each weight rounded to a
+    float64 first, then subtracted (``35 / 384 - 1951 / 21600``). The exact difference of the fractions can
+    round to another last bit; in float32 at tight tolerances the error estimate is mostly rounding, and a
+    last bit of its weights is enough to move a step."""
+    return tuple(float(w) - float(w_hat) for w, w_hat in zip(b, b_hat))
 
 
 @dataclass(frozen=True)
@@ -39,12 +50,16 @@ class EmbeddedTableau:
         error: ``b - b_hat``, one weight per stage: ``h sum_i error_i k_i`` estimates the local error.
         dense: per stage, the coefficients of ``w_i(theta)`` for ``theta**1 .. theta**P``.
         order: the order the step-size controller uses (torchdiffeq's: 5 for dopri5, 3 for bosh3).
+        midpoint: for a dense output that is torchdiffeq's quartic, the stage weights of its midpoint
+            (``y_mid = y0 + h sum_i midpoint_i k_i``), so that the stepper can fit the quartic as
+            torchdiffeq does and round as it does; None where the dense output is another polynomial.
     """
 
     tableau: ButcherTableau
     error: tuple
     dense: tuple
     order: int
+    midpoint: Optional[tuple] = None
 
     def __post_init__(self):
         stages = self.tableau.stages
@@ -52,6 +67,8 @@ class EmbeddedTableau:
             raise ValueError("an embedded pair here must be FSAL: b equals the last row of a, and c[-1] = 1")
         if len(self.error) != stages or len(self.dense) != stages:
             raise ValueError(f"error and dense need one entry per stage ({stages})")
+        if self.midpoint is not None and self.dense != quartic_fit(self.tableau.b, self.midpoint):
+            raise ValueError("a pair with midpoint weights interpolates with the quartic through them (quartic_fit)")
         if abs(float(sum(self.error))) > 1e-12:
             raise ValueError("error weights (b - b_hat) must sum to 0")
         at_one = [sum(float(w) for w in row) for row in self.dense]
@@ -98,9 +115,10 @@ DOPRI5 = EmbeddedTableau(
            (_F(9017, 3168), _F(-355, 33), _F(46732, 5247), _F(49, 176), _F(-5103, 18656)),
            _DOPRI5_B[:6]),
         b=_DOPRI5_B, order=5),
-    error=tuple(b - b_hat for b, b_hat in zip(_DOPRI5_B, _DOPRI5_B_HAT)),
+    error=torchdiffeq_differences(_DOPRI5_B, _DOPRI5_B_HAT),
     dense=quartic_fit(_DOPRI5_B, _DOPRI5_MID),
     order=5,
+    midpoint=_DOPRI5_MID,
 )
 
 def cubic_hermite(b: tuple) -> tuple:
@@ -119,7 +137,7 @@ _BOSH3_B = (_F(2, 9), _F(1, 3), _F(4, 9), 0)
 BOSH3 = EmbeddedTableau(
     tableau=ButcherTableau(c=(0, _F(1, 2), _F(3, 4), 1),
                            a=((), (_F(1, 2),), (0, _F(3, 4)), _BOSH3_B[:3]), b=_BOSH3_B, order=3),
-    error=tuple(b - b_hat for b, b_hat in zip(_BOSH3_B, (_F(7, 24), _F(1, 4), _F(1, 3), _F(1, 8)))),
+    error=torchdiffeq_differences(_BOSH3_B, (_F(7, 24), _F(1, 4), _F(1, 3), _F(1, 8))),
     dense=cubic_hermite(_BOSH3_B),
     order=3,
 )

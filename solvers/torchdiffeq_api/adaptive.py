@@ -4,10 +4,13 @@ adaptive stepper, for ``node_rl.odeint``.
 The stepper follows torchdiffeq's step-size rules (``explicit/step_control``), so a served call takes
 torchdiffeq's steps; its arithmetic is what makes it faster (``explicit/adaptive_rk``). In float32 at
 tight tolerances, where the error estimate is mostly rounding, the steps are torchdiffeq's only as far
-as the rounding is: the controller's is torchdiffeq's to the bit, the stages' not yet (issue 39), so
-such a solve may make more or fewer evaluations than torchdiffeq's. A tuple state
-is joined into one tensor as torchdiffeq joins it, with torchdiffeq's default norm for it (the
-largest of the parts' RMS norms) or the user's ``norm`` given the tuple.
+as the rounding is: the controller's, the stage sums' and dopri5's interpolant's are torchdiffeq's to
+the bit (``explicit/stage_sums``), so a float32 solve makes torchdiffeq's evaluations at its times and
+(dopri5; bosh3 interpolates with the cubic Hermite) returns its values. ``odeint_adjoint``'s backward
+solve integrates the time's adjoint as torchdiffeq's does (``explicit/adaptive_adjoint``), so its
+steps are torchdiffeq's too. A tuple state is joined into one tensor as torchdiffeq joins it, with
+torchdiffeq's default norm for it (the largest of the parts' RMS norms) or the user's ``norm`` given
+the tuple.
 
 ``plan`` serves a call only when every option is one the stepper has, with a value torchdiffeq
 would work with; anything else (``step_t``, ``jump_t``, a time ``dtype``, tensor or tuple
@@ -109,9 +112,11 @@ def plan_adjoint(func, y0, t, rtol, atol, method, options, event_fn, adjoint_rto
     if any(p.dtype != forward.y0.dtype or p.is_complex() for p in wanted):
         return None
     split_state = None if forward.shapes is None else (lambda flat: split(flat, (), forward.shapes))
-    norm = adjoint_norm(forward.control.norm, forward.y0.shape, wanted, user_norm, split_state=split_state)
+    # The time's adjoint integrated, as torchdiffeq's backward integrates it (adaptive_adjoint says why).
+    norm = adjoint_norm(forward.control.norm, forward.y0.shape, wanted, user_norm, split_state=split_state,
+                        time_adjoint=True)
     solve = AdjointSolve(forward.stepper, forward.control, backward.stepper, replace(backward.control, norm=norm),
-                         method, assertion_errors=True)
+                         method, assertion_errors=True, time_adjoint=True)
     return forward, solve, wanted
 
 
