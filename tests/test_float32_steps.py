@@ -20,7 +20,7 @@ from torchdiffeq._impl.dopri5 import _DORMAND_PRINCE_SHAMPINE_TABLEAU, DPS_C_MID
 import node_rl
 from node_rl.solvers.explicit.adaptive_rk import AdaptiveRK
 from node_rl.solvers.explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
-from node_rl.solvers.explicit.stage_sums import ChainedSums, TorchdiffeqSums, sum_order, torchdiffeq_sums
+from node_rl.solvers.explicit.stage_sums import ChainedSums, FusedSums, TorchdiffeqSums, sum_order, torchdiffeq_sums
 from node_rl.solvers.explicit.step_control import StepControl
 
 RTOLS = (1e-5, 1e-7, 1e-9)  # atol = rtol / 100, as ode_demo's defaults (1e-7, 1e-9)
@@ -196,12 +196,24 @@ def test_the_chained_sums_are_torchdiffeq_s_sums_to_the_bit(pair, dtype):
             assert torch.equal(chained.stage(y, k, row, ours), stacked.stage(y, k, row, theirs)), row
 
 
-def test_float32_on_the_cpu_takes_the_chained_sums_and_float64_the_fused_adds():
-    stepper = AdaptiveRK(DOPRI5)
+def test_the_drop_in_s_float32_on_the_cpu_takes_the_chained_sums_and_float64_the_fused_adds():
+    stepper = AdaptiveRK(DOPRI5, torchdiffeq_rounding=True)
     cpu = torch.device("cpu")
     assert isinstance(stepper.stage_sums(torch.float32, cpu), ChainedSums)
     assert isinstance(torchdiffeq_sums(stepper._rows, torch.float32, torch.device("meta")), TorchdiffeqSums)
     assert not stepper.stage_sums(torch.float64, cpu).torchdiffeq_bits
+
+
+def test_solve_keeps_the_fused_adds_in_float32():
+    """``node_rl.solve`` is the library's own API: its float32 sums are the fused adds (half the operations), so
+    at tight tolerances its float32 times may be other than torchdiffeq's; its values agree to the tolerance."""
+    assert isinstance(AdaptiveRK(DOPRI5).stage_sums(torch.float32, torch.device("cpu")), FusedSums)
+    func, y0, t1 = FIELDS["spiral"]
+    t = torch.linspace(0, t1, 5)
+    with torch.no_grad():
+        want = torchdiffeq.odeint(func, y0, t, rtol=1e-7, atol=1e-9)
+        got = node_rl.solve(func, y0, t, "dopri5", rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 
 class Net(torch.nn.Module):

@@ -66,6 +66,8 @@ def spiral_contenders() -> dict:
         "ours solve, backsolve": lambda f, y0, t: solve(f, y0, t, "dopri5", adjoint="backsolve"),
         "ours solve, checkpoint": lambda f, y0, t: solve(f, y0, t, "dopri5", adjoint="checkpoint"),
         "ours odeint_adjoint": lambda f, y0, t: node_rl_odeint_adjoint(f, y0, t),
+        # The drop-in, backprop: float32 sums rounded as torchdiffeq's (explicit/stage_sums), what that costs.
+        "ours odeint": lambda f, y0, t: node_rl_odeint(f, y0, t),
     }
 
 

@@ -12,12 +12,12 @@ end, for the pairs whose interpolant is not torchdiffeq's). Stages at ``c_i = 1`
 float below the step's end (toward its start), as torchdiffeq does, so that a field with a jump there
 sees the side the step came from.
 
-In float32 the sums are formed with torchdiffeq 0.2.5's rounding (``stage_sums``: each weight and ``h``
-rounded to float32, each product rounded, the terms added in ``torch.sum``'s order over torchdiffeq's
-stacked stages), and dopri5's interpolant is fitted and evaluated as torchdiffeq's
+For ``node_rl.odeint`` in float32 the sums are formed with torchdiffeq 0.2.5's rounding (``stage_sums``:
+each weight and ``h`` rounded to float32, each product rounded, the terms added in ``torch.sum``'s order
+over torchdiffeq's stacked stages), and dopri5's interpolant is fitted and evaluated as torchdiffeq's
 (``interp._interp_fit``, ``_interp_evaluate``): at tight tolerances the error estimate is mostly rounding,
-and then every step, and every output, is torchdiffeq's to the bit. float64 keeps the faster fused adds
-(``AdaptiveRK.stage_sums`` says why).
+and then every step, and every output, is torchdiffeq's to the bit. float64, and ``solve``, keep the
+faster fused adds (``AdaptiveRK.stage_sums`` says why).
 
 Why this is written here rather than handed to torchdiffeq, which has the same rules: its step is
 about a hundred small tensor operations (tensor time arithmetic and comparisons, a stacked stage
@@ -45,10 +45,15 @@ STIFF_HINT = "if the problem is stiff, an implicit method (radau5, kvaerno5, sci
 
 
 class AdaptiveRK:
-    """Integrates with an FSAL embedded pair, torchdiffeq's controller and its dense output."""
+    """Integrates with an FSAL embedded pair, torchdiffeq's controller and its dense output.
 
-    def __init__(self, pair: EmbeddedTableau):
+    ``torchdiffeq_rounding``: form float32 stage sums as torchdiffeq does (``stage_sums``), for the drop-in
+    ``node_rl.odeint``, whose float32 steps must be torchdiffeq's; ``solve`` keeps the fused adds, its own API's
+    faster arithmetic (``stage_sums`` says what the rounding costs)."""
+
+    def __init__(self, pair: EmbeddedTableau, *, torchdiffeq_rounding: bool = False):
         self.pair = pair
+        self.torchdiffeq_rounding = torchdiffeq_rounding
         self.order = pair.order
         self.stages = pair.stages
         tableau = pair.tableau
@@ -137,14 +142,15 @@ class AdaptiveRK:
     def stage_sums(self, dtype: torch.dtype, device: torch.device):
         """How this pair's stage sums are formed for a state of ``dtype`` on ``device`` (``stage_sums``).
 
-        float32 takes torchdiffeq's rounding: at tight tolerances it decides the steps. float64 keeps the fused
-        adds, where the rounding moves the times by some 1e-11 and no evaluation: in-process A/B runs on a loaded
-        2-core machine found torchdiffeq's rounding 10 to 50% slower there (dopri5 solves of MLP fields, batch 1 to
-        256), and a faster solve is what the in-house stepper is for.
+        float32 with ``torchdiffeq_rounding`` takes torchdiffeq's rounding: at tight tolerances it decides the
+        steps. Everything else keeps the fused adds, one operation per non-zero weight against two (a product,
+        then an add), whose rounding moves float64 times by some 1e-11 and no evaluation. On the spiral bench
+        (float32, a 1x2 state, where each operation's overhead is the cost) torchdiffeq's rounding made ``solve``'s
+        backprop training some 40% slower (docs/solvers.md, "Coming from torchdiffeq").
         """
         key = (dtype, device)
         if key not in self._stage_sums:
-            exact = dtype == torch.float32
+            exact = self.torchdiffeq_rounding and dtype == torch.float32
             self._stage_sums[key] = torchdiffeq_sums(self._rows, dtype, device) if exact else FusedSums(self._rows)
         return self._stage_sums[key]
 

@@ -67,7 +67,8 @@ class ChainedSums:
     torchdiffeq_bits = True
 
     def __init__(self, rows: list, dtype: torch.dtype, orders: dict):
-        self.table = torch.tensor([w for row in rows for w in row], dtype=torch.float64).to(dtype)
+        # torchdiffeq's float64 weights rounded to the state's dtype, as numpy scalars of it (they round as torch).
+        self.table = np.array([w for row in rows for w in row], dtype=np.float64).astype(_SCALARS[dtype])
         self.dtype = dtype
         # Per row: (stage, index in the table) of each non-zero weight, in the order torch.sum adds them.
         self.terms, start = [], 0
@@ -75,16 +76,17 @@ class ChainedSums:
             self.terms.append([(j, start + j) for j in orders[len(row)] if row[j] != 0])
             start += len(row)
 
-    def weights(self, h: float) -> tuple:
-        """Every weight times ``h``, each a 0-d tensor (a tensor times a Python number costs a tensor of its
-        own, made for each product)."""
-        return self.table.mul(float(in_dtype(self.dtype, h))).unbind(0)
+    def weights(self, h: float) -> list:
+        """Every weight times ``h``, rounded in the state's dtype, as Python floats: a tensor times a Python float
+        rounds the float to the tensor's dtype (exact here) and the product once, the bits of torchdiffeq's
+        ``K * (w * dt)``, without a 0-d tensor made per weight."""
+        return (self.table * in_dtype(self.dtype, h)).tolist()
 
     def total(self, k: list, row: int, weights: tuple) -> torch.Tensor:
         (j, w), *rest = self.terms[row]
-        out = k[j] * weights[w]
+        out = k[j].mul(weights[w])
         for j, w in rest:
-            out.add_(k[j] * weights[w])
+            out.add_(k[j].mul(weights[w]))
         return out
 
     def stage(self, y: torch.Tensor, k: list, row: int, weights: tuple) -> torch.Tensor:

@@ -34,7 +34,9 @@ from ..explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from ..explicit.step_control import StepControl
 from .plain_request import as_odeint_returns, flattened, plain_call, split
 
-STEPPERS = {"dopri5": AdaptiveRK(DOPRI5), "bosh3": AdaptiveRK(BOSH3), "tsit5": AdaptiveRK(TSIT5)}
+# torchdiffeq's float32 rounding too: the drop-in takes its steps (explicit/stage_sums).
+STEPPERS = {name: AdaptiveRK(pair, torchdiffeq_rounding=True)
+            for name, pair in (("dopri5", DOPRI5), ("bosh3", BOSH3), ("tsit5", TSIT5))}
 _POSITIVE = ("first_step", "max_step", "safety", "ifactor", "dfactor")
 SERVED_OPTIONS = ("norm", "min_step", "max_num_steps", "dtype") + _POSITIVE
 
