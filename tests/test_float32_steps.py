@@ -20,7 +20,8 @@ from torchdiffeq._impl.dopri5 import _DORMAND_PRINCE_SHAMPINE_TABLEAU, DPS_C_MID
 import node_rl
 from node_rl.solvers.explicit.adaptive_rk import AdaptiveRK
 from node_rl.solvers.explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
-from node_rl.solvers.explicit.stage_sums import ChainedSums, FusedSums, TorchdiffeqSums, sum_order, torchdiffeq_sums
+from node_rl.solvers.explicit.stage_sums import (CHAINED_FROM, ChainedSums, FusedSums, TorchdiffeqSums, sum_order,
+                                                 torchdiffeq_sums)
 from node_rl.solvers.explicit.step_control import StepControl
 
 RTOLS = (1e-5, 1e-7, 1e-9)  # atol = rtol / 100, as ode_demo's defaults (1e-7, 1e-9)
@@ -155,6 +156,22 @@ def test_whole_float32_solves_make_torchdiffeq_s_evaluations_at_its_times(field,
         assert torch.equal(got, want)
 
 
+@pytest.mark.parametrize("method", ["dopri5", "bosh3"])
+def test_a_large_float32_state_takes_the_chained_sums_and_torchdiffeq_s_steps(method):
+    """A state of CHAINED_FROM entries or more is summed by the chained adds (the form ``test_whole_...``'s small
+    states do not reach): the same evaluations at the same times on the same states."""
+    y0 = torch.randn(CHAINED_FROM // 2, 2, generator=torch.Generator().manual_seed(5))
+    t = torch.linspace(0, 1.0, 3)
+    theirs, ours = Recorded(neural, states=True), Recorded(neural, states=True)
+    with torch.no_grad():
+        want = torchdiffeq.odeint(theirs, y0, t, rtol=1e-7, atol=1e-9, method=method)
+        got = node_rl.odeint(ours, y0, t, rtol=1e-7, atol=1e-9, method=method)
+    assert ours.times == theirs.times
+    assert all(torch.equal(a, b) for a, b in zip(ours.states, theirs.states))
+    if method == "dopri5":
+        assert torch.equal(got, want)
+
+
 @pytest.mark.parametrize("name", ["dopri5", "bosh3"])
 def test_the_pairs_weights_are_torchdiffeq_s_float64_values(name):
     """The error weights are torchdiffeq's float64 differences (``35 / 384 - 1951 / 21600``), not the rounded
@@ -196,18 +213,20 @@ def test_the_chained_sums_are_torchdiffeq_s_sums_to_the_bit(pair, dtype):
             assert torch.equal(chained.stage(y, k, row, ours), stacked.stage(y, k, row, theirs)), row
 
 
-def test_the_drop_in_s_float32_on_the_cpu_takes_the_chained_sums_and_float64_the_fused_adds():
+def test_the_drop_in_s_float32_takes_torchdiffeq_s_sums_and_float64_the_fused_adds():
+    """The chained adds for a large state on the CPU, the stacked expression for a small one and on a GPU."""
     stepper = AdaptiveRK(DOPRI5, torchdiffeq_rounding=True)
     cpu = torch.device("cpu")
-    assert isinstance(stepper.stage_sums(torch.float32, cpu), ChainedSums)
-    assert isinstance(torchdiffeq_sums(stepper._rows, torch.float32, torch.device("meta")), TorchdiffeqSums)
-    assert not stepper.stage_sums(torch.float64, cpu).torchdiffeq_bits
+    assert isinstance(stepper.stage_sums(torch.float32, cpu, CHAINED_FROM), ChainedSums)
+    assert isinstance(stepper.stage_sums(torch.float32, cpu, CHAINED_FROM - 1), TorchdiffeqSums)
+    assert isinstance(torchdiffeq_sums(stepper._rows, torch.float32, torch.device("meta"), 10**6), TorchdiffeqSums)
+    assert not stepper.stage_sums(torch.float64, cpu, CHAINED_FROM).torchdiffeq_bits
 
 
 def test_solve_keeps_the_fused_adds_in_float32():
     """``node_rl.solve`` is the library's own API: its float32 sums are the fused adds (half the operations), so
     at tight tolerances its float32 times may be other than torchdiffeq's; its values agree to the tolerance."""
-    assert isinstance(AdaptiveRK(DOPRI5).stage_sums(torch.float32, torch.device("cpu")), FusedSums)
+    assert isinstance(AdaptiveRK(DOPRI5).stage_sums(torch.float32, torch.device("cpu"), 2), FusedSums)
     func, y0, t1 = FIELDS["spiral"]
     t = torch.linspace(0, t1, 5)
     with torch.no_grad():

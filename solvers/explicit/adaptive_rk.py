@@ -38,7 +38,7 @@ from ..fields_with_autograd import first_evaluation
 from ..stats import SolveStats
 from ..validation import all_finite, check_derivative
 from .embedded_tableaux import EmbeddedTableau
-from .stage_sums import FusedSums, in_dtype, torchdiffeq_sums
+from .stage_sums import CHAINED_FROM, FusedSums, in_dtype, torchdiffeq_sums
 from .step_control import StepControl
 
 STIFF_HINT = "if the problem is stiff, an implicit method (radau5, kvaerno5, scipy:BDF) needs far fewer steps"
@@ -82,7 +82,7 @@ class AdaptiveRK:
             return [y0], SolveStats(nfe=0, steps=0, rejected=0)
         direction = 1.0 if times[-1] > times[0] else -1.0
         clock = _Clock(dtype, self._nodes[1:])
-        sums = self.stage_sums(dtype, device)
+        sums = self.stage_sums(dtype, device, y0.numel())
         t0 = times[0]
         start = torch.tensor(t0, dtype=dtype, device=device)
         # Decides, for a graph-free solve, whether func differentiates inside (fields_with_autograd).
@@ -139,19 +139,21 @@ class AdaptiveRK:
         nfe += (accepted + rejected) * (self.stages - 1)
         return outputs, SolveStats(nfe=nfe, steps=accepted, rejected=rejected)
 
-    def stage_sums(self, dtype: torch.dtype, device: torch.device):
-        """How this pair's stage sums are formed for a state of ``dtype`` on ``device`` (``stage_sums``).
+    def stage_sums(self, dtype: torch.dtype, device: torch.device, numel: int):
+        """How this pair's stage sums are formed for a state of ``numel`` entries of ``dtype`` on ``device``
+        (``stage_sums``).
 
         float32 with ``torchdiffeq_rounding`` takes torchdiffeq's rounding: at tight tolerances it decides the
-        steps. Everything else keeps the fused adds, one operation per non-zero weight against two (a product,
-        then an add), whose rounding moves float64 times by some 1e-11 and no evaluation. On the spiral bench
-        (float32, a 1x2 state, where each operation's overhead is the cost) torchdiffeq's rounding made ``solve``'s
-        backprop training some 40% slower (docs/solvers.md, "Coming from torchdiffeq").
+        steps. Everything else keeps the fused adds, one operation per non-zero weight, whose rounding moves
+        float64 times by some 1e-11 and no evaluation. On the spiral bench (float32, a 1x2 state, where each
+        operation's overhead is the cost) torchdiffeq's rounding made the drop-in's backprop training some 30%
+        slower (docs/solvers.md, "Coming from torchdiffeq"), a cost ``solve`` does not pay.
         """
-        key = (dtype, device)
+        exact = self.torchdiffeq_rounding and dtype == torch.float32
+        key = (dtype, device, exact and numel >= CHAINED_FROM)
         if key not in self._stage_sums:
-            exact = self.torchdiffeq_rounding and dtype == torch.float32
-            self._stage_sums[key] = torchdiffeq_sums(self._rows, dtype, device) if exact else FusedSums(self._rows)
+            sums = torchdiffeq_sums(self._rows, dtype, device, numel) if exact else FusedSums(self._rows)
+            self._stage_sums[key] = sums
         return self._stage_sums[key]
 
     def _stages(self, func, y, f0, h: float, stage_times: list, sums) -> tuple:

@@ -8,9 +8,9 @@ tolerances the error estimate is mostly rounding, and the same additions in anot
 (issue 39). Three forms, behind one interface (``weights(h)`` once per step, then ``stage`` and ``total``):
 
 - ``TorchdiffeqSums``: that very expression, so torchdiffeq's bits on any device by construction. On the
-  CPU it is slow: it stacks the stages for every sum, and torch reduces a last dimension shorter than a
-  vector register with a scalar loop (a step's sums took some six times the fused form's time on a state
-  of 8192 entries).
+  CPU it is slow for a large state: it stacks the stages for every sum, and torch reduces a last dimension
+  shorter than a vector register with a scalar loop (a step's sums took some six times the fused form's
+  time on a state of 8192 entries); for a small one it is the fewer operations (``CHAINED_FROM``).
 - ``ChainedSums``: the same bits from elementwise products and adds. On the CPU torch reduces such a short
   contiguous dimension by adding its terms one after another, in an order of its own: four interleaved
   accumulators (``x0 x4 x5 x6 x1 x2 x3`` for seven float32 terms), or a vector register and its tail
@@ -142,11 +142,19 @@ def sum_order(dtype: torch.dtype, length: int):
     return None
 
 
-def torchdiffeq_sums(rows: list, dtype: torch.dtype, device: torch.device):
-    """The faster of the two forms with torchdiffeq's bits that is exact here: the chained adds on the CPU where
-    ``torch.sum``'s order is found for every row's length, else torchdiffeq's expression (on a GPU too, whose
-    reductions add in trees; and one launch per sum beats one per term there)."""
-    if device.type == "cpu":
+# From this many entries of the state on, the chained adds beat the stacked expression on the CPU: below it each
+# operation's overhead is the cost, and the stack, one product and one sum per row are fewer operations than a
+# product and an add per weight. Measured in-process, one dopri5 step's eight sums in float32, forward and with
+# their backward: stacked / chained 0.67 to 0.9 from 2 to 256 entries, about 1 at 1,024, 1.4 to 3.3 at 4,096.
+CHAINED_FROM = 1024
+
+
+def torchdiffeq_sums(rows: list, dtype: torch.dtype, device: torch.device, numel: int = CHAINED_FROM):
+    """The faster of the two forms with torchdiffeq's bits for a state of ``numel`` entries: the chained adds on
+    the CPU for a large state, where ``torch.sum``'s order is found for every row's length; else torchdiffeq's
+    expression (small states; and on a GPU, whose reductions add in trees, one launch per sum beats one per
+    term)."""
+    if device.type == "cpu" and numel >= CHAINED_FROM:
         orders = {len(row): sum_order(dtype, len(row)) for row in rows}
         if all(order is not None for order in orders.values()):
             return ChainedSums(rows, dtype, orders)
