@@ -25,7 +25,7 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from ..latent_ode import LatentODEBlock, has_hooks
+from ..latent import LatentODEBlock, has_hooks
 from .distributions import ActionHead, action_head
 from .spaces import observation_size
 

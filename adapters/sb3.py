@@ -23,7 +23,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 
-from ..latent_ode import LatentODEBlock
+from ..latent import LatentODEBlock
 
 
 class LatentODEExtractor(BaseFeaturesExtractor):

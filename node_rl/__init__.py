@@ -15,7 +15,7 @@ __version__ = "0.1.0"
 # the RL side take seconds to import, and a command's --help (python -m node_rl.ppo --help) needs none of
 # them; the core still imports nothing from the RL side until Policy or load_policy is asked for.
 _PUBLIC = {
-    "LatentODEBlock": ".latent_ode",
+    "LatentODEBlock": ".latent",
     "SolverError": ".solvers", "solve": ".solvers",
     "odeint": ".solvers.torchdiffeq_api.odeint", "odeint_adjoint": ".solvers.torchdiffeq_api.odeint",
     "odeint_event": ".solvers.torchdiffeq_api.odeint",

@@ -32,7 +32,7 @@ from torch import nn
 
 from .adapters.distributions import BernoulliHead, CategoricalHead, DiagGaussianHead, MultiCategoricalHead
 from .dataclass_cli import OneLineErrorParser, write_error
-from .latent_ode import LatentODEBlock
+from .latent import LatentODEBlock
 from .policy import Policy, load_policy
 from .solvers import info, registry
 from .solvers.explicit.runge_kutta import FixedGridRK

@@ -216,8 +216,8 @@ def test_the_bound_block_is_the_block_to_the_bit_and_reports_a_diverged_state_as
 
 
 def test_the_bound_layers_are_their_forwards_to_the_bit():
-    """The speed layer (node_rl.fast_paths) changes no number: each ``bound()`` is its module's forward."""
-    from node_rl.latent_ode import LinearTanh, TimeDependentField
+    """The speed layer (node_rl.latent.fast_paths) changes no number: each ``bound()`` is its module's forward."""
+    from node_rl.latent import LinearTanh, TimeDependentField
 
     torch.manual_seed(0)
     field, layer = TimeDependentField(4, 8), LinearTanh(5, 4)
@@ -230,3 +230,19 @@ def test_the_bound_layers_are_their_forwards_to_the_bit():
             assert torch.equal(field.bound()(t, h[None]), field(t, h[None]))  # not 2-d: the forward itself
         assert torch.equal(layer.bound()(x), layer(x)) and torch.equal(layer.bound()(x[None]), layer(x[None]))
         assert torch.equal(layer(x), layer[1](layer[0](x)))  # the functional ops are the children's
+
+
+def test_a_block_pickled_by_0_1_0_loads_and_runs_as_a_block_built_now():
+    """tests/data holds ``torch.save(block)`` of a block made at 0.1.0 (before node_rl.latent), whose pickle names
+    node_rl.latent_ode and node_rl.latent_layers: their forwarding names load it, and it computes what a block
+    built now with its settings and weights computes."""
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "latent_block_pickled_at_0.1.0.pt"
+    old = torch.load(path, weights_only=False)  # our own fixture, not a user's file
+    assert type(old) is LatentODEBlock
+    new = LatentODEBlock(3, 2, latent_dim=4, hidden=8, method="rk4", steps=2, reconstruction=True)
+    new.load_state_dict(old.state_dict())
+    x = torch.randn(5, 3, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(old(x), new(x))
+    assert old.nfe == new.nfe

@@ -15,7 +15,7 @@ import platform
 
 import torch
 
-from ..latent_ode import LatentODEBlock
+from ..latent import LatentODEBlock
 from .solvers import interleaved_seconds, paired_ratio
 
 BATCH, IN, LATENT, HIDDEN, OUT, STEPS = 64, 16, 16, 64, 64, 4

@@ -29,7 +29,7 @@ import time
 import torch
 from torch import nn
 
-from ..latent_ode import LatentODEBlock, TimeDependentField
+from ..latent import LatentODEBlock, TimeDependentField
 from ..solvers.implicit.jacobian import func_row_jacobians, row_jacobians
 
 LATENT, HIDDEN, BATCH, IN_FEATURES, OUT_FEATURES = 64, 64, 256, 16, 8

@@ -56,6 +56,8 @@ PRESETS = {
 ADDED_LOGGING_FIELDS = ("track", "wandb_project", "wandb_entity", "exp_name")
 # A run from before compare's variants (NAME@KEY=VALUE) is its model's own run: variant None.
 ADDED_IDENTITY_FIELDS = ("variant",)
+# A run from before --compile ran eagerly, as compile=False does (results/table1's runs are such).
+ADDED_SPEED_FIELDS = ("compile",)
 
 
 @dataclass
@@ -196,7 +198,7 @@ class PPOConfig:
             raise BadRequest(f"{source} holds a JSON {JSON_TYPES.get(type(values), type(values).__name__)}, "
                              "not an object of settings")
         fields = dataclasses.fields(cls)
-        added_later = ADDED_LOGGING_FIELDS + ADDED_IDENTITY_FIELDS
+        added_later = ADDED_LOGGING_FIELDS + ADDED_IDENTITY_FIELDS + ADDED_SPEED_FIELDS
         values = {**{field.name: field.default for field in fields if field.name in added_later}, **values}
         missing = [field.name for field in fields if field.name not in values]
         if missing:

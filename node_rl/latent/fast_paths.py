@@ -18,8 +18,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .latent_checks import check_rows
-from .solvers.validation import all_finite
+from .checks import check_rows
+from ..solvers.validation import all_finite
 
 
 def has_hooks(module: nn.Module) -> bool:
@@ -31,7 +31,7 @@ def has_hooks(module: nn.Module) -> bool:
                 or module_impl._global_backward_pre_hooks)
 
 
-# The layers (latent_layers).
+# The layers (layers.py).
 
 def field_forward(field: nn.Module, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """``TimeDependentField.forward``: ``W2 tanh(W1 h + t w + b1) + b2``."""
@@ -78,7 +78,7 @@ def bind_linear_tanh(layer: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]
     return lambda x: torch.tanh(torch.addmm(bias, x, weight_t)) if x.ndim == 2 else layer.forward(x)
 
 
-# The block (latent_ode).
+# The block (block.py).
 
 def check_block_rows(block: nn.Module, x) -> None:
     """``check_rows`` against the block's encoder weight, read from the dicts (no ``__getattr__``)."""

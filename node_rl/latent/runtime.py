@@ -10,8 +10,8 @@ from typing import Optional
 
 import torch
 
-from .solvers import SolveStats, registry
-from .solvers.explicit.runge_kutta import FixedGridRK
+from ..solvers import SolveStats, registry
+from ..solvers.explicit.runge_kutta import FixedGridRK
 
 RUNTIME_KEYS = ("_method", "_last_pass", "_times", "_traceable", "_traced_stats")
 """The block's attributes that ``restore_runtime_state`` makes and pickling leaves out."""

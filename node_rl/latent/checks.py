@@ -13,9 +13,9 @@ from typing import Optional
 import torch
 from torch import nn
 
-from . import solvers
-from .solvers import SolveConfig
-from .solvers.validation import check_adjoint, check_options, check_step_controls, check_tolerances
+from .. import solvers
+from ..solvers import SolveConfig
+from ..solvers.validation import check_adjoint, check_options, check_step_controls, check_tolerances
 
 
 def _positive_int(name: str, value) -> int:
