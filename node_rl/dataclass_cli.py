@@ -28,6 +28,11 @@ class OneLineErrorParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def flag(name: str) -> str:
+    """The command-line flag of a field: ``ode_steps`` -> ``--ode-steps``."""
+    return "--" + name.replace("_", "-")
+
+
 def write_error(prog: str, error) -> None:
     """The one line a command prints for a request it refuses (the message's own line breaks folded)."""
     sys.stderr.write(f"{prog}: error: {' '.join(str(error).split())}\n")
@@ -105,16 +110,16 @@ def build_parser(cls: type, prog: str, description: str, defaults_note: Optional
         if field.name not in docs:
             raise TypeError(f"{cls.__name__}.{field.name} has no docstring; every flag needs its help")
         kind, optional = base_type(hints[field.name])
-        flag = "--" + field.name.replace("_", "-")
+        option = flag(field.name)
         help_text = docs[field.name]
         if defaults_note and field.name in defaults_note:
             help_text += f" [{defaults_note[field.name]}]"
         elif field.default is not None:
             help_text += f" [default: {field.default}]"
         if kind is bool:  # --flag / --no-flag (an Optional bool left out keeps its None default)
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_text, dest=field.name)
+            parser.add_argument(option, action=argparse.BooleanOptionalAction, help=help_text, dest=field.name)
         else:
-            parser.add_argument(flag, type=value_parser(kind, optional), help=help_text, dest=field.name,
+            parser.add_argument(option, type=value_parser(kind, optional), help=help_text, dest=field.name,
                                 metavar=kind.__name__.upper())
     return parser
 

@@ -105,6 +105,15 @@ def test_help_lists_every_config_field_with_its_help(capsys):
             assert "--no-" + name.replace("_", "-") in out, name
 
 
+def test_resume_s_help_lists_what_a_resume_may_change_from_the_list_the_check_uses():
+    from node_rl.dataclass_cli import flag
+    from node_rl.ppo.config import RESUMABLE_OVERRIDES
+
+    resume_help = {action.dest: action for action in parser()._actions}["resume"].help
+    listed = resume_help.split("that is: ")[1].rstrip("]").split(", ")
+    assert listed == [flag(name) for name in RESUMABLE_OVERRIDES]
+
+
 def test_default_config_is_node_rk4_on_acrobot_at_the_paper_budget():
     config, _, _ = checked(PPOConfig())
     assert (config.env_id, config.policy, config.solver) == ("Acrobot-v1", "node", "rk4")

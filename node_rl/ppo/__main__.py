@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from ..dataclass_cli import build_parser, parse_given, write_error
-from .config import PRESETS, PPOConfig
+from ..dataclass_cli import build_parser, flag, parse_given, write_error
+from .config import PRESETS, RESUMABLE_OVERRIDES, PPOConfig
 from .errors import BadRequest, TrainingStopped
 from .status import RunStatus
 
@@ -21,6 +21,7 @@ def parser():
     notes = {name: _preset_note(name) for name in PRESETS["classic"] if name != "total_timesteps"}
     notes["total_timesteps"] = ("default: the paper's budget for its six environments, "
                                 "else classic 500000, mujoco 1000000")
+    notes["resume"] = "that is: " + ", ".join(flag(name) for name in RESUMABLE_OVERRIDES)
     return build_parser(PPOConfig, PROG, "Train PPO or NODE-PPO on a Gymnasium environment.", notes)
 
 

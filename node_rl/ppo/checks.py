@@ -15,17 +15,15 @@ from pathlib import Path
 import torch
 
 from .agent import build_agent
-from .config import DEVICES, LOCATION_FIELDS, POLICIES, VECTOR_MODES, PPOConfig
+from .config import DEVICES, LOCATION_FIELDS, POLICIES, RESUMABLE_OVERRIDES, VECTOR_MODES, PPOConfig
 from .envs import allow_import, check_env_id, default_preset, spaces_of
 from .errors import BadRequest
 from .run_folder import RunFolder
 from .size_bounds import check_counts, check_sizes
 from .tracking import check_tracking
-from .wording import flag, it_or_them, only_apply
+from ..dataclass_cli import flag
+from .wording import it_or_them, only_apply
 
-# What may differ from the saved config when a run is resumed: how it runs, and how long.
-RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads",
-                       "compile", "track", "wandb_project", "wandb_entity")
 
 POSITIVE_INTS = ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
                  "latent_dim", "ode_hidden", "checkpoint_every", "torch_threads")
@@ -55,7 +53,7 @@ def _solver_info(name: str):
 
 def _choice(name: str, value, allowed) -> None:
     if value not in allowed:
-        raise BadRequest(f"--{name.replace('_', '-')} must be one of {', '.join(allowed)}; got {value!r}")
+        raise BadRequest(f"{flag(name)} must be one of {', '.join(allowed)}; got {value!r}")
 
 
 def _check_numbers(config: PPOConfig) -> None:
@@ -63,7 +61,7 @@ def _check_numbers(config: PPOConfig) -> None:
     for name in POSITIVE_INTS + optional_ints:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise BadRequest(f"--{name.replace('_', '-')} must be a positive integer; got {value!r}")
+            raise BadRequest(f"{flag(name)} must be a positive integer; got {value!r}")
     if isinstance(config.seed, bool) or not isinstance(config.seed, int) or config.seed < 0:
         raise BadRequest(f"--seed must be a non-negative integer; got {config.seed!r}")
     check_counts(config)  # the caps of counts whose size is time, not memory (size_bounds)
@@ -72,11 +70,11 @@ def _check_numbers(config: PPOConfig) -> None:
         lower_ok = (value >= 0) if name in NON_NEGATIVE_FLOATS else (value > 0)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and lower_ok):
             bound = "non-negative" if name in NON_NEGATIVE_FLOATS else "positive"
-            raise BadRequest(f"--{name.replace('_', '-')} must be a {bound} finite number; got {value!r}")
+            raise BadRequest(f"{flag(name)} must be a {bound} finite number; got {value!r}")
     for name in ("gamma", "gae_lambda"):
         value = getattr(config, name)
         if not 0 <= value <= 1:
-            raise BadRequest(f"--{name.replace('_', '-')} must lie in [0, 1]; got {value!r}")
+            raise BadRequest(f"{flag(name)} must lie in [0, 1]; got {value!r}")
 
 
 def _check_batch(config: PPOConfig) -> None:
@@ -201,7 +199,7 @@ def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
         raise BadRequest(f"{run_dir} has no checkpoint to resume from")
     for name, value in overrides.items():
         if name not in RESUMABLE_OVERRIDES and value != saved.get(name):
-            raise BadRequest(f"--{name.replace('_', '-')} cannot change when resuming (the run has "
+            raise BadRequest(f"{flag(name)} cannot change when resuming (the run has "
                              f"{name}={saved.get(name)!r}); only {', '.join(RESUMABLE_OVERRIDES)} can")
     if "env_id" in overrides and ":" in saved["env_id"]:  # the user named the environment again: they vouch
         allow_import(saved["env_id"].rpartition(":")[0])  # for its module's import

@@ -22,6 +22,10 @@ from .errors import BadRequest
 POLICIES = ("mlp", "node")
 # Fields that say where a run lives, not what it is: a moved folder keeps its checkpoint.
 LOCATION_FIELDS = ("run_dir", "resume")
+# What may differ from the saved config when a run is resumed: how it runs, and how long. --help lists them
+# under --resume (python -m node_rl.ppo), from here.
+RESUMABLE_OVERRIDES = ("total_timesteps", "device", "vector", "progress", "checkpoint_every", "torch_threads",
+                       "compile", "track", "wandb_project", "wandb_entity")
 VECTOR_MODES = ("sync", "async")
 DEVICES = ("cpu", "cuda", "auto")
 
@@ -158,9 +162,8 @@ class PPOConfig:
     run_dir: Optional[str] = None
     """folder for this run's logs, checkpoints and summary (default: a new runs/<env>__<model>__<seed>__<time>)"""
     resume: Optional[str] = None
-    """continue the run in this folder from its last checkpoint, with its config; only --total-timesteps, --device,
-    --vector, --progress, --checkpoint-every, --torch-threads, --compile, --track, --wandb-project and
-    --wandb-entity may change"""
+    """continue the run in this folder from its last checkpoint, with its config; only how it runs and for how
+    long may change (RESUMABLE_OVERRIDES)"""
     checkpoint_every: int = 10
     """write a checkpoint every this many updates (and always at the end)"""
     progress: bool = True

@@ -26,7 +26,7 @@ from ..adapters.distributions import action_head
 from ..adapters.spaces import observation_size
 from .errors import BadRequest
 from .memory_estimate import GROWS_WITH, SIZE_SETTINGS, Shapes, Sizes, parts
-from .wording import flag
+from ..dataclass_cli import flag
 
 # A budget beyond any run (a million steps a second for eleven days): a larger one is a typo, such as 1e26.
 MAX_TIMESTEPS = 10**12

@@ -18,7 +18,8 @@ from pathlib import Path
 from .config import PPOConfig
 from .errors import BadRequest
 from .status import RunStatus
-from .wording import flag, it_or_them, only_apply
+from ..dataclass_cli import flag
+from .wording import it_or_them, only_apply
 
 INSTALL = "pip install 'node-rl[wandb]'"
 # The settings that only a tracked run reads (exp_name also names the default run folder).

@@ -17,7 +17,6 @@ from typing import Callable, Optional
 import torch
 
 from . import loop, provenance
-from .agent import make_optimizer
 from .budget import is_finished, nothing_to_train_notice, rounding_notice
 from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
@@ -30,7 +29,7 @@ from .session import TrainingSession
 from .status import RunStatus
 from .tracking import Tracker
 
-__all__ = ["BadRequest", "TrainingStopped", "make_optimizer", "train"]
+__all__ = ["BadRequest", "TrainingStopped", "train"]
 
 
 def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None,

@@ -1,14 +1,10 @@
-"""How refusals name what they refuse: a field as its flag, and "only applies" agreeing with a list.
+"""How refusals name what they refuse: "only applies" agreeing with a list (a field's flag is
+``dataclass_cli.flag``).
 
 Every "X only applies to ..." message in the trainer and in compare is built here, so that one flag and
 several flags read the same, and grammatically, wherever they are refused.
 """
 from __future__ import annotations
-
-
-def flag(name: str) -> str:
-    """The command-line flag of a config field: ``ode_steps`` -> ``--ode-steps``."""
-    return "--" + name.replace("_", "-")
 
 
 def listed(labels, one: str, several: str) -> str:
