@@ -22,7 +22,7 @@ import torch
 
 from ..errors import SolverError
 from .method import ImplicitSetup
-from .step import StepRecord
+from .implicit_function_gradients import StepRecord
 from .newton import MAX_ITERATIONS, effective_rtol, error_scale, newton_tolerance, rms
 from ..registry import SolveConfig
 from ..stats import ImplicitStats
@@ -60,7 +60,7 @@ class AdaptiveImplicitRun:
 
     Subclasses set ``error_exponent`` (1 / (order of the error estimate + 1)), may set
     ``max_newton_iterations``, and implement ``solve_stages``, ``error_norm`` and
-    ``factor`` (their Newton matrices' factorization, which ``factored`` keeps while
+    ``factorize`` (their Newton matrices' factorization, which ``current_factors`` keeps while
     ``h`` and the Jacobian stay the same); ``on_accept`` lets them keep what they reuse
     between steps.
     """
@@ -90,7 +90,7 @@ class AdaptiveImplicitRun:
             raise SolverError(config.method, float(self.times[0]), "func returned nan or inf at the initial state")
         # With options["jvp"] there is no Jacobian to keep: products are taken where they are needed.
         self.matrix_free = setup.jacobian.matrix_free
-        self._factored = None  # (h, factor(h)) of the last factorization
+        self._current_factors = None  # (h, factorize(h)) of the last factorization
         self.nfe = torch.full((rows,), 1 if self.matrix_free else 2, dtype=torch.long, device=self.device)
         self.jacobian = None if self.matrix_free else self.new_jacobian(self.t, y)  # +1 above: its pass
         self.jacobian_current = torch.ones(rows, dtype=torch.bool, device=self.device)  # at this step's start
@@ -105,7 +105,7 @@ class AdaptiveImplicitRun:
         self.outputs = [y] + [torch.zeros_like(y) for _ in range(len(self.times) - 1)]
         self.steps = torch.zeros(rows, dtype=torch.long, device=self.device)
         self.rejected = torch.zeros_like(self.steps)
-        # Accepted steps, kept only when a gradient will be taken (see step.py).
+        # Accepted steps, kept only when a gradient will be taken (see implicit_function_gradients.py).
         self.records: list[StepRecord] | None = [] if record else None
 
     def evaluate(self, t, y):
@@ -121,15 +121,15 @@ class AdaptiveImplicitRun:
     def new_jacobian(self, t, y):
         """A fresh Jacobian; where a row takes it is the caller's business (it costs one evaluation there)."""
         jacobian = self.setup.jacobian(t, y)
-        self._factored = None  # factors made from the old Jacobian are stale
+        self._current_factors = None  # factors made from the old Jacobian are stale
         return jacobian
 
-    def factored(self, h: torch.Tensor):
+    def current_factors(self, h: torch.Tensor):
         """``factor(h)``, made again only when ``h`` or the Jacobian changed."""
-        if self._factored is not None and torch.equal(self._factored[0], h):
-            return self._factored[1]
-        factors = self.factor(h)
-        self._factored = (h, factors)
+        if self._current_factors is not None and torch.equal(self._current_factors[0], h):
+            return self._current_factors[1]
+        factors = self.factorize(h)
+        self._current_factors = (h, factors)
         return factors
 
     # -- what a method provides --------------------------------------------------------------
@@ -143,7 +143,7 @@ class AdaptiveImplicitRun:
     def on_accept(self, accept: torch.Tensor, h: torch.Tensor, z: torch.Tensor):
         """Called with the accepted rows before the state moves on."""
 
-    def factor(self, h: torch.Tensor):
+    def factorize(self, h: torch.Tensor):
         raise NotImplementedError
 
     # -- the loop ----------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from .adaptive import AdaptiveImplicitRun, StageSolution
 from .esdirk_tableaux import EsdirkTableau, predictor_weights
 from .method import ImplicitIntegrator, ImplicitSetup
 from .krylov import gmres
-from .newton import error_scale, iteration_matrix, newton_monitor, rms, take
+from .newton import error_scale, iteration_matrix, newton_monitor, masked_update, rms
 from .radau import RADAU_OPTIONS
 from ..registry import SolveConfig
 from ..validation import check_numeric_options
@@ -72,7 +72,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
         self.diagonal = torch.tensor([[tableau.gamma]], dtype=self.dtype, device=self.device)
         self._slopes = None
 
-    def factor(self, h):
+    def factorize(self, h):
         """LU of ``I - h gamma J`` and where it is singular (None without a matrix: options["jvp"])."""
         if self.matrix_free:
             return None, torch.zeros(self.rows, dtype=torch.bool, device=self.device)
@@ -80,7 +80,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
         return (lu, pivots), info != 0
 
     def solve_stages(self, h, running) -> StageSolution:
-        lu, singular = self.factored(h)
+        lu, singular = self.current_factors(h)
         tableau, y = self.tableau, self.y
         scale = error_scale(self.atol, self.rtol, y.abs())
         hd = h.to(self.dtype)[:, None]
@@ -121,7 +121,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
                                    residual)
             else:
                 step = torch.linalg.lu_solve(*lu, residual.unsqueeze(-1)).squeeze(-1)  # minus the correction
-            w = take(monitor.observe(k, rms(step / scale)), w - step, w)
+            w = masked_update(monitor.observe(k, rms(step / scale)), w - step, w)
         return w, monitor
 
     @staticmethod
@@ -136,7 +136,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
         return h_gamma * sum(weight * slopes[j] for j, weight in self.predictor[i])
 
     def error_norm(self, h, y_new, z, converged):
-        lu, _ = self.factored(h)
+        lu, _ = self.current_factors(h)
         hd = h.to(self.dtype)[:, None]
         estimate = hd * sum(e * k for e, k in zip(self.tableau.b_error, self._slopes) if e != 0)
         if lu is None:

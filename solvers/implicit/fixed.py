@@ -17,7 +17,7 @@ import torch
 from ..errors import SolverError
 from ..explicit.runge_kutta import FIXED_GRID_OPTIONS, budgeted_steps
 from .method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
-from .step import StepRecord
+from .implicit_function_gradients import StepRecord
 from .newton import (StageGrid, effective_rtol, error_scale, full_newton, iteration_matrix, newton_tolerance,
                      solve_stages)
 from ..registry import SolveConfig

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .step import Coefficients, discrete_adjoint, replay
+from .implicit_function_gradients import Coefficients, discrete_adjoint, replay
 from .tableaux import ImplicitTableau
 from .jacobian import JacobianSource
 from ..registry import SolveConfig

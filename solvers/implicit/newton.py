@@ -97,7 +97,7 @@ def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_ite
 
     ``observe(k, norm)`` takes the scaled norm of iteration ``k``'s correction and
     returns which rows take it (a ``(B,)`` bool tensor, or a bool for one row: see
-    ``take``); ``all_done()`` says when every row has finished; ``converged``,
+    ``masked_update``); ``all_done()`` says when every row has finished; ``converged``,
     ``iterations``, ``rate`` and ``finite`` are ``(B,)`` tensors.
     """
     if active.shape[0] == 1:
@@ -105,7 +105,7 @@ def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_ite
     return _RowsMonitor(active, tol, dtype, max_iterations)
 
 
-def take(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0) -> torch.Tensor:
+def masked_update(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0) -> torch.Tensor:
     """``new`` in the rows (along ``row_dim``) that ``update`` (from ``observe``) marks, ``old`` elsewhere."""
     if isinstance(update, bool):
         return new if update else old
@@ -276,7 +276,7 @@ def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,
         g = residual(field, a, grid, y, z)
         evaluations += stages
         correction = -torch.linalg.lu_solve(*lu, g.reshape(rows, stages * dim, 1)).reshape(rows, stages, dim)
-        z = take(monitor.observe(k, rms(correction / scale[:, None, :])), z + correction, z)
+        z = masked_update(monitor.observe(k, rms(correction / scale[:, None, :])), z + correction, z)
     return NewtonResult(z=z, converged=monitor.converged & active, iterations=monitor.iterations, rate=monitor.rate,
                         evaluations=evaluations, finite=monitor.finite)
 

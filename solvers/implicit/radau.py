@@ -28,9 +28,9 @@ import torch
 from .adaptive import DEFAULT_MAX_STEPS, AdaptiveImplicitRun, StageSolution
 from .method import IMPLICIT_OPTIONS, ImplicitIntegrator, ImplicitSetup
 from .radau_fused import FUSED_MAX_DIM, FusedNewtonMatrix
-from .radau_algebra import MU_COMPLEX, MU_REAL, TRANSFORM, lagrange_coefficients
+from .radau_algebra import ALPHA_MINUS_I_BETA, GAMMA, TRANSFORM, lagrange_coefficients
 from .tableaux import RADAU_ERROR_WEIGHTS, RADAU_IIA_5
-from .newton import MAX_ITERATIONS, error_scale, newton_monitor, rms, take
+from .newton import MAX_ITERATIONS, error_scale, newton_monitor, masked_update, rms
 from ..registry import SolveConfig
 from ..validation import check_numeric_options
 from .host import loop as host
@@ -74,21 +74,21 @@ class _RadauRun(AdaptiveImplicitRun):
         self.previous_h = torch.zeros(self.rows, dtype=torch.float64, device=self.device)
         self.fused = self.dim <= FUSED_MAX_DIM
 
-    def factor(self, h):
+    def factorize(self, h):
         """LU factors of ``gamma I - h J`` and ``(alpha - i beta) I - h J``, and where either is singular;
         for small rows, the fused iteration's matrices instead (``radau_fused.py``)."""
         if self.fused:
             return FusedNewtonMatrix(self.setup.coefficients.a, self.jacobian, h)
         h_jacobian = h.to(self.dtype)[:, None, None] * self.jacobian
-        real_lu, real_pivots, real_info = torch.linalg.lu_factor_ex(MU_REAL * self.identity - h_jacobian)
-        complex_matrix = MU_COMPLEX * self.identity.to(self.complex_dtype) - h_jacobian
+        real_lu, real_pivots, real_info = torch.linalg.lu_factor_ex(GAMMA * self.identity - h_jacobian)
+        complex_matrix = ALPHA_MINUS_I_BETA * self.identity.to(self.complex_dtype) - h_jacobian
         complex_lu, complex_pivots, complex_info = torch.linalg.lu_factor_ex(complex_matrix)
         return (real_lu, real_pivots), (complex_lu, complex_pivots), (real_info != 0) | (complex_info != 0)
 
     def solve_stages(self, h, running) -> StageSolution:
         if self.fused:
             return self.solve_stages_fused(h, running)
-        real, complex_, singular = self.factored(h)
+        real, complex_, singular = self.current_factors(h)
         y = self.y
         scale = error_scale(self.atol, self.rtol, y.abs())
         hd = h.to(self.dtype)[:, None]
@@ -102,14 +102,14 @@ class _RadauRun(AdaptiveImplicitRun):
                 break
             slopes = self.field.evaluate_many(times, y + z)
             transformed = self.stage_product(self.inverse_transform, hd * slopes)
-            rhs_real = transformed[0] - MU_REAL * w[0]
-            rhs_complex = torch.complex(transformed[1], transformed[2]) - MU_COMPLEX * torch.complex(w[1], w[2])
+            rhs_real = transformed[0] - GAMMA * w[0]
+            rhs_complex = torch.complex(transformed[1], transformed[2]) - ALPHA_MINUS_I_BETA * torch.complex(w[1], w[2])
             dw_real = torch.linalg.lu_solve(*real, rhs_real.unsqueeze(-1)).squeeze(-1)
             dw_complex = torch.linalg.lu_solve(*complex_, rhs_complex.unsqueeze(-1)).squeeze(-1)
             dw = torch.stack([dw_real, dw_complex.real, dw_complex.imag])
             dz = self.stage_product(self.transform, dw)
             update = monitor.observe(k, torch.linalg.vector_norm(dz / scale, dim=(0, 2)) / norm_divisor)
-            w, z = take(update, w + dw, w, row_dim=1), take(update, z + dz, z, row_dim=1)
+            w, z = masked_update(update, w + dw, w, row_dim=1), masked_update(update, z + dz, z, row_dim=1)
         self.nfe += monitor.iterations * 3
         return StageSolution(z=z.transpose(0, 1), converged=monitor.converged & running,
                              iterations=monitor.iterations, rate=monitor.rate, finite=monitor.finite,
@@ -117,7 +117,7 @@ class _RadauRun(AdaptiveImplicitRun):
 
     def solve_stages_fused(self, h, running) -> StageSolution:
         """``solve_stages`` with one batched product per iteration (``radau_fused.py``)."""
-        matrix = self.factored(h)
+        matrix = self.current_factors(h)
         y, rows, dim = self.y, self.rows, self.dim
         scale = error_scale(self.atol, self.rtol, y.abs()).repeat(1, 3)  # (B, 3D), as the stages lie
         hd = h.to(self.dtype)[:, None]
@@ -131,7 +131,7 @@ class _RadauRun(AdaptiveImplicitRun):
             slopes = self.field.evaluate_many(times, y + z.view(rows, 3, dim).transpose(0, 1))
             dz = matrix.correction(hd * slopes.transpose(0, 1).reshape(rows, 3 * dim), z)
             update = monitor.observe(k, torch.linalg.vector_norm(dz / scale, dim=1) / norm_divisor)
-            z = take(update, z + dz, z)
+            z = masked_update(update, z + dz, z)
         self.nfe += monitor.iterations * 3
         return StageSolution(z=z.view(rows, 3, dim), converged=monitor.converged & running,
                              iterations=monitor.iterations, rate=monitor.rate, finite=monitor.finite,
@@ -161,8 +161,8 @@ class _RadauRun(AdaptiveImplicitRun):
     def real_solver(self, h):
         """``rhs -> (gamma I - h J)^-1 rhs`` from this ``h``'s factorization."""
         if self.fused:
-            return self.factored(h).solve_real
-        real = self.factored(h)[0]
+            return self.current_factors(h).solve_real
+        real = self.current_factors(h)[0]
         return lambda rhs: torch.linalg.lu_solve(*real, rhs.unsqueeze(-1)).squeeze(-1)
 
     def on_accept(self, accept, h, z):

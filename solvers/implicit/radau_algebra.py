@@ -24,7 +24,7 @@ def _eigen_transform(a) -> tuple[np.ndarray, float, complex]:
     return transform, float(eigenvalues[real].real), complex(eigenvalues[upper].conjugate())
 
 
-TRANSFORM, MU_REAL, MU_COMPLEX = _eigen_transform(RADAU_IIA_5.a)
+TRANSFORM, GAMMA, ALPHA_MINUS_I_BETA = _eigen_transform(RADAU_IIA_5.a)
 
 
 def lagrange_coefficients(c: torch.Tensor) -> torch.Tensor:

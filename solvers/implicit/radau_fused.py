@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from .newton import iteration_matrix
-from .radau_algebra import MU_REAL
+from .radau_algebra import GAMMA
 
 FUSED_MAX_DIM = 8
 
@@ -35,7 +35,7 @@ class FusedNewtonMatrix:
         identity = torch.eye(dim, dtype=jacobian.dtype, device=jacobian.device)
         inverse, info = torch.linalg.inv_ex(iteration_matrix(a, jacobian, h))  # M^-1
         self.real_inverse, real_info = torch.linalg.inv_ex(
-            MU_REAL * identity - h.to(jacobian.dtype)[:, None, None] * jacobian)
+            GAMMA * identity - h.to(jacobian.dtype)[:, None, None] * jacobian)
         self.singular = (info != 0) | (real_info != 0)
         self.matrix = torch.cat([inverse @ torch.kron(a, identity), -inverse], dim=2)  # (B, 3D, 6D)
 

@@ -23,12 +23,12 @@ class HostEsdirkRun(HostAdaptiveRun):
         self.predictor = predictor_weights(tableau)
         self._slopes = None
 
-    def factor(self, h):
+    def factorize(self, h):
         """LU of ``I - h gamma J`` (formed as ``iteration_matrix`` forms it)."""
         return LUFactors((self.gamma * self.jacobian) * -self.real(h) + self.identity)
 
     def solve_stages(self, h) -> HostStages:
-        lu = self.factored(h)
+        lu = self.current_factors(h)
         tableau, y = self.tableau, self.y
         scale = error_scale(self.atol, self.rtol, np.abs(y))
         hd = self.real(h)
@@ -73,6 +73,6 @@ class HostEsdirkRun(HostAdaptiveRun):
     def error_norm(self, h, y_new, z):
         hd = self.real(h)
         estimate = hd * sum(e * k for e, k in zip(self.tableau.b_error, self._slopes) if e != 0)
-        filtered = self.factored(h).solve(estimate)
+        filtered = self.current_factors(h).solve(estimate)
         scale_new = error_scale(self.atol, self.rtol, np.maximum(np.abs(self.y), np.abs(y_new)))
         return rms(filtered / scale_new)

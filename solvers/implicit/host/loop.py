@@ -23,7 +23,7 @@ from ..adaptive import (DEFAULT_MAX_STEPS, ERROR_TEST, FAILURE_CAUSES, MAX_FACTO
                         MIN_FACTOR, NEWTON, NON_FINITE, SINGULAR)
 from ..method import ImplicitSetup
 from ..newton import MAX_ITERATIONS, effective_rtol, newton_tolerance
-from ..step import StepRecord
+from ..implicit_function_gradients import StepRecord
 from .problem import HostProblem
 
 
@@ -101,7 +101,7 @@ class HostAdaptiveRun:
         self.f = self.evaluate(self.t, y)
         if not np.isfinite(self.f).all():
             raise SolverError(config.method, self.times[0], "func returned nan or inf at the initial state")
-        self._factored = None  # (h, factor(h)) of the last factorization
+        self._current_factors = None  # (h, factorize(h)) of the last factorization
         self.nfe = 2
         self.jacobian = self.new_jacobian(self.t, y)  # +1 above: its pass
         self.jacobian_current = True
@@ -124,18 +124,18 @@ class HostAdaptiveRun:
 
     def new_jacobian(self, t, y):
         jacobian = self.problem.jacobian(t, y)
-        self._factored = None
+        self._current_factors = None
         return jacobian
 
     def refresh_jacobian(self):
         self.jacobian = self.new_jacobian(self.t, self.y)
         self.nfe += 1
 
-    def factored(self, h: float):
-        if self._factored is not None and self._factored[0] == h:
-            return self._factored[1]
-        factors = self.factor(h)
-        self._factored = (h, factors)
+    def current_factors(self, h: float):
+        if self._current_factors is not None and self._current_factors[0] == h:
+            return self._current_factors[1]
+        factors = self.factorize(h)
+        self._current_factors = (h, factors)
         return factors
 
     # -- what a method provides --------------------------------------------------------------
@@ -149,7 +149,7 @@ class HostAdaptiveRun:
     def on_accept(self, h: float, z: np.ndarray):
         """Called with an accepted step before the state moves on."""
 
-    def factor(self, h: float):
+    def factorize(self, h: float):
         raise NotImplementedError
 
     # -- the loop ----------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from ..newton import MAX_ITERATIONS, ScalarMonitor
-from ..radau_algebra import MU_COMPLEX, MU_REAL, TRANSFORM, lagrange_coefficients
+from ..radau_algebra import ALPHA_MINUS_I_BETA, GAMMA, TRANSFORM, lagrange_coefficients
 from ..tableaux import RADAU_ERROR_WEIGHTS
 from .linalg import LUFactors
 from .loop import HostAdaptiveRun, HostStages, error_scale, rms
@@ -30,15 +30,15 @@ class HostRadauRun(HostAdaptiveRun):
         self.previous_z = np.zeros((3, self.dim), dtype=self.dtype)
         self.previous_h = 0.0
 
-    def factor(self, h):
+    def factorize(self, h):
         """LU of ``gamma I - h J`` and of ``(alpha - i beta) I - h J``, and whether either is singular."""
         h_jacobian = self.real(h) * self.jacobian
-        real = LUFactors(MU_REAL * self.identity - h_jacobian)
-        complex_ = LUFactors(MU_COMPLEX * self.identity.astype(self.complex_dtype) - h_jacobian)
+        real = LUFactors(GAMMA * self.identity - h_jacobian)
+        complex_ = LUFactors(ALPHA_MINUS_I_BETA * self.identity.astype(self.complex_dtype) - h_jacobian)
         return real, complex_, real.singular or complex_.singular
 
     def solve_stages(self, h) -> HostStages:
-        real, complex_, singular = self.factored(h)
+        real, complex_, singular = self.current_factors(h)
         y = self.y
         scale = error_scale(self.atol, self.rtol, np.abs(y))
         hd = self.real(h)
@@ -52,8 +52,8 @@ class HostRadauRun(HostAdaptiveRun):
                 break
             slopes = self.problem.many(times, y + z)
             transformed = self.inverse_transform @ (hd * slopes)
-            rhs_real = transformed[0] - MU_REAL * w[0]
-            rhs_complex = (transformed[1] + 1j * transformed[2]) - MU_COMPLEX * (w[1] + 1j * w[2])
+            rhs_real = transformed[0] - GAMMA * w[0]
+            rhs_complex = (transformed[1] + 1j * transformed[2]) - ALPHA_MINUS_I_BETA * (w[1] + 1j * w[2])
             dw_complex = complex_.solve(rhs_complex.astype(self.complex_dtype, copy=False))
             dw = np.empty_like(w)  # (filled row by row: np.stack costs several times as much here)
             dw[0], dw[1], dw[2] = real.solve(rhs_real), dw_complex.real, dw_complex.imag
@@ -66,7 +66,7 @@ class HostRadauRun(HostAdaptiveRun):
                           finite=monitor.finite, singular=singular)
 
     def error_norm(self, h, y_new, z):
-        real = self.factored(h)[0]
+        real = self.current_factors(h)[0]
         hd = self.real(h)
         ze = self.error_weights @ z
         error = real.solve(hd * self.f + ze)
