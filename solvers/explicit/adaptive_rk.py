@@ -19,11 +19,9 @@ over torchdiffeq's stacked stages), and dopri5's interpolant is fitted and evalu
 and then every step, and every output, is torchdiffeq's to the bit. float64, and ``solve``, keep the
 faster fused adds (``AdaptiveRK.stage_sums`` says why).
 
-Why this is written here rather than handed to torchdiffeq, which has the same rules: its step is
-about a hundred small tensor operations (tensor time arithmetic and comparisons, a stacked stage
-buffer, an interpolant fitted at every step, finiteness checks that sync); here the time arithmetic is
-on floats, the step's one sync is the error ratio, and the interpolant is fitted only for steps that
-hold an output.
+Written here, not handed to torchdiffeq (the same rules), for speed: times on floats, one sync per step,
+an interpolant only where an output falls (docs/solvers.md, "Coming from torchdiffeq", says what
+torchdiffeq's step costs instead).
 """
 
 from __future__ import annotations

@@ -58,8 +58,7 @@ class Esdirk(ImplicitIntegrator):
 
 
 class _EsdirkRun(AdaptiveImplicitRun):
-    # One D x D stage at a time, from a cruder start than radau5's extrapolated collocation polynomial:
-    # with RADAU5's limit of 6, Van der Pol (mu 1000) had 73 Newton failures (halved steps), 46 with 10.
+    # Ten, not RADAU5's six: each stage starts from a cruder guess than radau5's (docs/solvers.md, kvaerno5).
     max_newton_iterations = 10
 
     def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool,
