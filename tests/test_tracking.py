@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from node_rl.compare.duplicates import without_duplicates
+from node_rl.compare.records import without_duplicates
 from node_rl.compare.records import RunRecord
 from node_rl.ppo import PPOConfig, resumed_config, train
 from node_rl.ppo.run_folder import RunFolder, default_run_dir

@@ -41,8 +41,7 @@ from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.errors import BadRequest, TrainingStopped
 from ..ppo.wording import it_or_them, listed, only_apply
 from . import aggregates, bootstrap_cache, curves, machines, table
-from .duplicates import without_duplicates
-from .records import RunRecord, find_runs, read_run
+from .records import RunRecord, find_runs, read_run, without_duplicates
 from .settings import parse_settings
 from .stats import RESAMPLES, using_resamples
 
