@@ -38,7 +38,7 @@ from pathlib import Path
 from ..dataclass_cli import OneLineErrorParser, flag, write_error
 from ..ppo import provenance
 from ..ppo.envs import add_allow_import, allow_import
-from ..ppo.errors import BadRequest, TrainingStopped
+from ..ppo.outcomes import BadRequest, TrainingStopped
 from ..ppo.wording import it_or_them, listed, only_apply
 from . import aggregates, bootstrap_cache, curves, machines, table
 from .records import RunRecord, find_runs, read_run, without_duplicates

@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from ..ppo.run_files import read_json_object, write_text
 
 FILE = "bootstrap_cache.json"

@@ -22,7 +22,7 @@ from typing import Optional
 import numpy as np
 
 from ..ppo.run_files import TEXT_LIMIT, opened, read_json_object, real_folder, regular_file_at, write_text
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 
 RECORD = "record"
 # tag -> (chunk kind, column); the kinds' columns after "step"

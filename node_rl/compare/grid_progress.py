@@ -15,7 +15,7 @@ from typing import Optional
 
 from ..ppo.checkpoint import is_json_number
 from ..ppo.run_files import read_json_object
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from ..ppo.progress import clock_time
 from .worker import Ended
 

@@ -3,7 +3,7 @@ registered solver (``node-rk4``, ``node-euler``, ``node-dopri5``, ``node-torchod
 
 from __future__ import annotations
 
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from ..ppo.model_names import BASELINE, folder_name, model_name
 
 __all__ = ["BASELINE", "folder_name", "model_of", "model_settings"]

@@ -31,7 +31,7 @@ from ..ppo.envs import check_env_id
 from ..ppo.checks import NODE_ONLY
 from ..ppo.run_files import check_no_linked_folders, read_json_object
 from ..ppo.size_bounds import COUNT_CAPS
-from ..ppo.status import RunStatus
+from ..ppo.outcomes import RunStatus
 from ..ppo.wording import only_apply
 from .models import BASELINE, folder_name
 from .records import read_summary

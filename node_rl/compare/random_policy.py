@@ -20,7 +20,7 @@ import numpy as np
 
 from ..ppo.checkpoint import is_json_number, write_json
 from ..ppo.run_files import read_json_object
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 
 EPISODES = 100
 SEED = 0

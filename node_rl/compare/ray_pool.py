@@ -16,7 +16,7 @@ import re
 import socket
 import threading
 
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from .pools import WorkerDied
 from .worker import Ended, RunOutcome, RunTask, train_run
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from .episode_record import export
 from .records import find_runs
 

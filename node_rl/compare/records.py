@@ -24,8 +24,7 @@ from ..ppo.checkpoint import is_json_int, is_json_number
 from ..ppo.config import PPOConfig
 from ..ppo.run_files import CHECKPOINT_LIMIT, FileMissing, opened, read_json_object
 from ..ppo.envs import check_import_allowed
-from ..ppo.errors import BadRequest
-from ..ppo.status import RunStatus
+from ..ppo.outcomes import BadRequest, RunStatus
 from .episode_record import run_series
 from .settings import learning_settings
 from .variants import model_of_run

@@ -12,7 +12,7 @@ from collections import deque
 
 from ..ppo.checkpoint import is_json_int
 from ..ppo.run_files import read_json_object
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 from ..ppo.interrupt import StopRequests
 from .plan import GridResult, Held, folder_state
 from .grid_progress import GridProgress

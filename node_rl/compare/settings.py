@@ -17,7 +17,7 @@ import typing
 
 from ..dataclass_cli import base_type, value_parser
 from ..ppo.config import LOCATION_FIELDS, PPOConfig
-from ..ppo.errors import BadRequest
+from ..ppo.outcomes import BadRequest
 
 # How a run ran, not what it learned: copies of one run may differ here (tracked to W&B or not, under any
 # exp_name), and none of these can make a model variant.

@@ -23,7 +23,7 @@ import torch
 from ..ppo import BadRequest, PPOConfig, TrainingStopped, resumed_config, train
 from ..ppo.checkpoint import CHECKPOINT, is_json_int, load_checkpoint, write_json
 from ..ppo.run_folder import FolderInUse
-from ..ppo.status import RunStatus
+from ..ppo.outcomes import RunStatus
 
 WORKER_FILE = "worker.json"  # who trains the run now: task, attempt, host and pid (the driver's "started" event)
 # A worker that died on a node that left keeps the folder's lock until its filesystem lease ends

@@ -10,7 +10,7 @@
 
 from ..lazy_names import lazy_names
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
-from .errors import BadRequest, TrainingStopped
+from .outcomes import BadRequest, TrainingStopped
 
 __all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopped", "resumed_config", "train"]
 

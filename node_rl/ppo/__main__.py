@@ -6,8 +6,7 @@ import sys
 
 from ..dataclass_cli import build_parser, flag, parse_given, write_error
 from .config import PRESETS, RESUMABLE_OVERRIDES, PPOConfig
-from .errors import BadRequest, TrainingStopped
-from .status import RunStatus
+from .outcomes import BadRequest, RunStatus, TrainingStopped
 
 PROG = "python -m node_rl.ppo"
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import BadRequest
+from .outcomes import BadRequest
 from .run_files import CHECKPOINT_LIMIT, FileMissing, opened, write_atomically, write_text
 
 # torch is imported by the functions that need it: config.py reads this module's JSON helpers, and building

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .errors import BadRequest
+from .outcomes import BadRequest
 
 # The bit generators an environment's np_random may hold (gymnasium's own is PCG64).
 BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")

@@ -17,7 +17,7 @@ import torch
 from .agent import build_agent
 from .config import DEVICES, LOCATION_FIELDS, POLICIES, RESUMABLE_OVERRIDES, VECTOR_MODES, PPOConfig
 from .envs import allow_import, check_env_id, default_preset, spaces_of
-from .errors import BadRequest
+from .outcomes import BadRequest
 from .run_folder import RunFolder
 from .size_bounds import check_counts, check_sizes
 from .tracking import check_tracking

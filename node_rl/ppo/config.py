@@ -17,7 +17,7 @@ from typing import Optional
 from ..dataclass_cli import base_type
 from .checkpoint import is_json_int, is_json_number
 from .run_files import JSON_TYPES
-from .errors import BadRequest
+from .outcomes import BadRequest
 
 POLICIES = ("mlp", "node")
 # Fields that say where a run lives, not what it is: a moved folder keeps its checkpoint.

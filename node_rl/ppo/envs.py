@@ -27,7 +27,7 @@ from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import concatenate, iterate
 
-from .errors import BadRequest
+from .outcomes import BadRequest
 from .interrupt import ignore_interrupts_in_worker
 from .mujoco_notices import drop_model_file_notices
 

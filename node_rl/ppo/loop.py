@@ -20,11 +20,10 @@ import torch
 
 from ..solvers import SolverError
 from .collect import NonFiniteData
-from .errors import TrainingStopped
+from .outcomes import RunStatus, TrainingStopped
 from .interrupt import StopRequests
 from .progress import Progress
 from .session import TrainingSession
-from .status import RunStatus
 from .update import NonFiniteLoss, ppo_update
 
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Optional
 
 from .checkpoint import write_json
 from .run_files import FileMissing, read_json_object
-from .errors import BadRequest
+from .outcomes import BadRequest
 
 if TYPE_CHECKING:
     import torch

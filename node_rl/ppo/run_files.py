@@ -32,7 +32,7 @@ import tempfile
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator
 
-from .errors import BadRequest
+from .outcomes import BadRequest
 
 MiB = 1 << 20
 # The size bounds: far above what the tools write (a 15M-step run's config.json is 1 KB, its provenance

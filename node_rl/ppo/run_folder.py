@@ -14,7 +14,7 @@ from typing import Optional
 from .checkpoint import CHECKPOINT, load_checkpoint, write_json
 from .run_files import FileMissing, open_lock, opened, read_json_object
 from .config import PPOConfig
-from .errors import BadRequest
+from .outcomes import BadRequest
 from .model_names import model_name
 from .provenance import PROVENANCE_FILE
 

@@ -28,7 +28,7 @@ from .normalization import ObservationNormalizer, RewardScaler
 from .provenance import PROVENANCE_FILE
 from .rollout import RolloutBuffer
 from .run_folder import RunFolder
-from .status import RunStatus
+from .outcomes import RunStatus
 from .tracking import Tracker
 from .update import loss_function
 

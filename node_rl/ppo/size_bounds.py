@@ -24,7 +24,7 @@ from fractions import Fraction
 
 from ..adapters.distributions import action_head
 from ..adapters.spaces import observation_size
-from .errors import BadRequest
+from .outcomes import BadRequest
 from .memory_estimate import GROWS_WITH, SIZE_SETTINGS, Shapes, Sizes, parts
 from ..dataclass_cli import flag
 

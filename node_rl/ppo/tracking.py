@@ -16,8 +16,7 @@ import dataclasses
 from pathlib import Path
 
 from .config import PPOConfig
-from .errors import BadRequest
-from .status import RunStatus
+from .outcomes import BadRequest, RunStatus
 from ..dataclass_cli import flag
 from .wording import it_or_them, only_apply
 

@@ -23,10 +23,9 @@ from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve
 from .checkpoint_fields import check_resumable
 from .collect import NonFiniteData
 from .config import PPOConfig
-from .errors import BadRequest, TrainingStopped
+from .outcomes import BadRequest, RunStatus, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
 from .session import TrainingSession
-from .status import RunStatus
 from .tracking import Tracker
 
 __all__ = ["BadRequest", "TrainingStopped", "train"]
