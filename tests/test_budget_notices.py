@@ -3,7 +3,7 @@ number of updates, and a resume of a finished run (which touches nothing in the 
 
 import pytest
 
-from node_rl.ppo.budget import rounding_notice
+from node_rl.ppo.config import rounding_notice
 from node_rl.ppo.config import PPOConfig
 
 from ppo_helpers import TINY, event_files, read_summary, run_cli, stderr_lines, train_tiny_run

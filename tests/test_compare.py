@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from node_rl.compare.__main__ import main
-from node_rl.compare.models import model_settings
+from node_rl.ppo.model_names import model_settings
 from node_rl.compare.stats import bootstrap_mean
 from node_rl.compare.table import COLUMNS
 from node_rl.ppo import BadRequest

@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-from node_rl.compare.models import model_of, model_settings
+from node_rl.ppo.model_names import model_of, model_settings
 from node_rl.ppo import BadRequest
 from node_rl.ppo.config import PPOConfig
 from node_rl.ppo.run_folder import default_run_dir

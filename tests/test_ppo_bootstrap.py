@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from node_rl.ppo.collect import RolloutCollector
 from node_rl.ppo.envs import make_vector_env
 from node_rl.ppo.episodes import EpisodeTracker
 from node_rl.ppo.normalization import ObservationNormalizer, RewardScaler
-from node_rl.ppo.rollout import RolloutBuffer, gae
+from node_rl.ppo.rollout import RolloutBuffer, RolloutCollector, gae
 
 from tiny_envs import COUNTER_ID, TERMINATE_AT, TERMINATING_COUNTER_ID
 

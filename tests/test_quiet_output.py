@@ -8,7 +8,7 @@ about gymnasium's own HalfCheetah model, printed on every env creation.
 import subprocess
 import sys
 
-from node_rl.ppo import mujoco_notices
+from node_rl.ppo import envs
 from node_rl.bench.solvers import PROFILER_NOTICE, profiler_notices_dropped
 
 
@@ -34,8 +34,8 @@ def test_training_on_mujoco_prints_no_settotalmass_notice(tmp_path):
 
 
 def test_other_mujoco_warnings_still_print(capsys):
-    mujoco_notices._print_unless_dropped("Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable.")
-    mujoco_notices._print_unless_dropped("compiler attribute 'settotalmass' is deprecated and will be removed")
+    envs._print_unless_dropped("Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable.")
+    envs._print_unless_dropped("compiler attribute 'settotalmass' is deprecated and will be removed")
     err = capsys.readouterr().err
     assert "QACC" in err and "settotalmass" not in err
 

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 from ..ppo import PPOConfig, train
-from ..ppo.mujoco_notices import drop_model_file_notices
+from ..ppo.envs import drop_model_file_notices
 from .ppo_breakdown import floor, median_parts, print_breakdown, trainer_breakdown
 
 ENV_ID = "HalfCheetah-v5"

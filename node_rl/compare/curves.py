@@ -20,7 +20,7 @@ import numpy as np
 
 from ..ppo.run_files import write_figure
 from .episode_record import episode_series
-from .models import BASELINE
+from ..ppo.model_names import BASELINE
 from .records import RunRecord
 
 __all__ = ["episode_series", "figure_of", "rolling_mean", "seed_band", "series_of", "step_unit", "write", "write_nfe"]

@@ -33,7 +33,7 @@ from ..ppo.run_files import check_no_linked_folders, read_json_object
 from ..ppo.size_bounds import COUNT_CAPS
 from ..ppo.outcomes import RunStatus
 from ..ppo.wording import only_apply
-from .models import BASELINE, folder_name
+from ..ppo.model_names import BASELINE, folder_name
 from .records import read_summary
 from .settings import learning_settings
 from .variants import canonical, parse_model

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Optional
 
 from ..ppo.run_files import write_text
-from .models import BASELINE
+from ..ppo.model_names import BASELINE
 from . import reliable
 from .records import RunRecord
 from .stats import Estimate, bootstrap_mean, csv_fields, delta_norm, delta_time

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..ppo.outcomes import BadRequest
-from .models import model_of, model_settings
+from ..ppo.model_names import model_of, model_settings
 from .settings import HOW_IT_RAN, parse_settings, value_text
 
 MARK = "@"

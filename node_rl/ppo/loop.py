@@ -19,7 +19,7 @@ from typing import Optional
 import torch
 
 from ..solvers import SolverError
-from .collect import NonFiniteData
+from .rollout import NonFiniteData
 from .outcomes import RunStatus, TrainingStopped
 from .interrupt import StopRequests
 from .progress import Progress

@@ -19,14 +19,13 @@ import torch
 from .agent import build_agent, make_optimizer
 from .checkpoint import restore_rng_state, rng_state, save_checkpoint
 from .checks import checkpoint_must_fit
-from .collect import RolloutCollector
 from .compiled import start_afresh
 from .config import PPOConfig
 from .envs import make_vector_env
 from .episodes import EpisodeTracker
 from .normalization import ObservationNormalizer, RewardScaler
 from .provenance import PROVENANCE_FILE
-from .rollout import RolloutBuffer
+from .rollout import RolloutBuffer, RolloutCollector
 from .run_folder import RunFolder
 from .outcomes import RunStatus
 from .tracking import Tracker

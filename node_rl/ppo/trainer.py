@@ -17,12 +17,11 @@ from typing import Callable, Optional
 import torch
 
 from . import loop, provenance
-from .budget import is_finished, nothing_to_train_notice, rounding_notice
 from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .checkpoint_fields import check_resumable
-from .collect import NonFiniteData
-from .config import PPOConfig
+from .rollout import NonFiniteData
+from .config import PPOConfig, is_finished, nothing_to_train_notice, rounding_notice
 from .outcomes import BadRequest, RunStatus, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
 from .session import TrainingSession
