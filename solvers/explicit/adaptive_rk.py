@@ -66,7 +66,8 @@ class AdaptiveRK:
         self._quartic = pair.midpoint is not None
         if self._quartic:
             self._rows.append(tuple(float(m) for m in pair.midpoint))
-        self._stage_sums: dict = {}  # per (dtype, device)
+        # Per (dtype, device, whether the chained adds serve: a state of CHAINED_FROM entries or more).
+        self._stage_sums: dict = {}
 
     def solve(self, func, y0: torch.Tensor, times: list, control: StepControl, *, keep_outputs: bool = True,
               method: str = "") -> tuple[list, SolveStats]:
@@ -144,8 +145,9 @@ class AdaptiveRK:
         float32 with ``torchdiffeq_rounding`` takes torchdiffeq's rounding: at tight tolerances it decides the
         steps. Everything else keeps the fused adds, one operation per non-zero weight, whose rounding moves
         float64 times by some 1e-11 and no evaluation. On the spiral bench (float32, a 1x2 state, where each
-        operation's overhead is the cost) torchdiffeq's rounding made the drop-in's backprop training some 30%
-        slower (docs/solvers.md, "Coming from torchdiffeq"), a cost ``solve`` does not pay.
+        operation's overhead is the cost) torchdiffeq's rounding made the drop-in's backprop training about 25%
+        slower (torchdiffeq / ours 2.32-2.44 before, 1.88-1.90 with it: docs/solvers.md, "Coming from
+        torchdiffeq"), a cost ``solve`` does not pay.
         """
         exact = self.torchdiffeq_rounding and dtype == torch.float32
         key = (dtype, device, exact and numel >= CHAINED_FROM)
