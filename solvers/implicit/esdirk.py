@@ -30,14 +30,12 @@ from __future__ import annotations
 import torch
 
 from .adaptive import AdaptiveImplicitRun, StageSolution
-from .esdirk_tableaux import EsdirkTableau, predictor_weights
-from .method import ImplicitIntegrator, ImplicitSetup
+from .esdirk_tableaux import predictor_weights
+from .method import ImplicitIntegrator
 from .krylov import gmres
+from .linear_solve import BatchedLU
 from .newton import error_scale, iteration_matrix, newton_monitor, masked_update, rms
 from .radau import RADAU_OPTIONS
-from ..registry import SolveConfig
-from ..validation import check_numeric_options
-from .host import loop as host
 from .host.esdirk import HostEsdirkRun
 
 # options["jvp"]: jvp(t, y, v) -> J v, for states too large to factor (see docs/solvers.md for the limits).
@@ -45,41 +43,33 @@ ESDIRK_OPTIONS = RADAU_OPTIONS + ("jvp",)
 NEWTON_KRYLOV_RTOL = 1e-6
 
 
-class Esdirk(ImplicitIntegrator):
-    """An adaptive ESDIRK method given by its tableau (``Esdirk(KVAERNO5)``)."""
-
-    per_row_time = True
-
-    def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
-        check_numeric_options(config.method, config.options, positive=("first_step", "max_step"))
-        if host.serves(setup, config):
-            return HostEsdirkRun(setup, t, config, record, self.tableau).solve()
-        return _EsdirkRun(setup, t, config, record, self.tableau).solve()
-
-
 class _EsdirkRun(AdaptiveImplicitRun):
+    """An ESDIRK method's stage kernels for a batch: each stage's Newton on torch's LU, or by GMRES without a
+    Jacobian matrix (``options["jvp"]``)."""
+
     # Ten, not RADAU5's six: each stage starts from a cruder guess than radau5's (docs/solvers.md, kvaerno5).
     max_newton_iterations = 10
 
-    def __init__(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool,
-                 tableau: EsdirkTableau):
-        self.tableau = tableau
-        self.error_exponent = 1.0 / (tableau.embedded_order + 1)
-        super().__init__(setup, t, config, record)
+    def __init__(self, setup, t, config, record, tableau):
+        super().__init__(setup, t, config, record, tableau)
         self.gamma = tableau.gamma
         self.predictor = predictor_weights(tableau)
         self.diagonal = torch.tensor([[tableau.gamma]], dtype=self.dtype, device=self.device)
         self._slopes = None
 
+    @property
+    def error_exponent(self):
+        return 1.0 / (self.tableau.embedded_order + 1)
+
     def factorize(self, h):
-        """LU of ``I - h gamma J`` and where it is singular (None without a matrix: options["jvp"])."""
+        """LU of ``I - h gamma J`` (None without a matrix: options["jvp"])."""
         if self.matrix_free:
-            return None, torch.zeros(self.rows, dtype=torch.bool, device=self.device)
-        lu, pivots, info = torch.linalg.lu_factor_ex(iteration_matrix(self.diagonal, self.jacobian, h))
-        return (lu, pivots), info != 0
+            return None
+        return BatchedLU(iteration_matrix(self.diagonal, self.jacobian, h))
 
     def solve_stages(self, h, running) -> StageSolution:
-        lu, singular = self.current_factors(h)
+        lu = self.current_factors(h)
+        singular = torch.zeros(self.rows, dtype=torch.bool, device=self.device) if lu is None else lu.singular
         tableau, y = self.tableau, self.y
         scale = error_scale(self.atol, self.rtol, y.abs())
         hd = h.to(self.dtype)[:, None]
@@ -119,7 +109,7 @@ class _EsdirkRun(AdaptiveImplicitRun):
                 step = self.krylov(lambda v, stage=stage: v - h_gamma * self.setup.jacobian.product(time, stage, v),
                                    residual)
             else:
-                step = torch.linalg.lu_solve(*lu, residual.unsqueeze(-1)).squeeze(-1)  # minus the correction
+                step = lu.solve(residual)  # minus the correction
             w = masked_update(monitor.observe(k, rms(step / scale)), w - step, w)
         return w, monitor
 
@@ -135,13 +125,20 @@ class _EsdirkRun(AdaptiveImplicitRun):
         return h_gamma * sum(weight * slopes[j] for j, weight in self.predictor[i])
 
     def error_norm(self, h, y_new, z, converged):
-        lu, _ = self.current_factors(h)
+        lu = self.current_factors(h)
         hd = h.to(self.dtype)[:, None]
         estimate = hd * sum(e * k for e, k in zip(self.tableau.b_error, self._slopes) if e != 0)
         if lu is None:
             h_gamma = hd * self.gamma
             filtered = self.krylov(lambda v: v - h_gamma * self.setup.jacobian.product(self.t, self.y, v), estimate)
         else:
-            filtered = torch.linalg.lu_solve(*lu, estimate.unsqueeze(-1)).squeeze(-1)
+            filtered = lu.solve(estimate)
         scale_new = error_scale(self.atol, self.rtol, torch.maximum(self.y.abs(), y_new.abs()))
         return rms(filtered / scale_new)
+
+
+class Esdirk(ImplicitIntegrator):
+    """An adaptive ESDIRK method given by its tableau (``Esdirk(KVAERNO5)``)."""
+
+    per_row_time = True
+    batched_run, host_run = _EsdirkRun, HostEsdirkRun

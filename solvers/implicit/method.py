@@ -27,15 +27,28 @@ class ImplicitSetup:
     batched: bool
 
 
+def host_serves(setup: ImplicitSetup, config: SolveConfig) -> bool:
+    """Whether the host path takes this solve: one row, on the CPU, in float32/float64, with a Jacobian
+    matrix (``options["jvp"]`` solves by GMRES on torch), at scalar tolerances."""
+    rows = setup.rows
+    return (rows.shape[0] == 1 and rows.device.type == "cpu" and rows.dtype in (torch.float32, torch.float64)
+            and not setup.jacobian.matrix_free
+            and not isinstance(config.rtol, torch.Tensor) and not isinstance(config.atol, torch.Tensor))
+
+
 class ImplicitIntegrator:
-    """Base of the in-house implicit methods; subclasses implement ``forward``.
+    """Base of the in-house implicit methods.
 
     ``forward(setup, t, config, record) -> (outputs (T, B, D), records, stats)`` runs
     without a graph and, with ``record``, keeps the accepted steps that gradients are
-    computed from (see ``step``).
+    computed from (see ``step``). An adaptive method names its two runs of the one loop
+    (``adaptive.py``): ``batched_run``, its stage kernels on torch, and ``host_run``, on
+    Python floats and NumPy for one small CPU row (``host_serves``); the fixed-step methods
+    override ``forward``.
     """
 
     per_row_time = False
+    batched_run = host_run = None
 
     def __init__(self, tableau: ImplicitTableau):
         self.tableau = tableau
@@ -59,7 +72,9 @@ class ImplicitIntegrator:
                              state_shape, batched)
 
     def forward(self, setup: ImplicitSetup, t: torch.Tensor, config: SolveConfig, record: bool):
-        raise NotImplementedError
+        on_host = self.host_run is not None and host_serves(setup, config)
+        run = self.host_run if on_host else self.batched_run
+        return run(setup, t, config, record, self.tableau).solve()
 
     def __call__(self, func, y0, t, config: SolveConfig):
         setup = self.setup(func, y0, t, config)

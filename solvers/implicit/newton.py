@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .row_ops import FloatOps, NumpyOps, TorchOps, error_scale, rms  # noqa: F401  (error_scale, rms: the kernels' import)
+
 MAX_ITERATIONS = 6
 
 
@@ -39,17 +41,6 @@ def newton_tolerance(rtol: float, dtype: torch.dtype) -> float:
 # A correction this far below the tolerance is at the rounding floor: accepted whatever
 # its ratio to the previous one (which is noise there), also on the first iteration.
 NOISE_FLOOR = 1e-2
-
-
-def error_scale(atol, rtol, magnitude: torch.Tensor) -> torch.Tensor:
-    """``atol + rtol |y|``, kept positive so that a zero component with ``atol=0`` divides as 0."""
-    return (atol + rtol * magnitude).clamp_min(torch.finfo(magnitude.dtype).tiny)
-
-
-def rms(x: torch.Tensor) -> torch.Tensor:
-    """Root-mean-square over every dimension but the first (the row)."""
-    flat = x.reshape(x.shape[0], -1)
-    return torch.linalg.vector_norm(flat, dim=1) / math.sqrt(flat.shape[1])
 
 
 def iteration_matrix(a: torch.Tensor, jacobians, h: torch.Tensor) -> torch.Tensor:
@@ -92,17 +83,55 @@ class NewtonResult:
     finite: torch.Tensor  # (B,) False where f returned nan/inf
 
 
-def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_iterations: int = MAX_ITERATIONS):
-    """Convergence bookkeeping of a simplified Newton iteration, as in RADAU5, per row.
+class NewtonMonitor:
+    """Convergence bookkeeping of a simplified Newton iteration, as in RADAU5, per row, over row ops
+    (``row_ops.py``): ``FloatOps`` for one row, ``NumpyOps`` or ``TorchOps`` for ``(B,)`` arrays.
 
-    ``observe(k, norm)`` takes the scaled norm of iteration ``k``'s correction and
-    returns which rows take it (a ``(B,)`` bool tensor, or a bool for one row: see
-    ``masked_update``); ``all_done()`` says when every row has finished; ``converged``,
-    ``iterations``, ``rate`` and ``finite`` are ``(B,)`` tensors.
+    ``observe(k, norm)`` takes the scaled norm of iteration ``k``'s correction and returns which rows
+    take it; ``all_done()`` says when every row has finished; ``converged``, ``iterations``, ``rate``
+    and ``finite`` are per row, in the ops' form. ``done`` is the rows not to iterate (``not active``)
+    and ``nan_rates`` a per-row nan in the norms' dtype.
     """
-    if active.shape[0] == 1:
-        return _OneRowMonitor(active, tol, dtype, max_iterations)
-    return _RowsMonitor(active, tol, dtype, max_iterations)
+
+    def __init__(self, ops, done, nan_rates, tol: float, max_iterations: int = MAX_ITERATIONS):
+        self.ops, self.tol, self.max_iterations = ops, tol, max_iterations
+        self.done = done
+        self.converged, self.finite = ops.like(done, False), ops.like(done, True)
+        self.iterations = ops.like(done, 0)
+        self.rate = self.last_norm = nan_rates
+
+    def all_done(self) -> bool:
+        return self.ops.all(self.done)
+
+    def observe(self, k: int, norm):
+        ops, tol = self.ops, self.tol
+        finite = ops.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
+        live = ops.not_(self.done)
+        self.iterations += live
+        self.finite &= finite | self.done
+        negligible = norm <= NOISE_FLOOR * tol
+        if k == 0:
+            diverging = ops.not_(finite)
+            settled = negligible
+        else:
+            rate = ops.divide(norm, self.last_norm)
+            remaining = ops.divide(ops.power(rate, self.max_iterations - k), 1 - rate) * norm
+            diverging = ops.not_(finite) | (ops.not_(negligible) & ((rate >= 1) | (remaining > tol)))
+            settled = negligible | (ops.divide(rate, 1 - rate) * norm < tol)
+        update = live & ops.not_(diverging)
+        if k > 0:
+            self.rate = ops.where(update, rate, self.rate)
+        finished = update & settled
+        self.converged |= finished
+        self.done |= (live & diverging) | finished
+        self.last_norm = ops.where(update, norm, self.last_norm)
+        return update
+
+
+def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_iterations: int = MAX_ITERATIONS):
+    """A ``NewtonMonitor`` for the torch kernels: it takes ``(B,)`` norm tensors and answers in tensors (``observe``
+    in a bool for one row: see ``masked_update``), its tests run where they are cheapest."""
+    return _TensorMonitor(active, tol, dtype, max_iterations)
 
 
 def masked_update(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0) -> torch.Tensor:
@@ -114,153 +143,59 @@ def masked_update(update, new: torch.Tensor, old: torch.Tensor, row_dim: int = 0
     return torch.where(update.view(shape), new, old)
 
 
-class _RowsMonitor:
-    """The tests per row of a batch. On the CPU they run on NumPy views of the norms: some twenty
-    ops on ``(B,)`` arrays per iteration, which torch dispatches at several times NumPy's cost; the
-    rows' answers come back as torch tensors (sharing memory, no copy)."""
+class _TensorMonitor:
+    """``NewtonMonitor`` seen from a torch kernel. One row runs its tests on Python floats, a CPU batch on
+    NumPy views of the norms (sharing memory, no copy), a GPU batch on torch: on the CPU each of the some
+    twenty tests per iteration costs torch several times NumPy's dispatch, and a single row's several times
+    a float's."""
 
     def __init__(self, active, tol, dtype, max_iterations):
-        rows = active.shape[0]
-        self.tol, self.max_iterations = tol, max_iterations
-        self.on_host = active.device.type == "cpu"
-        self.where, self.isfinite = (np.where, np.isfinite) if self.on_host else (torch.where, torch.isfinite)
-        self.to_tensor = torch.from_numpy if self.on_host else (lambda x: x)
-        done = ~active
-        self.done = done.numpy().copy() if self.on_host else done
-        like = self.done
-        nan = float("nan")
-        if self.on_host:
-            self._converged, self._finite = np.zeros_like(like), np.ones_like(like)
-            self._iterations = np.zeros(rows, dtype=np.int64)
-            self._rate = np.full(rows, nan, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
+        self.device, self.dtype = active.device, dtype
+        if active.shape[0] == 1:
+            self.form = ONE_ROW
+            self.monitor = NewtonMonitor(FloatOps, not bool(active[0]), math.nan, tol, max_iterations)
+        elif active.device.type == "cpu":
+            self.form = CPU_ROWS
+            nan_rates = np.full(active.shape[0], math.nan, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
+            self.monitor = NewtonMonitor(NumpyOps, (~active).numpy().copy(), nan_rates, tol, max_iterations)
         else:
-            self._converged, self._finite = torch.zeros_like(like), torch.ones_like(like)
-            self._iterations = torch.zeros(rows, dtype=torch.long, device=active.device)
-            self._rate = torch.full((rows,), nan, dtype=dtype, device=active.device)
-        self.last_norm = self._rate.copy() if self.on_host else self._rate.clone()
+            self.form = TORCH_ROWS
+            nan_rates = torch.full(active.shape, math.nan, dtype=dtype, device=active.device)
+            self.monitor = NewtonMonitor(TorchOps, ~active, nan_rates, tol, max_iterations)
 
     def all_done(self) -> bool:
-        return bool(self.done.all())
+        return self.monitor.all_done()
 
-    def observe(self, k: int, norm: torch.Tensor) -> torch.Tensor:
-        if self.on_host:
-            with np.errstate(all="ignore"):  # nan and inf rates are part of the tests
-                return self.to_tensor(self._observe(k, norm.numpy()))
-        return self._observe(k, norm)
+    def observe(self, k: int, norm: torch.Tensor):
+        if self.form == ONE_ROW:
+            return self.monitor.observe(k, float(norm))
+        if self.form == CPU_ROWS:
+            return torch.from_numpy(self.monitor.observe(k, norm.numpy()))
+        return self.monitor.observe(k, norm)
 
-    def _observe(self, k, norm):
-        tol = self.tol
-        finite = self.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
-        live = ~self.done
-        self._iterations += live
-        self._finite &= finite | self.done
-        negligible = norm <= NOISE_FLOOR * tol
-        if k == 0:
-            diverging = ~finite
-            settled = negligible
-        else:
-            new_rate = norm / self.last_norm
-            remaining = new_rate ** (self.max_iterations - k) / (1 - new_rate) * norm
-            diverging = ~finite | (~negligible & ((new_rate >= 1) | (remaining > tol)))
-            settled = negligible | (new_rate / (1 - new_rate) * norm < tol)
-        update = live & ~diverging
-        if k > 0:
-            self._rate = self.where(update, new_rate, self._rate)
-        finished = update & settled
-        self._converged |= finished
-        self.done |= (live & diverging) | finished
-        self.last_norm = self.where(update, norm, self.last_norm)
-        return update
+    def _tensor(self, value, dtype=None):
+        if self.form == ONE_ROW:
+            return torch.tensor([value], dtype=dtype, device=self.device)
+        return torch.from_numpy(value) if self.form == CPU_ROWS else value
 
     @property
     def converged(self):
-        return self.to_tensor(self._converged)
+        return self._tensor(self.monitor.converged)
 
     @property
     def finite(self):
-        return self.to_tensor(self._finite)
+        return self._tensor(self.monitor.finite)
 
     @property
     def iterations(self):
-        return self.to_tensor(self._iterations)
+        return self._tensor(self.monitor.iterations, torch.long)
 
     @property
     def rate(self):
-        return self.to_tensor(self._rate)
+        return self._tensor(self.monitor.rate, self.dtype)
 
 
-class ScalarMonitor:
-    """The same tests for a single row, in Python floats: on a small problem each tensor op
-    costs microseconds and the bookkeeping would cost as much as the iteration itself.
-
-    ``observe(k, norm)`` takes a float and returns a bool; ``done``, ``converged``, ``finite``,
-    ``iterations`` and ``rate`` are plain Python values (the host path reads them as they are).
-    """
-
-    def __init__(self, active: bool, tol: float, max_iterations: int = MAX_ITERATIONS):
-        self.tol, self.max_iterations = tol, max_iterations
-        self.done = not active
-        self.converged, self.finite, self.iterations = False, True, 0
-        self.rate = self.last_norm = math.nan
-
-    def all_done(self) -> bool:
-        return self.done
-
-    def observe(self, k: int, value: float) -> bool:
-        if self.done:
-            return False
-        tol = self.tol
-        finite = math.isfinite(value)
-        self.iterations += 1
-        self.finite &= finite
-        negligible = value <= NOISE_FLOOR * tol
-        if not finite:
-            self.done = True
-            return False
-        if k == 0:
-            settled = negligible
-        else:
-            rate = value / self.last_norm if self.last_norm > 0 else math.inf
-            if not negligible and (rate >= 1 or rate ** (self.max_iterations - k) / (1 - rate) * value > tol):
-                self.done = True
-                return False
-            self.rate = rate
-            settled = negligible or (rate < 1 and rate / (1 - rate) * value < tol)
-        self.last_norm = value
-        if settled:
-            self.converged = self.done = True
-        return True
-
-
-class _OneRowMonitor:
-    """``ScalarMonitor``'s answers as the ``(1,)`` tensors that the batched loop reads."""
-
-    def __init__(self, active, tol, dtype, max_iterations):
-        self.like = dict(device=active.device)
-        self.dtype = dtype
-        self.scalar = ScalarMonitor(bool(active[0]), tol, max_iterations)
-
-    def all_done(self) -> bool:
-        return self.scalar.done
-
-    def observe(self, k: int, norm: torch.Tensor) -> bool:
-        return self.scalar.observe(k, float(norm))
-
-    @property
-    def converged(self):
-        return torch.tensor([self.scalar.converged], **self.like)
-
-    @property
-    def finite(self):
-        return torch.tensor([self.scalar.finite], **self.like)
-
-    @property
-    def iterations(self):
-        return torch.tensor([self.scalar.iterations], dtype=torch.long, **self.like)
-
-    @property
-    def rate(self):
-        return torch.tensor([self.scalar.rate], dtype=self.dtype, **self.like)
+ONE_ROW, CPU_ROWS, TORCH_ROWS = "one row", "CPU rows", "torch rows"
 
 
 def solve_stages(field, a, grid: StageGrid, y, z0, lu, scale, tol, active,

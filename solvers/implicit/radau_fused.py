@@ -21,28 +21,51 @@ from __future__ import annotations
 
 import torch
 
-from .newton import iteration_matrix
+from .linear_solve import BatchedInverse
+from .newton import iteration_matrix, masked_update
 from .radau_algebra import GAMMA
 
 FUSED_MAX_DIM = 8
 
 
 class FusedNewtonMatrix:
-    """The matrices of one factorization, for the steps ``h`` (``(B,)``) and the rows' Jacobians ``J``."""
+    """The matrices of one factorization, for the steps ``h`` (``(B,)``) and the rows' Jacobians ``J``; ``real``
+    solves with ``gamma I - h J`` (the error estimate's)."""
 
     def __init__(self, a: torch.Tensor, jacobian: torch.Tensor, h: torch.Tensor):
         dim = jacobian.shape[-1]
         identity = torch.eye(dim, dtype=jacobian.dtype, device=jacobian.device)
         inverse, info = torch.linalg.inv_ex(iteration_matrix(a, jacobian, h))  # M^-1
-        self.real_inverse, real_info = torch.linalg.inv_ex(
-            GAMMA * identity - h.to(jacobian.dtype)[:, None, None] * jacobian)
-        self.singular = (info != 0) | (real_info != 0)
+        self.real = BatchedInverse(GAMMA * identity - h.to(jacobian.dtype)[:, None, None] * jacobian)
+        self.singular = (info != 0) | self.real.singular
         self.matrix = torch.cat([inverse @ torch.kron(a, identity), -inverse], dim=2)  # (B, 3D, 6D)
 
-    def correction(self, h_slopes: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """``dZ`` (``(B, 3D)``, stage by stage) from ``h F`` and ``Z`` in that layout."""
-        return (self.matrix @ torch.cat([h_slopes, z], dim=1).unsqueeze(-1)).squeeze(-1)
 
-    def solve_real(self, rhs: torch.Tensor) -> torch.Tensor:
-        """``(gamma I - h J)^-1 rhs`` for ``(B, D)``."""
-        return (self.real_inverse @ rhs.unsqueeze(-1)).squeeze(-1)
+class FusedIteration:
+    """One attempt's Newton iterate ``Z`` as ``(B, 3D)``, stage by stage (``radau.SplitIteration``'s interface)."""
+
+    def __init__(self, matrix: FusedNewtonMatrix, z, scale):
+        self.matrix = matrix
+        self.rows, self.dim = z.shape[1], z.shape[2]
+        self.z = z.transpose(0, 1).reshape(self.rows, 3 * self.dim)
+        self.scale = scale.repeat(1, 3)  # (B, 3D), as the stages lie
+
+    @staticmethod
+    def stage_times(times: list):
+        return torch.stack(times)
+
+    def stages(self):
+        """``(3, B, D)``, as ``f`` is evaluated."""
+        return self.z.view(self.rows, 3, self.dim).transpose(0, 1)
+
+    def correct(self, h_slopes):
+        """``dZ`` from ``h F`` (``(3, B, D)``) and ``Z``; its norm per row, scaled."""
+        h_slopes = h_slopes.transpose(0, 1).reshape(self.rows, 3 * self.dim)
+        self.dz = (self.matrix.matrix @ torch.cat([h_slopes, self.z], dim=1).unsqueeze(-1)).squeeze(-1)
+        return torch.linalg.vector_norm(self.dz / self.scale, dim=1)
+
+    def take(self, update):
+        self.z = masked_update(update, self.z + self.dz, self.z)
+
+    def increments(self):
+        return self.z.view(self.rows, 3, self.dim)

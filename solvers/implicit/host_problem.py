@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..method import ImplicitSetup
-
 
 class HostProblem:
     """One row of ``setup``'s field as functions of a float time and a ``(D,)`` NumPy state.
@@ -15,7 +13,7 @@ class HostProblem:
     writes into an array it has handed out, so ``func`` may keep what it is given.
     """
 
-    def __init__(self, setup: ImplicitSetup):
+    def __init__(self, setup):  # a method.ImplicitSetup (method.py sits above the row arithmetic that builds this)
         self.field, self.jacobian_source = setup.field, setup.jacobian
         self.dim = setup.rows.shape[1]
 
