@@ -170,7 +170,8 @@ class _TensorMonitor:
         if self.form == ONE_ROW:
             return self.monitor.observe(k, float(norm))
         if self.form == CPU_ROWS:
-            return torch.from_numpy(self.monitor.observe(k, norm.numpy()))
+            with np.errstate(all="ignore"):  # nan and inf rates are part of the tests
+                return torch.from_numpy(self.monitor.observe(k, norm.numpy()))
         return self.monitor.observe(k, norm)
 
     def _tensor(self, value, dtype=None):
