@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from rliable import library, metrics
 
-from node_rl.compare import bootstrap_cache, reliable
+from node_rl.compare import reliable
 from node_rl.compare.__main__ import main
 from node_rl.compare.stats import bootstrap_mean, resamples, using_resamples
 
@@ -72,11 +72,11 @@ def test_results_are_cached_against_their_inputs(tmp_path, monkeypatch):
     calls = []
     real = reliable._resampled
     monkeypatch.setattr(reliable, "_resampled", lambda *a: calls.append(1) or real(*a))
-    with bootstrap_cache.kept_in(tmp_path):
+    with reliable.kept_in(tmp_path):
         first = reliable.aggregates(SCORES)
-    assert calls and (tmp_path / bootstrap_cache.FILE).is_file()
+    assert calls and (tmp_path / reliable.CACHE_FILE).is_file()
     calls.clear()
-    with bootstrap_cache.kept_in(tmp_path):
+    with reliable.kept_in(tmp_path):
         assert reliable.aggregates(SCORES) == first  # read back exactly
         assert not calls
         changed = SCORES.copy()
@@ -87,10 +87,10 @@ def test_results_are_cached_against_their_inputs(tmp_path, monkeypatch):
         with using_resamples(1_000):
             reliable.aggregates(SCORES)  # other resamples: computed
         assert calls
-    entries = json.loads((tmp_path / bootstrap_cache.FILE).read_text())["entries"]
+    entries = json.loads((tmp_path / reliable.CACHE_FILE).read_text())["entries"]
     assert len(entries) == 3  # the entries this call used; older ones are dropped
-    (tmp_path / bootstrap_cache.FILE).write_text("{not json")
-    with bootstrap_cache.kept_in(tmp_path):
+    (tmp_path / reliable.CACHE_FILE).write_text("{not json")
+    with reliable.kept_in(tmp_path):
         assert reliable.aggregates(SCORES) == first  # an unreadable cache is ignored, and rewritten
 
 

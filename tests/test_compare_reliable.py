@@ -12,7 +12,7 @@ import pytest
 from rliable import library, metrics
 
 from node_rl.compare.__main__ import main
-from node_rl.compare.aggregate_plots import returns_through_training
+from node_rl.compare.curves import returns_through_training
 from node_rl.compare.random_policy import CACHE, cache_key, measure
 from node_rl.compare.reliable import SEED
 

@@ -56,5 +56,10 @@ def test_every_public_name_still_imports():
             "assert set(node_rl.__all__) <= set(dir(node_rl)) and set(ppo.__all__) <= set(dir(ppo)); "
             "assert callable(train) and callable(solve) and node_rl.solve is solve; print('ok')")
     assert run_python("-c", code).stdout.strip() == "ok"
+    # every lazily loaded public name resolves to its module (a merged module must take its names along)
+    resolve = ("import node_rl, node_rl.ppo, node_rl.compare; "
+               "[getattr(package, name) for package in (node_rl, node_rl.ppo, node_rl.compare) "
+               "for name in package.__all__]; print('ok')")
+    assert run_python("-c", resolve).stdout.strip() == "ok"
     # ``node_rl.solvers`` as an attribute of a bare ``import node_rl``, as when the solvers loaded eagerly
     assert "rk4" in run_python("-c", "import node_rl; print(node_rl.solvers.available())").stdout

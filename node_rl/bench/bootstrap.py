@@ -109,7 +109,7 @@ def _compare(*args) -> float:
 
 
 def tabulation(rounds: int) -> bool:
-    from node_rl.compare.bootstrap_cache import FILE
+    from node_rl.compare.reliable import CACHE_FILE as FILE
     with tempfile.TemporaryDirectory(prefix="bootstrap-bench-") as scratch:
         grid, out = Path(scratch) / "grid", Path(scratch) / "tables"
         _compare("--env-id", "CartPole-v1", "--models", "ppo", "--seeds", "1", "2", "--total-timesteps", "2048",

@@ -9,8 +9,8 @@ from ..lazy_names import lazy_names
 
 # The names load on first use (PEP 562): planning a grid imports torch and every solver backend, which
 # tabulating finished runs (compare --runs) does not need.
-_WHERE = {"run_grid": ".grid", "train_grid": ".grid", "GridResult": ".plan", "GridRun": ".plan",
-          "check_grid": ".plan", "plan_grid": ".plan", "run_dir": ".plan", "model_settings": ".models",
+_WHERE = {"run_grid": ".scheduler", "train_grid": ".scheduler", "GridResult": ".plan", "GridRun": ".plan",
+          "check_grid": ".plan", "plan_grid": ".plan", "run_dir": ".plan", "model_settings": "..ppo.model_names",
           "RunRecord": ".records", "find_runs": ".records", "read_run": ".records", "rows": ".table"}
 
 __all__ = ["GridResult", "GridRun", "RunRecord", "check_grid", "find_runs", "model_settings", "plan_grid", "read_run",

@@ -40,7 +40,7 @@ from ..ppo import provenance
 from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.outcomes import BadRequest, TrainingStopped
 from ..ppo.wording import it_or_them, listed, only_apply
-from . import aggregates, bootstrap_cache, curves, machines, table
+from . import aggregates, curves, machines, reliable, table
 from .records import RunRecord, find_runs, read_run, without_duplicates
 from .settings import parse_settings
 from .stats import RESAMPLES, using_resamples
@@ -208,7 +208,7 @@ def check_out_folder(out: Path) -> None:
 
 def _write_outputs(records: list[RunRecord], out: Path, failures=(), resamples: int = RESAMPLES):
     try:
-        with using_resamples(resamples), bootstrap_cache.kept_in(out):
+        with using_resamples(resamples), reliable.kept_in(out):
             md_path, csv_path = table.write(table.rows(records), out, failures, machines.markdown(records))
             if not records:
                 return md_path, csv_path, ()
@@ -252,7 +252,7 @@ def _warn(line: str) -> None:
 def train_and_read(args, out: Path, log):
     """Trains the grid's missing runs; the records of the finished ones and the (env, model, seed, reason) of
     the failed ones. None when a stop request ended the grid."""
-    from .grid import train_grid  # plans with the trainer's checks: torch, gymnasium, the solvers
+    from .scheduler import train_grid  # plans with the trainer's checks: torch, gymnasium, the solvers
     result = train_grid(args.env_id, args.models, args.seeds, out, args.total_timesteps, not args.no_progress,
                         run_overrides(args), log, lambda: make_pool(args, log), args.retries)
     if result.interrupted:

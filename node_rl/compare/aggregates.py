@@ -141,7 +141,7 @@ def write_csv(path: Path, model_summaries) -> None:
 
 def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
     """aggregates.md and aggregates.csv, the performance profiles and the sample-efficiency curves."""
-    from . import aggregate_plots
+    from . import curves
     task_list, problems = tasks(records, out)
     matrices, left_out = score_matrices(records, task_list) if task_list else ({}, [])
     model_summaries = summaries(matrices)
@@ -151,5 +151,5 @@ def write(records: list[RunRecord], out: Path) -> tuple[Path, ...]:
     write_csv(csv_path, model_summaries)
     if not matrices:
         return md_path, csv_path
-    return (md_path, csv_path, aggregate_plots.performance_profiles(matrices, out / "performance_profile.png"),
-            aggregate_plots.sample_efficiency(records, task_list, list(matrices), out / "sample_efficiency.png"))
+    return (md_path, csv_path, curves.performance_profiles(matrices, out / "performance_profile.png"),
+            curves.sample_efficiency(records, task_list, list(matrices), out / "sample_efficiency.png"))

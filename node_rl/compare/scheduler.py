@@ -1,6 +1,7 @@
-"""The driver's loop over a grid: hands the runs to a pool as it has room, retries a run whose worker
-died (it resumes from its last checkpoint), records the runs that failed for their own reason, and
-reports every event (``grid_progress.GridProgress``).
+"""Training a comparison grid: the runs that ``plan.py`` planned and found missing, handed to a pool
+(``pools.py``: here, ``--jobs`` processes, a Ray cluster) by the driver's loop, ``Scheduler``. It hands the
+runs out as the pool has room, retries a run whose worker died (it resumes from its last checkpoint),
+records the runs that failed for their own reason, and reports every event (``grid_progress.GridProgress``).
 
 The first Ctrl-C or SIGTERM stops handing out runs and asks the running ones to checkpoint and stop;
 the same command run again resumes them. A second Ctrl-C stops at once.
@@ -9,17 +10,42 @@ the same command run again resumes them. A second Ctrl-C stops at once.
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
+from typing import Optional
 
 from ..ppo.checkpoint import is_json_int
 from ..ppo.run_files import read_json_object
 from ..ppo.outcomes import BadRequest
 from ..ppo.interrupt import StopRequests
-from .plan import GridResult, Held, folder_state
+from ..ppo.outcomes import TrainingStopped
+from .plan import GridResult, Held, folder_state, plan_grid
 from .grid_progress import GridProgress
-from .pools import WorkerDied
+from .pools import InlinePool, WorkerDied
 from .worker import WORKER_FILE, Ended, RunOutcome, checkpoint_step
 
 POLL_S = 1.0  # how long the loop waits for a run to end before it looks at the running runs' files
+
+
+def train_grid(env_ids, models, seeds, out: Path, total_timesteps: Optional[int] = None, progress: bool = True,
+               overrides: Optional[dict] = None, log=print, make_pool=None, retries: int = 2) -> GridResult:
+    """Trains every missing run of the grid in the pool that ``make_pool()`` gives (called once the grid
+    is checked, so that a typo is refused before a cluster is joined; default: one run after another,
+    here), retrying up to ``retries`` times a run whose worker died. A run that fails for its own reason
+    is reported in the result and the rest go on. BadRequest, before anything trains, for a grid with a
+    run that could not be trained."""
+    runs = plan_grid(env_ids, models, seeds, out, total_timesteps, progress, overrides)
+    return Scheduler(runs, InlinePool() if make_pool is None else make_pool(), retries, log).run()
+
+
+def run_grid(*args, **kwargs) -> list[Path]:
+    """``train_grid`` (the same arguments) for a caller that wants the run folders, in grid order:
+    TrainingStopped, once the rest of the grid is done, when a run failed or a stop request ended the grid."""
+    result = train_grid(*args, **kwargs)
+    if result.failed:
+        raise TrainingStopped("; ".join(f"{run.cell} failed: {reason}" for run, reason in result.failed.items()))
+    if result.interrupted:
+        raise TrainingStopped("the grid was stopped before every run finished; run it again to resume")
+    return [run.folder for run in result.finished]
 
 
 class Scheduler:
