@@ -13,7 +13,7 @@ import sys
 import pytest
 
 from node_rl.compare.__main__ import main
-from node_rl.compare.episode_record import export
+from node_rl.compare.curve_chunks import export
 from node_rl.evaluate import main as evaluate_main
 
 from ppo_helpers import stderr_lines

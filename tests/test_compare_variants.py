@@ -9,7 +9,7 @@ import pytest
 
 from node_rl.compare.__main__ import main
 from node_rl.compare.plan import plan_grid
-from node_rl.compare.records import read_run
+from node_rl.compare.run_records import read_run
 from node_rl.compare.variants import canonical, parse_model
 from node_rl.ppo import BadRequest
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from node_rl.compare import curves
-from node_rl.compare.records import RunRecord
+from node_rl.compare.run_records import RunRecord
 
 
 @pytest.mark.parametrize("last_step, divisor, label", [

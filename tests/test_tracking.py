@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from node_rl.compare.records import without_duplicates
-from node_rl.compare.records import RunRecord
+from node_rl.compare.run_records import without_duplicates
+from node_rl.compare.run_records import RunRecord
 from node_rl.ppo import PPOConfig, resumed_config, train
 from node_rl.ppo.run_folder import RunFolder, default_run_dir
 

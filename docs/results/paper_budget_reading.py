@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from node_rl.compare.curves import rolling_mean
-from node_rl.compare.episode_record import recorded
+from node_rl.compare.curve_chunks import recorded
 from node_rl.ppo.run_files import read_json_object, write_figure
 
 REPO = Path(__file__).resolve().parents[2]

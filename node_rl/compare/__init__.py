@@ -11,7 +11,7 @@ from ..lazy_names import lazy_names
 # tabulating finished runs (compare --runs) does not need.
 _WHERE = {"run_grid": ".scheduler", "train_grid": ".scheduler", "GridResult": ".plan", "GridRun": ".plan",
           "check_grid": ".plan", "plan_grid": ".plan", "run_dir": ".plan", "model_settings": "..ppo.model_names",
-          "RunRecord": ".records", "find_runs": ".records", "read_run": ".records", "rows": ".table"}
+          "RunRecord": ".run_records", "find_runs": ".run_records", "read_run": ".run_records", "rows": ".table"}
 
 __all__ = ["GridResult", "GridRun", "RunRecord", "check_grid", "find_runs", "model_settings", "plan_grid", "read_run",
            "rows", "run_dir", "run_grid", "train_grid"]

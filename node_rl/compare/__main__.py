@@ -36,14 +36,13 @@ import sys
 from pathlib import Path
 
 from ..dataclass_cli import OneLineErrorParser, flag, write_error
-from ..ppo import provenance
 from ..ppo.envs import add_allow_import, allow_import
 from ..ppo.outcomes import BadRequest, TrainingStopped
 from ..ppo.wording import it_or_them, listed, only_apply
-from . import aggregates, curves, machines, reliable, table
-from .records import RunRecord, find_runs, read_run, without_duplicates
+from . import report
+from .run_records import find_runs
 from .settings import parse_settings
-from .stats import RESAMPLES, using_resamples
+from .stats import RESAMPLES
 
 PROG = "python -m node_rl.compare"
 
@@ -206,45 +205,6 @@ def check_out_folder(out: Path) -> None:
         raise BadRequest(f"--out {out}: {existing} is not writable")
 
 
-def _write_outputs(records: list[RunRecord], out: Path, failures=(), resamples: int = RESAMPLES):
-    try:
-        with using_resamples(resamples), reliable.kept_in(out):
-            md_path, csv_path = table.write(table.rows(records), out, failures, machines.markdown(records))
-            if not records:
-                return md_path, csv_path, ()
-            plots = (*curves.write(records, out), *curves.write_nfe(records, out))
-            return md_path, csv_path, (*plots, *aggregates.write(records, out))
-    except OSError as error:
-        raise BadRequest(f"cannot write the table and curves into {out}: {error.strerror or error}") from None
-
-
-def read_runs(folders, evaluate: bool) -> tuple[list[RunRecord], list[tuple[Path, str]]]:
-    """``(records, skipped)``: the records of the folders that can be read (their curves with them), and the
-    ``(folder, reason)`` of the others, each with a one-line warning on stderr."""
-    records, skipped = [], []
-    for folder in folders:
-        try:
-            records.append(read_run(folder, evaluate=evaluate))
-        except BadRequest as error:
-            reason = " ".join(str(error).split())
-            _warn(f"skipped {folder}: {reason}")
-            skipped.append((folder, reason))
-    return records, skipped
-
-
-def readable_runs(folders, roots, evaluate: bool) -> list[RunRecord]:
-    """The records of the folders that can be read; a one-line warning on stderr for each of the others."""
-    records, _ = read_runs(folders, evaluate)
-    if not records:
-        raise BadRequest(f"none of the {len(folders)} run folders under {', '.join(map(str, roots))} could be "
-                         "tabulated (see the warnings above)")
-    records = without_duplicates(records, _warn)
-    elsewhere = machines.elsewhere_line(records, provenance.this_machine())
-    if elsewhere is not None:
-        _warn(elsewhere)
-    return records
-
-
 def _warn(line: str) -> None:
     sys.stderr.write(f"{PROG}: warning: {line}\n")
 
@@ -259,7 +219,7 @@ def train_and_read(args, out: Path, log):
         return None
     failures = [(run.env_id, run.model, run.seed, reason) for run, reason in result.failed.items()]
     finished = {run.folder: run for run in result.finished}
-    records, skipped = read_runs(list(finished), evaluate=not args.no_eval)
+    records, skipped = report.read_runs(list(finished), evaluate=not args.no_eval, warn=_warn)
     # A cell of the grid missing from the table is listed with the failed runs, and the command exits with 1.
     failures += [(finished[folder].env_id, finished[folder].model, finished[folder].seed,
                   f"trained, but cannot be tabulated: {reason}") for folder, reason in skipped]
@@ -277,7 +237,7 @@ def main(argv=None) -> int:
         check_launch(args)
         check_out_folder(out)
         if args.runs:
-            records = readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval)
+            records = report.readable_runs(find_runs(args.runs), args.runs, evaluate=not args.no_eval, warn=_warn)
         else:
             trained = train_and_read(args, out, log)
             if trained is None:
@@ -285,12 +245,8 @@ def main(argv=None) -> int:
                                   "command resumes them")
                 return 130
             records, failures = trained
-        groups = table.group(records)
-        records = [record for runs in groups.values() for record in runs]  # ppo first, by seed
-        for line in table.split_budgets(groups):
-            _warn(line)
-        md_path, csv_path, curve_paths = _write_outputs(records, out, failures,
-                                                        args.bootstrap_resamples or RESAMPLES)
+        md_path, csv_path, curve_paths = report.write_report(records, out, failures,
+                                                             args.bootstrap_resamples or RESAMPLES, warn=_warn)
     except BadRequest as error:
         write_error(PROG, error)
         return 2

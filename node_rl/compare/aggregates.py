@@ -22,7 +22,7 @@ import numpy as np
 from ..ppo.run_files import write_text
 from . import random_policy, reliable
 from ..ppo.model_names import BASELINE
-from .records import RunRecord
+from .run_records import RunRecord
 from .stats import Estimate, csv_fields
 from .table import cell
 

@@ -10,7 +10,7 @@ of different budgets are separate curves, as they are separate rows of the table
 Each run's series comes from its episode record's chunks and its TensorBoard events after them,
 as ``read_run`` read them (``RunRecord.series``), so that a run whose curves cannot be read was
 skipped before the table was written; a record made without them reads its folder
-(``episode_record.episode_series``).
+(``curve_chunks.episode_series``).
 
 rliable's two plots, on min-max normalized scores (see ``aggregates``):
 
@@ -31,9 +31,9 @@ import numpy as np
 
 from ..ppo.run_files import write_figure
 from . import reliable
-from .episode_record import episode_series
+from .curve_chunks import episode_series
 from ..ppo.model_names import BASELINE
-from .records import RETURNS, RunRecord
+from .run_records import RETURNS, RunRecord
 
 __all__ = ["episode_series", "figure_of", "performance_profiles", "returns_through_training", "rolling_mean",
            "sample_efficiency", "seed_band", "series_of", "step_unit", "write", "write_nfe"]

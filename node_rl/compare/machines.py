@@ -13,7 +13,7 @@ from collections import OrderedDict
 from typing import Optional
 
 from ..ppo import provenance
-from .records import RunRecord
+from .run_records import RunRecord
 
 SHOWN_RUNS = 3  # runs named in a line before "and N more"
 

@@ -34,7 +34,7 @@ from ..ppo.size_bounds import COUNT_CAPS
 from ..ppo.outcomes import RunStatus
 from ..ppo.wording import only_apply
 from ..ppo.model_names import BASELINE, folder_name
-from .records import read_summary
+from .run_records import read_summary
 from .settings import learning_settings
 from .variants import canonical, parse_model
 from .worker import RunTask

@@ -1,5 +1,5 @@
 """``python -m node_rl.compare.record RUN_OR_GRID...``: adds a chunk of each run's episode record
-(``episode_record.export``) with what its events hold since the last chunk, and prints the files written."""
+(``curve_chunks.export``) with what its events hold since the last chunk, and prints the files written."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import argparse
 import sys
 
 from ..ppo.outcomes import BadRequest
-from .episode_record import export
-from .records import find_runs
+from .curve_chunks import export
+from .run_records import find_runs
 
 PROG = "python -m node_rl.compare.record"
 

@@ -19,7 +19,7 @@ from typing import Optional
 from ..ppo.run_files import write_text
 from ..ppo.model_names import BASELINE
 from . import reliable
-from .records import RunRecord
+from .run_records import RunRecord
 from .stats import Estimate, bootstrap_mean, csv_fields, delta_norm, delta_time
 
 COLUMNS = ["Environment", "Model", "Seeds", "Steps", "Final return", "By seed", "Final ep_len", "Elapsed time",

@@ -6,9 +6,9 @@ import shutil
 import numpy as np
 import pytest
 
-from node_rl.compare import episode_record, record
-from node_rl.compare.episode_record import episode_series, export
-from node_rl.compare.records import mean_nfe
+from node_rl.compare import curve_chunks, record
+from node_rl.compare.curve_chunks import episode_series, export
+from node_rl.compare.run_records import mean_nfe
 from node_rl.ppo import PPOConfig, resumed_config, train
 
 from ppo_helpers import TINY_CONFIG, event_files
@@ -46,7 +46,7 @@ def test_each_session_adds_chunks_and_none_is_rewritten(two_sessions):
     assert len(second) == 2 and not set(second) & set(first)
     assert all(path.read_text() == text for path, text in contents.items())
     assert export(folder) == []  # nothing new since
-    ranges = [(first, last) for first, last, _ in episode_record._chunks(folder, "nfe")]
+    ranges = [(first, last) for first, last, _ in curve_chunks._chunks(folder, "nfe")]
     assert ranges == [(32, 128), (160, 256)]  # an update every 32 steps; the stop after update 4
 
 

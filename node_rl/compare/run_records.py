@@ -25,7 +25,7 @@ from ..ppo.config import PPOConfig
 from ..ppo.run_files import CHECKPOINT_LIMIT, FileMissing, opened, read_json_object
 from ..ppo.envs import check_import_allowed
 from ..ppo.outcomes import BadRequest, RunStatus
-from .episode_record import run_series
+from .curve_chunks import run_series
 from .settings import learning_settings
 from .variants import model_of_run
 
