@@ -20,7 +20,7 @@ def test_the_file_named_as_holding_the_ppo_loop_holds_it():
     source = (REPO / named.group(1)).read_text()
     assert "def iteration(" in source and "def run(" in source
     # an iteration's steps, in this order, one call each: rollout, advantages, update, log; then the checkpoint
-    steps = ("session.collector.collect(", "buffer.advantages(", "ppo_update(", "session.log_update(",
+    steps = ("session.collect_rollout(", "buffer.advantages(", "ppo_update(", "session.finish_update(",
              "session.checkpoint()")
     places = [source.find(step) for step in steps]
     assert -1 not in places and places == sorted(places), dict(zip(steps, places))

@@ -39,7 +39,7 @@ from ..ppo import loop as loop_module
 from ..ppo.agent import build_agent, make_optimizer
 from ..ppo.checks import checked
 from ..ppo.envs import FinalObsSyncVectorEnv
-from ..ppo.session import TrainingSession
+from ..ppo.session import TrainingCallback, TrainingSession
 from ..ppo.update import clip_gradients
 
 # The rows of the breakdown, in the order of one iteration.
@@ -94,19 +94,20 @@ def trainer_breakdown(config: PPOConfig, updates: int) -> dict[str, float]:
     """Milliseconds per update of each part of ``PARTS``, and ``"total"``, over ``updates`` updates."""
     watch, clock = Stopwatch(), {}
 
-    def instrument(session: TrainingSession) -> None:
-        _instrument(session, watch)
-        closing = session.close  # the loop's end: what follows (closing the envs and the log) is not timed
+    class Instrument(TrainingCallback):
+        def on_training_start(self, session: TrainingSession) -> None:
+            _instrument(session, watch)
+            closing = session.close  # the loop's end: what follows (closing the envs and the log) is not timed
 
-        def close():
-            clock["end"] = time.perf_counter()
-            closing()
-        session.close = close
-        clock["start"] = time.perf_counter()
+            def close():
+                clock["end"] = time.perf_counter()
+                closing()
+            session.close = close
+            clock["start"] = time.perf_counter()
 
     with tempfile.TemporaryDirectory() as scratch, _update_timed(watch):
         train(dataclasses.replace(config, run_dir=str(Path(scratch) / "run")), stop_after_iterations=updates,
-              on_session=instrument)
+              callback=Instrument())
     total = clock["end"] - clock["start"]
     seconds = dict(watch.seconds)
     seconds["minibatch forward/backward"] = seconds.pop("update, whole") - seconds.get("optimizer step", 0.0)

@@ -12,11 +12,12 @@ from ..lazy_names import lazy_names
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
 from .outcomes import BadRequest, TrainingStopped
 
-__all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingStopped", "resumed_config", "train"]
+__all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingCallback", "TrainingStopped",
+           "resumed_config", "train"]
 
 # The trainer's names load on first use (PEP 562): they import torch and gymnasium, which the config and the
 # command line's --help do not need.
-_TRAINER = {"train": ".trainer", "resumed_config": ".checks"}
+_TRAINER = {"train": ".trainer", "resumed_config": ".checks", "TrainingCallback": ".session"}
 
 
 __getattr__, __dir__ = lazy_names(__name__, _TRAINER, globals())

@@ -2,8 +2,8 @@
 
 Each step is one call into the module that holds it, as in CleanRL's single-file loop:
 
-- ``collect.py``: acting, stepping the environments, normalizing, bootstrapping truncations;
-- ``rollout.py``: the rollout buffer and its GAE advantages;
+- ``rollout.py``: acting, stepping the environments, normalizing, bootstrapping truncations; the
+  rollout buffer and its GAE advantages;
 - ``update.py``: PPO's epochs of shuffled minibatches;
 - ``session.py``: what a run holds (networks, environments, statistics, its log and checkpoint).
 
@@ -23,7 +23,7 @@ from .rollout import NonFiniteData
 from .outcomes import RunStatus, TrainingStopped
 from .interrupt import StopRequests
 from .progress import Progress
-from .session import TrainingSession
+from .session import TrainingCallback, TrainingSession
 from .update import NonFiniteLoss, ppo_update
 
 
@@ -31,34 +31,34 @@ def iteration(session: TrainingSession) -> None:
     """One PPO iteration: a rollout, its advantages, the update, the log."""
     config, agent, buffer = session.config, session.agent, session.buffer
     if config.anneal_lr:  # over the run's current budget (extending a run stretches the schedule)
-        fraction = 1.0 - session.iteration / config.num_iterations
-        session.optimizer.param_groups[0]["lr"] = fraction * config.learning_rate
+        session.learning_rate = (1.0 - session.iteration / config.num_iterations) * config.learning_rate
 
-    session.global_step, rollout_nfe = session.collector.collect(buffer, session.global_step)
+    rollout_nfe = session.collect_rollout()
     with torch.no_grad():
         last_value = agent.get_value(session.collector.obs)
     advantages, returns = buffer.advantages(last_value, config.gamma, config.gae_lambda)
     losses = ppo_update(agent, session.optimizer, *buffer.flat(), advantages.reshape(-1), returns.reshape(-1), config,
                         session.loss_of)
 
-    session.iteration += 1
-    session.log_update(losses, rollout_nfe)
+    session.finish_update(losses, rollout_nfe)
 
 
-def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -> dict:
+def run(session: TrainingSession, stop_after_iterations: Optional[int] = None,
+        callback: Optional[TrainingCallback] = None) -> dict:
     """Trains to the budget, or until a stop request; returns the summary."""
+    callback = callback or TrainingCallback()
     # The handlers stay installed to the end: a second Ctrl-C during the last summary.json waits for it too.
     with StopRequests() as stop:
         try:
-            _train(session, stop, stop_after_iterations)
+            callback.on_training_start(session)
+            _train(session, stop, stop_after_iterations, callback)
         except KeyboardInterrupt:  # the second Ctrl-C: the last checkpoint stays as it was
-            session.status = RunStatus.INTERRUPTED
+            session.end(RunStatus.INTERRUPTED)
             raise
         except (NonFiniteLoss, NonFiniteData, SolverError) as error:
-            session.status = RunStatus.DIVERGED
             raise TrainingStopped(session.record_divergence(error)) from error
         except BaseException as error:
-            session.status, session.stop_reason = RunStatus.FAILED, f"{type(error).__name__}: {error}"
+            session.end(RunStatus.FAILED, f"{type(error).__name__}: {error}")
             raise
         finally:
             with stop.writing():
@@ -66,12 +66,14 @@ def run(session: TrainingSession, stop_after_iterations: Optional[int] = None) -
     return session.final_summary()
 
 
-def _train(session: TrainingSession, stop: StopRequests, stop_after_iterations: Optional[int]) -> None:
+def _train(session: TrainingSession, stop: StopRequests, stop_after_iterations: Optional[int],
+           callback: TrainingCallback) -> None:
     """The loop proper; sets the status of a run that finished or stopped on request."""
     config = session.config
     progress = Progress(config.steps_to_train, config.progress)
     while session.iteration < config.num_iterations:
         iteration(session)
+        callback.on_update(session)
         last = session.iteration == config.num_iterations
         progress.update(session.global_step, session.episodes.mean_return, session.sps(), final=last)
         stopping = stop.requested or session.iteration == stop_after_iterations
@@ -80,6 +82,6 @@ def _train(session: TrainingSession, stop: StopRequests, stop_after_iterations: 
                 session.checkpoint()
             stopping = stopping or stop.requested  # a request during the write: the checkpoint is already current
         if stopping and not last:
-            session.status = RunStatus.INTERRUPTED
+            session.end(RunStatus.INTERRUPTED)
             return
-    session.status = RunStatus.FINISHED
+    session.end(RunStatus.FINISHED)

@@ -1,9 +1,11 @@
 """``TrainingSession``: everything one training process holds (the loop over it is ``loop.py``).
 
 The networks and optimizer, the environments, the normalization and episode statistics,
-the rollout buffer and collector, the TensorBoard log and the clocks. ``state_dict`` and
-``load_state_dict`` are the checkpoint: the two sit side by side so that whatever is
-saved is also restored.
+the rollout buffer and collector, the TensorBoard log, the W&B run and the clocks. ``prepared``
+builds it complete, in memory; ``open`` starts its writing into the run folder. ``state_dict`` and
+``load_state_dict`` are the checkpoint: the two sit side by side so that whatever is saved is also
+restored. The loop reads what the session exposes (``learning_rate``, ``collect_rollout``,
+``finish_update``) and every change of its status goes through ``end``.
 """
 
 from __future__ import annotations
@@ -25,14 +27,46 @@ from .envs import make_vector_env
 from .episodes import EpisodeTracker
 from .normalization import ObservationNormalizer, RewardScaler
 from .provenance import PROVENANCE_FILE
-from .rollout import RolloutBuffer, RolloutCollector
+from .rollout import NonFiniteData, RolloutBuffer, RolloutCollector
 from .run_folder import RunFolder
-from .outcomes import RunStatus
+from .outcomes import RunStatus, TrainingStopped
 from .tracking import Tracker
 from .update import loss_function
 
 
+class TrainingCallback:
+    """Hooks into training (SB3's callbacks, smaller): ``train(config, callback=...)`` calls them. Subclass it
+    and override what you need; ``node_rl.bench.ppo_breakdown`` times the session's parts this way."""
+
+    def on_training_start(self, session: "TrainingSession") -> None:
+        """Once the session is open, just before its first update."""
+
+    def on_update(self, session: "TrainingSession") -> None:
+        """After each update (``session.iteration`` counts them), before its checkpoint, if one is due."""
+
+
 class TrainingSession:
+    @classmethod
+    def prepared(cls, config: PPOConfig, device: torch.device, folder: RunFolder, observation_space, action_space,
+                 state: Optional[dict] = None) -> "TrainingSession":
+        """The session complete, in memory: built, at a new run's first observations or at the checkpoint
+        ``state``, with its W&B run started (``--track``: a project it cannot log to refuses the run). Nothing
+        is written into the folder until ``open``."""
+        session = cls(config, device, folder, observation_space, action_space)
+        try:
+            try:
+                if state is None:
+                    session.start()
+                else:
+                    session.load_state_dict(state)
+            except NonFiniteData as error:  # the very first observation: nothing can be trained (``open`` says so)
+                session.unstartable = error
+            session.tracker = Tracker.start(config, folder.path)  # before the log opens, which W&B mirrors
+        except BaseException:
+            session.close()
+            raise
+        return session
+
     def __init__(self, config: PPOConfig, device: torch.device, folder: RunFolder, observation_space, action_space):
         self.config, self.device, self.folder = config, device, folder
         torch.manual_seed(config.seed)
@@ -51,7 +85,8 @@ class TrainingSession:
                                           self.episodes, config.gamma, device, on_episode=self._log_episode,
                                           env_name=config.env_id, compile=config.compile)
         self.writer = None
-        self.tracker = Tracker()  # --track's W&B run (trainer.py starts it): it gets every scalar the writer gets
+        self.tracker = Tracker()  # --track's W&B run (``prepared`` starts it): it gets every scalar the writer gets
+        self.unstartable: Optional[Exception] = None  # why the first observations cannot be trained on
         self.iteration = 0  # updates completed
         self.global_step = 0
         self.elapsed_before = 0.0  # training seconds of earlier sessions of this run
@@ -65,7 +100,7 @@ class TrainingSession:
 
     # -- starting --------------------------------------------------------------------------
 
-    # ``start`` and ``load_state_dict`` work in memory only; ``open_log`` is the session's first write into the
+    # ``start`` and ``load_state_dict`` work in memory only; ``open`` is the session's first write into the
     # folder, once nothing can refuse the run any more (trainer.py).
 
     def start(self) -> None:
@@ -106,14 +141,51 @@ class TrainingSession:
         self.resumes = [*state.get("resumes", []), self.global_step]  # checkpoints before the record have none
         self.checkpointed_iteration = self.iteration  # what the file holds
 
-    def open_log(self) -> None:
-        """Opens the TensorBoard log and starts this session's clocks."""
+    def open(self, ran_elsewhere: list[int]) -> None:
+        """Opens the TensorBoard log and starts this session's clocks; ``ran_elsewhere`` is the steps from which
+        a segment of the run ran on another machine or versions (provenance.json). TrainingStopped, with the
+        summary written, when the first observations cannot be trained on."""
+        self.ran_elsewhere = list(ran_elsewhere)
+        self._open_log()
+        if self.unstartable is not None:
+            self.end(RunStatus.DIVERGED, f"training could not start: {self.unstartable}")
+            self.folder.write_summary(self.summary())
+            raise TrainingStopped(self.stop_reason) from self.unstartable
+
+    def _open_log(self) -> None:
         resumed = self.checkpointed_iteration is not None
         # On resume, hide what the previous session logged after its checkpoint (its own update stays).
         writer = self.folder.writer(purge_step=self.global_step + 1 if resumed else None)
         self.writer = self.tracker.mirror(writer)
         self._session_start, self._session_start_step = time.perf_counter(), self.global_step
         self._saved_summary = self.summary()  # of the checkpoint resumed from, or of the start
+
+    # -- what the loop reads and changes -----------------------------------------------------
+
+    @property
+    def learning_rate(self) -> float:
+        return self.optimizer.param_groups[0]["lr"]
+
+    @learning_rate.setter
+    def learning_rate(self, value: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = value
+
+    def collect_rollout(self) -> float:
+        """Fills the buffer with the next rollout, counting its steps; the ODE evaluations per forward pass."""
+        self.global_step, rollout_nfe = self.collector.collect(self.buffer, self.global_step)
+        return rollout_nfe
+
+    def finish_update(self, losses: dict, rollout_nfe: float) -> None:
+        """One more update done: counted and logged."""
+        self.iteration += 1
+        self.log_update(losses, rollout_nfe)
+
+    def end(self, status: str, reason: Optional[str] = None) -> None:
+        """The run's status from now on (``RunStatus``), and why it stopped where it did not finish."""
+        self.status = status
+        if reason is not None:
+            self.stop_reason = reason
 
     # -- clocks and records ----------------------------------------------------------------
 
@@ -160,7 +232,7 @@ class TrainingSession:
 
     def log_update(self, losses: dict, rollout_nfe: float) -> None:
         step = self.global_step
-        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+        self.writer.add_scalar("charts/learning_rate", self.learning_rate, step)
         for tag, value in losses.items():
             self.writer.add_scalar(tag, value, step)
         self.writer.add_scalar("charts/SPS", self.sps(), step)
@@ -170,12 +242,12 @@ class TrainingSession:
             self.writer.add_scalar("ode/nfe", rollout_nfe, step)
 
     def record_divergence(self, error: Exception) -> str:
-        """Records why training diverged (summary.json's reason); returns the message, which names the last
+        """Ends the run as diverged, with why (summary.json's reason); returns the message, which names the last
         good checkpoint."""
         kept = (f"the last good checkpoint is {self.folder.checkpoint} (update {self.checkpointed_iteration})"
                 if self.checkpointed_iteration is not None else "no checkpoint had been written yet")
-        self.stop_reason = (f"training stopped at update {self.iteration + 1} (which began after step "
-                            f"{self.global_step:,}): {error}")
+        self.end(RunStatus.DIVERGED, f"training stopped at update {self.iteration + 1} (which began after step "
+                                     f"{self.global_step:,}): {error}")
         return f"{self.stop_reason}; {kept}"
 
     def close(self) -> None:

@@ -12,7 +12,7 @@ import contextlib
 import dataclasses
 import sys
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import torch
 
@@ -20,18 +20,16 @@ from . import loop, provenance
 from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .checkpoint_fields import check_resumable
-from .rollout import NonFiniteData
 from .config import PPOConfig, is_finished, nothing_to_train_notice, rounding_notice
 from .outcomes import BadRequest, RunStatus, TrainingStopped
 from .run_folder import RunFolder, default_run_dir
-from .session import TrainingSession
-from .tracking import Tracker
+from .session import TrainingCallback, TrainingSession
 
-__all__ = ["BadRequest", "TrainingStopped", "train"]
+__all__ = ["BadRequest", "TrainingCallback", "TrainingStopped", "train"]
 
 
 def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None,
-          on_session: Optional[Callable[[TrainingSession], None]] = None) -> dict:
+          callback: Optional[TrainingCallback] = None) -> dict:
     """Trains as ``config`` says and returns the summary (also written to ``summary.json``).
 
     ``config.resume`` continues the run in that folder; build such a config with
@@ -39,8 +37,9 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
     with a checkpoint, as an interruption would (the run can be resumed to its budget).
     ``explicit`` names the settings the user gave (the command line passes its flags); one that the
     run would ignore (``--solver`` with ``--policy mlp``, say) is refused. By default, the settings that
-    differ from their defaults. ``on_session`` is called with the session once it is ready, just before its
-    first update (``node_rl.bench.ppo_breakdown`` times the session's parts this way).
+    differ from their defaults. ``callback`` (a ``TrainingCallback``) is called once the session is ready, just
+    before its first update, and after each update (``node_rl.bench.ppo_breakdown`` times the session's parts
+    this way).
     Raises ``BadRequest`` (a ValueError) before anything starts, and ``TrainingStopped``
     when training diverges.
     """
@@ -67,17 +66,17 @@ def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, exp
         else:
             _say(rounding_notice(config))
         return _train_in(folder, config, observation_space, action_space, (state, read_as), stop_after_iterations,
-                         on_session)
+                         callback)
     config, observation_space, action_space = checked(config, explicit)
     _say(rounding_notice(config))
     if config.run_dir is not None:
         folder = RunFolder(config.run_dir)
         folder.check_holds_no_run()  # before anything is made
-        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, on_session)
+        return _train_in(folder, config, observation_space, action_space, None, stop_after_iterations, callback)
     folder = RunFolder.claim_new(default_run_dir(config))  # made now, so that two runs never share one
     try:
         return _train_in(folder, dataclasses.replace(config, run_dir=str(folder.path)), observation_space,
-                         action_space, None, stop_after_iterations, on_session)
+                         action_space, None, stop_after_iterations, callback)
     except BadRequest:  # refused before the first write (the W&B project, say): the claim is undone
         with contextlib.suppress(OSError):
             folder.path.rmdir()  # only if still empty
@@ -102,7 +101,7 @@ def _summary_of(folder: RunFolder, state: dict) -> Optional[dict]:
 
 
 def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_space, resumed: Optional[tuple],
-              stop_after_iterations: Optional[int], on_session: Optional[Callable]) -> dict:
+              stop_after_iterations: Optional[int], callback: Optional[TrainingCallback]) -> dict:
     """Runs a session in ``folder``; ``resumed`` is ``(checkpoint state, the file's identity when it was read)``
     for a resume (``RunFolder.load_checkpoint_as_read``).
 
@@ -115,17 +114,8 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
     state = None if resumed is None else resumed[0]
     if state is not None:
         provenance.warn_if_elsewhere(folder.path, device, "resuming")
-    session = TrainingSession(config, device, folder, observation_space, action_space)
+    session = TrainingSession.prepared(config, device, folder, observation_space, action_space, state)
     try:
-        first_observation_error = None
-        try:
-            if state is None:
-                session.start()
-            else:
-                session.load_state_dict(state)
-        except NonFiniteData as error:  # the very first observation: nothing can be trained
-            first_observation_error = error
-        session.tracker = Tracker.start(config, folder.path)  # before the session opens its log, which W&B mirrors
         with folder.locked():
             if resumed is None:
                 folder.create(config)
@@ -133,15 +123,7 @@ def _train_in(folder: RunFolder, config: PPOConfig, observation_space, action_sp
                 folder.check_checkpoint_unchanged(resumed[1])
                 folder.write_config(config)  # a resume may extend the budget: config.json stays the one record
             segments = provenance.record_segment(folder.path, 0 if state is None else state["global_step"], device)
-            session.ran_elsewhere = provenance.ran_elsewhere(segments)
-            session.open_log()
-            if first_observation_error is not None:
-                session.status = RunStatus.DIVERGED
-                session.stop_reason = f"training could not start: {first_observation_error}"
-                folder.write_summary(session.summary())
-                raise TrainingStopped(session.stop_reason) from first_observation_error
-            if on_session is not None:
-                on_session(session)
-            return loop.run(session, stop_after_iterations)
+            session.open(provenance.ran_elsewhere(segments))
+            return loop.run(session, stop_after_iterations, callback)
     finally:
         session.close()  # and finishes the W&B run
