@@ -224,7 +224,8 @@ class NumpyOps:
 
 
 class TorchOps(NumpyOps):
-    """A batch: ``(B,)`` tensors per row, ``(B, D)`` states; ``func`` and its Jacobians as the setup has them."""
+    """A batch: ``(B,)`` tensors per row, ``(B, D)`` states; ``func`` and its Jacobians as the setup has them.
+    (It takes ``NumpyOps``' operator-based ops, ``~``, ``/``, ``**`` and ``.any()``, which tensors share.)"""
 
     where = staticmethod(torch.where)
     isfinite = staticmethod(torch.isfinite)
