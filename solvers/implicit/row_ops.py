@@ -103,7 +103,7 @@ class FloatOps:
         return value
 
     @staticmethod
-    def like(mask, value, dtype=None):
+    def like(mask, value):
         return value
 
     @staticmethod
@@ -219,8 +219,8 @@ class NumpyOps:
         return bool(mask.all())
 
     @staticmethod
-    def like(mask, value, dtype=None):
-        return np.full(mask.shape, value, dtype=dtype)
+    def like(mask, value):
+        return np.full(mask.shape, value)
 
 
 class TorchOps(NumpyOps):
@@ -253,8 +253,8 @@ class TorchOps(NumpyOps):
         return torch.clamp(value, min=bound)
 
     @staticmethod
-    def like(mask, value, dtype=None):
-        return torch.full(mask.shape, value, dtype=dtype, device=mask.device)
+    def like(mask, value):
+        return torch.full(mask.shape, value, device=mask.device)
 
     def full(self, value, dtype=torch.float64):
         return torch.full((self.rows,), value, dtype=dtype, device=self.device)
