@@ -24,7 +24,6 @@ from .validation import check_adjoint_tolerance, refuse_dtypes
 from .explicit.adaptive_adjoint import AdjointSolve, adjoint_norm
 from .explicit.adaptive_adjoint import backsolve as adaptive_backsolve
 from .explicit.adaptive_rk import AdaptiveRK
-from .explicit.per_row_rk import solve_per_row
 from .explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from .explicit.step_control import StepControl
 
@@ -108,9 +107,8 @@ def in_house_method(name: str) -> Method:
 
     def solved(func, y0, t, config, keep_outputs):
         check(y0, config)
-        solver = solve_per_row if config.options.get("per_row") else AdaptiveRK.solve
-        return solver(stepper, func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
-                      method=config.method)
+        return stepper.solve(func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
+                             method=config.method, per_row=bool(config.options.get("per_row")))
 
     def integrate(func, y0, t, config):
         if has_fallback and not served_in_house(y0, t, config):

@@ -4,13 +4,13 @@
 
 - ``TorchOps``: a batch, each per-row value a ``(B,)`` tensor and the state ``(B, D)``; every row
   steps with its own ``h``, and ``where`` picks per row.
-- ``FloatOps``: one row on the CPU (the host path), each per-row value a Python float, int or
-  bool and the state a ``(D,)`` NumPy array. A single small row makes each torch op cost
-  microseconds of dispatch for a few flops (radau5 spent 5x its field's time in them); Python
-  floats cost tens of nanoseconds. Its helpers round as torch does, so that the two forms take
-  the same steps: ``nan`` propagates through ``minimum`` and ``clamp``, ``0 ** -x`` is inf, a
-  Python scalar over a tensor is the scalar times the reciprocal, and division by zero gives inf
-  or nan rather than raising (both sides of a ``where`` are computed, as torch computes them).
+- ``FloatOps``: one row on the CPU (the host path), each per-row value a Python float, int or bool
+  and the state a ``(D,)`` NumPy array. A single small row makes each torch op cost microseconds
+  of dispatch for a few flops (radau5 spent 5x its field's time in them).
+
+Their per-row arithmetic (``where``, ``minimum``, ``power``, ...) is ``row_arithmetic``'s, which the
+explicit family's controller is written over too; here they add the states, the problem and the
+outputs.
 
 The Newton monitor (``newton.py``) also runs on ``NumpyOps``: a CPU batch's convergence tests on
 NumPy views of its norms, some twenty ops per iteration that NumPy dispatches at a fraction of
@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import math
 import operator
-from contextlib import nullcontext
 
 import numpy as np
 import torch
 
+from ..row_arithmetic import FloatArithmetic, TensorArithmetic
 from .host_problem import HostProblem
 
 
@@ -40,64 +40,16 @@ def rms(x: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(flat, dim=1) / math.sqrt(flat.shape[1])
 
 
-def nan_min(a: float, b: float) -> float:
-    """``min`` that returns nan when either is nan, as ``torch.minimum`` and ``clamp(max=)`` do."""
-    return math.nan if a != a or b != b else min(a, b)
-
-
-def nan_max(a: float, b: float) -> float:
-    return math.nan if a != a or b != b else max(a, b)
-
-
-def power(base: float, exponent: float) -> float:
-    """``base ** exponent`` as torch computes it for ``base >= 0``: ``0 ** -x`` is inf and an overflow is
-    inf, not an error."""
-    if base == 0 and exponent < 0:
-        return math.inf
-    try:
-        return base ** exponent
-    except OverflowError:
-        return math.inf
-
-
-def divide(numerator: float, denominator: float) -> float:
-    """``numerator / denominator`` as IEEE (and torch) divide: by zero, inf with the numerator's sign, or nan."""
-    if denominator == 0:
-        if numerator == 0 or numerator != numerator:
-            return math.nan
-        return math.copysign(math.inf, numerator) * math.copysign(1.0, denominator)
-    return numerator / denominator
-
-
-def scalar_over(numerator: float, denominator: float) -> float:
-    """``numerator / denominator`` as torch rounds a Python scalar over a tensor: times the reciprocal."""
-    return numerator * divide(1.0, denominator)
-
-
-class FloatOps:
+class FloatOps(FloatArithmetic):
     """One row on the CPU: Python floats, ints and bools per row, ``(D,)`` NumPy arrays for states;
     ``func`` and its Jacobians through ``HostProblem``."""
-
-    rows = 1
 
     def __init__(self, setup):
         self.problem = HostProblem(setup)
         self.batched = setup.batched
         self.dtype = torch.empty(0, dtype=setup.rows.dtype).numpy().dtype
 
-    # -- per-row values --------------------------------------------------------------------------
-    where = staticmethod(lambda condition, a, b: a if condition else b)
-    any = all = staticmethod(bool)
-    not_ = staticmethod(operator.not_)
-    abs = staticmethod(abs)
-    isnan = staticmethod(math.isnan)
-    isfinite = staticmethod(math.isfinite)
-    minimum = clamp_max = staticmethod(nan_min)
-    maximum = clamp_min = staticmethod(nan_max)
-    power = staticmethod(power)
-    divide = staticmethod(divide)
-    scalar_over = staticmethod(scalar_over)
-
+    # -- per-row values (the rest: FloatArithmetic) ----------------------------------------------
     @staticmethod
     def full(value, dtype=None):
         return value
@@ -105,18 +57,6 @@ class FloatOps:
     @staticmethod
     def like(mask, value):
         return value
-
-    @staticmethod
-    def first(mask) -> int:
-        return 0
-
-    @staticmethod
-    def at(value, row):
-        return value
-
-    @staticmethod
-    def count(mask) -> int:
-        return int(mask)
 
     @staticmethod
     def as_float64(value) -> float:
@@ -195,11 +135,6 @@ class FloatOps:
     def counts(self, value) -> torch.Tensor:
         return torch.tensor([value] if self.batched else value)
 
-    @staticmethod
-    def errors_ignored():
-        """nan and inf are found and reported by the loop's tests, as on torch: NumPy must not warn."""
-        return np.errstate(all="ignore")
-
 
 class NumpyOps:
     """``(B,)`` NumPy arrays: what the Newton monitor needs of a CPU batch's rows."""
@@ -223,20 +158,12 @@ class NumpyOps:
         return np.full(mask.shape, value)
 
 
-class TorchOps(NumpyOps):
-    """A batch: ``(B,)`` tensors per row, ``(B, D)`` states; ``func`` and its Jacobians as the setup has them.
-    (It takes ``NumpyOps``' operator-based ops, ``~``, ``/``, ``**`` and ``.any()``, which tensors share.)"""
+class TorchOps(TensorArithmetic):
+    """A batch: ``(B,)`` tensors per row, ``(B, D)`` states; ``func`` and its Jacobians as the setup has them."""
 
-    where = staticmethod(torch.where)
-    isfinite = staticmethod(torch.isfinite)
-    isnan = staticmethod(torch.isnan)
-    minimum = staticmethod(torch.minimum)
-    maximum = staticmethod(torch.maximum)
-    abs = staticmethod(torch.abs)
     magnitude = staticmethod(torch.abs)
     zeros_like = staticmethod(torch.zeros_like)
     error_scale = staticmethod(error_scale)
-    scalar_over = staticmethod(operator.truediv)  # torch's own rounding of a scalar over a tensor
 
     def __init__(self, setup):
         self.field, self.jacobian = setup.field, setup.jacobian
@@ -245,31 +172,11 @@ class TorchOps(NumpyOps):
         self.dtype, self.device = setup.rows.dtype, setup.rows.device
 
     @staticmethod
-    def clamp_max(value, bound):
-        return torch.clamp(value, max=bound)
-
-    @staticmethod
-    def clamp_min(value, bound):
-        return torch.clamp(value, min=bound)
-
-    @staticmethod
     def like(mask, value):
         return torch.full(mask.shape, value, device=mask.device)
 
     def full(self, value, dtype=torch.float64):
         return torch.full((self.rows,), value, dtype=dtype, device=self.device)
-
-    @staticmethod
-    def first(mask) -> int:
-        return int(mask.nonzero()[0])
-
-    @staticmethod
-    def at(value, row):
-        return value[row]
-
-    @staticmethod
-    def count(mask) -> int:
-        return int(mask.sum())
 
     @staticmethod
     def as_float64(value):
@@ -327,7 +234,3 @@ class TorchOps(NumpyOps):
 
     def counts(self, value) -> torch.Tensor:
         return value if self.batched else value[0]
-
-    @staticmethod
-    def errors_ignored():
-        return nullcontext()
