@@ -1,14 +1,15 @@
 """dopri5, bosh3 and tsit5 behind the registry: the in-house adaptive stepper (``explicit/adaptive_rk``), with
 torchdiffeq's options and defaults, and torchdiffeq itself for the requests the stepper does not serve.
 
-Served in-house: a real floating-point state (float32 or float64), times without a gradient, and the
-options ``norm``, ``first_step``, ``min_step``, ``max_step``, ``safety``, ``ifactor``, ``dfactor`` and
-``max_num_steps`` (attempted steps per output interval, default 100000 as for the torchdiffeq methods).
-dopri5 and bosh3 hand the rest to ``torchdiffeq:dopri5`` / ``torchdiffeq:bosh3`` unchanged: ``step_t``,
-``jump_t``, a time ``dtype`` other than float64, a complex state and gradients with respect to ``t``.
-tsit5 has no torchdiffeq counterpart and refuses what it cannot do. ``adjoint="backsolve"`` is the
-in-house adjoint (``explicit/adaptive_adjoint``), with torchdiffeq's default adjoint norm.
-"""
+``explicit/served`` decides what the stepper serves (for ``node_rl.odeint`` too): a real float32 or float64
+state, times without a gradient, number tolerances, and the options ``norm``, ``first_step``, ``min_step``,
+``max_step``, ``safety``, ``ifactor``, ``dfactor``, ``max_num_steps`` (attempted steps per output interval,
+default 100000 as for the torchdiffeq methods) and ``per_row``. dopri5 and bosh3 hand the rest to
+``torchdiffeq:dopri5`` / ``torchdiffeq:bosh3`` unchanged: ``step_t``, ``jump_t``, a time ``dtype`` other than
+float64, tensor tolerances, a complex state and gradients with respect to ``t``. tsit5 has no torchdiffeq
+counterpart and refuses what it cannot do. Half precision is refused by all three (``check``).
+``adjoint="backsolve"`` is the in-house adjoint (``explicit/adaptive_adjoint``), with torchdiffeq's default
+adjoint norm."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from .validation import check_adjoint_tolerance, refuse_dtypes
 from .explicit.adaptive_adjoint import AdjointSolve, adjoint_norm
 from .explicit.adaptive_adjoint import backsolve as adaptive_backsolve
 from .explicit.adaptive_rk import AdaptiveRK
+from .explicit.served import served
 from .explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
 from .explicit.step_control import StepControl
 
@@ -49,17 +51,6 @@ def control_of(config: SolveConfig) -> StepControl:
     settings.setdefault("max_num_steps", DEFAULT_MAX_NUM_STEPS)
     norm = _checked_norm(options["norm"], config.method) if "norm" in options else None
     return StepControl(rtol=float(config.rtol), atol=float(config.atol), norm=norm, **settings)
-
-
-def served_in_house(y0: torch.Tensor, t: torch.Tensor, config: SolveConfig) -> bool:
-    """Whether the in-house stepper serves this request exactly as torchdiffeq's rules say."""
-    if y0.is_complex() or (t.requires_grad and torch.is_grad_enabled()):
-        return False
-    if isinstance(config.rtol, torch.Tensor) or isinstance(config.atol, torch.Tensor):
-        return False
-    options = config.options
-    return not ("step_t" in options or "jump_t" in options
-                or options.get("dtype", torch.float64) != torch.float64)
 
 
 def for_torchdiffeq(config: SolveConfig) -> SolveConfig:
@@ -105,28 +96,32 @@ def in_house_method(name: str) -> Method:
         if not has_fallback:
             refuse_dtypes(config.method, y0, ("complex",), "the in-house stepper has no complex arithmetic")
 
+    def or_torchdiffeq(in_house, torchdiffeq_call):
+        """``in_house`` for a checked call the stepper serves (``explicit/served`` decides), else the counterpart."""
+        def call(func, y0, t, config, *rest):
+            check(y0, config)
+            if has_fallback and not served(y0, t, config.rtol, config.atol, config.options, own_options=("per_row",)):
+                return torchdiffeq_call(fallback(), func, y0, t, for_torchdiffeq(config), *rest)
+            return in_house(func, y0, t, config, *rest)
+        return call
+
     def solved(func, y0, t, config, keep_outputs):
-        check(y0, config)
         return stepper.solve(func, y0, t.tolist(), control_of(config), keep_outputs=keep_outputs,
                              method=config.method, per_row=bool(config.options.get("per_row")))
 
     def integrate(func, y0, t, config):
-        if has_fallback and not served_in_house(y0, t, config):
-            return fallback().integrate(func, y0, t, for_torchdiffeq(config))
         outputs, stats = solved(func, y0, t, config, keep_outputs=True)
         return torch.stack(outputs), stats
 
     def final(func, y0, t, config):
-        if has_fallback and not served_in_house(y0, t, config):
-            ys, stats = fallback().integrate(func, y0, t, for_torchdiffeq(config))
-            return ys[-1], stats
         outputs, stats = solved(func, y0, t, config, keep_outputs=False)
         return outputs[-1], stats
 
+    def final_of_torchdiffeq(method, func, y0, t, config):
+        ys, stats = method.integrate(func, y0, t, config)
+        return ys[-1], stats
+
     def backsolve(func, y0, t, config, params):
-        if has_fallback and not served_in_house(y0, t, config):
-            return fallback().backsolve(func, y0, t, for_torchdiffeq(config), params)
-        check(y0, config)
         if config.options.get("per_row"):
             raise ValueError(f"{config.method}: options['per_row'] works with adjoint=None and adjoint='checkpoint', "
                              "not with 'backsolve' (whose backward pass is one solve of the whole batch)")
@@ -141,4 +136,6 @@ def in_house_method(name: str) -> Method:
         options=_ADAPTIVE_OPTIONS + ("per_row",) if has_fallback else IN_HOUSE_OPTIONS,
         time_gradient_modes=TIME_GRADIENT_MODES["adaptive"] if has_fallback else (),
         description=description, budget=("max_num_steps", DEFAULT_MAX_NUM_STEPS))
-    return Method(info=info, integrate=integrate, final=final, backsolve=backsolve)
+    return Method(info=info, integrate=or_torchdiffeq(integrate, lambda method, *call: method.integrate(*call)),
+                  final=or_torchdiffeq(final, final_of_torchdiffeq),
+                  backsolve=or_torchdiffeq(backsolve, lambda method, *call: method.backsolve(*call)))

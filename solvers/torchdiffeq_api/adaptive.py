@@ -21,7 +21,6 @@ message (``SolverError``'s) as its cause.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
@@ -31,14 +30,13 @@ from ..errors import SolverError
 from ..explicit.adaptive_adjoint import AdjointSolve, adjoint_norm, backsolve
 from ..explicit.adaptive_rk import AdaptiveRK
 from ..explicit.embedded_tableaux import BOSH3, DOPRI5, TSIT5
+from ..explicit.served import served
 from ..explicit.step_control import StepControl
 from .plain_request import as_odeint_returns, flattened, plain_call, split
 
 # torchdiffeq's float32 rounding too: the drop-in takes its steps (explicit/stage_sums).
 STEPPERS = {name: AdaptiveRK(pair, torchdiffeq_rounding=True)
             for name, pair in (("dopri5", DOPRI5), ("bosh3", BOSH3), ("tsit5", TSIT5))}
-_POSITIVE = ("first_step", "max_step", "safety", "ifactor", "dfactor")
-SERVED_OPTIONS = ("norm", "min_step", "max_num_steps", "dtype") + _POSITIVE
 
 
 @dataclass
@@ -55,17 +53,14 @@ class AdaptiveRequest:
 
 
 def plan(func, y0, t, rtol, atol, method, options, event_fn) -> Optional[AdaptiveRequest]:
-    """The request if the in-house stepper serves it, else None (torchdiffeq serves it)."""
+    """The request if the in-house stepper serves it (``explicit/served`` decides, after the drop-in's own
+    conditions: no events, a method it has, a plain call of one dtype), else None (torchdiffeq serves it)."""
     method = "dopri5" if method is None else method  # torchdiffeq's default
-    if event_fn is not None or method not in STEPPERS or not plain_call(func, y0, t, complex_ok=False):
-        return None
-    if len(t) < 2 or not (_number(rtol) and _number(atol) and rtol >= 0 and atol >= 0 and rtol + atol > 0):
-        return None
-    options = dict(options or {})
-    if not _served_options(options):
+    if event_fn is not None or method not in STEPPERS or not plain_call(func, y0, t, complex_ok=False) or len(t) < 2:
         return None
     states = y0 if isinstance(y0, tuple) else (y0,)
-    if len({s.dtype for s in states}) != 1 or states[0].dtype not in (torch.float32, torch.float64):
+    options = dict(options or {})
+    if len({s.dtype for s in states}) != 1 or not served(states[0], t, rtol, atol, options):
         return None
     func, flat_y0, shapes = flattened(func, y0)
     norm = options.pop("norm", None)
@@ -129,28 +124,6 @@ def integrate_adjoint(request: AdaptiveRequest, solve: AdjointSolve, params: tup
     except SolverError as error:
         raise AssertionError(str(error)) from error
     return as_odeint_returns(ys, request.t, request.shapes)
-
-
-def _served_options(options: dict) -> bool:
-    if any(key not in SERVED_OPTIONS for key in options):
-        return False
-    if options.get("dtype", torch.float64) is not torch.float64:
-        return False
-    if "norm" in options and not callable(options["norm"]):
-        return False
-    if any(key in options and not (_number(options[key]) and options[key] > 0) for key in _POSITIVE):
-        return False
-    if "min_step" in options and not (_number(options["min_step"]) and options["min_step"] >= 0):
-        return False
-    steps = options.get("max_num_steps", 1)
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        return False
-    # Values torchdiffeq runs with but that never end or never shrink: left to torchdiffeq as they are.
-    return options.get("safety", 0.9) < 1 and options.get("dfactor", 0.2) < 1 and options.get("ifactor", 10.0) > 1
-
-
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _tuple_norm(norm, shapes):
