@@ -144,7 +144,7 @@ def test_a_python_number_over_a_row_value_rounds_as_torch_rounds_it():
 
 
 def test_the_newton_monitor_answers_alike_for_one_row_and_for_a_batch():
-    from node_rl.solvers.implicit.newton import NewtonMonitor
+    from node_rl.solvers.implicit.newton import NewtonMonitor, OneRowMonitor
     norms = [[1e-2, 1e-4, 1e-7, 1e-9], [1.0, 2.0, 0.1, 0.1], [math.nan, 1.0, 1.0, 1.0], [1e-12, 1.0, 1.0, 1.0],
              [1.0, 1.0, 1.0, 1.0], [1.0, 0.9, 0.81, 0.7]]
     rows = len(norms)
@@ -153,10 +153,18 @@ def test_the_newton_monitor_answers_alike_for_one_row_and_for_a_batch():
                NewtonMonitor(row_ops.NumpyOps, np.zeros(rows, dtype=bool), np.full(rows, math.nan), tol=1e-3,
                              max_iterations=4)]
     singles = [NewtonMonitor(row_ops.FloatOps, False, math.nan, tol=1e-3, max_iterations=4) for _ in norms]
+    # The host path's kernel: the same tests as branches (newton.OneRowMonitor)
+    kernels = [OneRowMonitor(False, tol=1e-3, max_iterations=4) for _ in norms]
     for k in range(4):
         want = [single.observe(k, row[k]) for single, row in zip(singles, norms)]
         assert batches[0].observe(k, torch.tensor([row[k] for row in norms], dtype=F64)).tolist() == want
         assert batches[1].observe(k, np.array([row[k] for row in norms])).tolist() == want
+        assert [kernel.observe(k, row[k]) for kernel, row in zip(kernels, norms)] == want
+        assert [kernel.done for kernel in kernels] == [single.done for single in singles]
+    for kernel, single in zip(kernels, singles):
+        assert (kernel.converged, kernel.iterations, kernel.finite) == (single.converged, single.iterations,
+                                                                         single.finite)
+        assert np.array_equal([kernel.rate, kernel.last_norm], [single.rate, single.last_norm], equal_nan=True)
     for batch in batches:
         assert batch.converged.tolist() == [single.converged for single in singles]
         assert batch.iterations.tolist() == [single.iterations for single in singles]
@@ -166,3 +174,24 @@ def test_the_newton_monitor_answers_alike_for_one_row_and_for_a_batch():
     # floor at once, the fifth stalls (rate 1), the sixth contracts too slowly for the iterations left
     assert [single.converged for single in singles] == [True, False, False, True, False, False]
     assert [single.finite for single in singles] == [True, True, False, True, True, True]
+
+
+def test_the_host_path_s_one_row_monitor_decides_as_the_shared_monitor_on_random_norms():
+    from node_rl.solvers.implicit.newton import NewtonMonitor, OneRowMonitor
+    generator = np.random.default_rng(1)
+    specials = [0.0, math.inf, math.nan, 1e-5, 1.0]
+    for _ in range(500):
+        norms = [float(value) for value in 10.0 ** generator.uniform(-8, 1, 6)]
+        for slot in generator.choice(6, size=generator.integers(0, 3), replace=False):
+            norms[slot] = specials[generator.integers(len(specials))]
+        start_done = bool(generator.random() < 0.1)
+        shared = NewtonMonitor(row_ops.FloatOps, start_done, math.nan, tol=1e-3)
+        kernel = OneRowMonitor(start_done, tol=1e-3)
+        for k, norm in enumerate(norms):
+            assert shared.all_done() == kernel.all_done()
+            if shared.all_done():
+                break
+            assert shared.observe(k, norm) == kernel.observe(k, norm), norms
+        assert (shared.converged, shared.iterations, shared.finite) == (kernel.converged, kernel.iterations,
+                                                                         kernel.finite), norms
+        assert np.array_equal([shared.rate, shared.last_norm], [kernel.rate, kernel.last_norm], equal_nan=True)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..row_arithmetic import divide, power
 from .row_ops import FloatOps, NumpyOps, TorchOps, error_scale, rms  # noqa: F401  (error_scale, rms: the kernels' import)
 
 MAX_ITERATIONS = 6
@@ -128,6 +129,47 @@ class NewtonMonitor:
         return update
 
 
+class OneRowMonitor(NewtonMonitor):
+    """``NewtonMonitor`` for one row on Python floats, its ``observe`` written as branches: the host path's faster
+    kernel behind the same loop. The generic ``observe`` on ``FloatOps`` evaluates every test and ``where`` of the
+    batch form, some twenty ops calls per iteration; this one returns at the first decisive test. Its answers are
+    the generic monitor's (tests/test_stiff_host.py holds them to it); what it saves is in the docstring of
+    ``docs/results/paired_ab.py``'s issue-40 figures (docs/solvers.md, "One loop per family")."""
+
+    def __init__(self, done: bool, tol: float, max_iterations: int = MAX_ITERATIONS):  # NewtonMonitor's, on floats
+        self.ops, self.tol, self.max_iterations, self.done = FloatOps, tol, max_iterations, done
+        self.converged, self.finite, self.iterations = False, True, 0
+        self.rate = self.last_norm = math.nan
+
+    def all_done(self) -> bool:
+        return self.done
+
+    def observe(self, k: int, norm: float) -> bool:
+        if self.done:
+            return False
+        tol = self.tol
+        self.iterations += 1
+        finite = math.isfinite(norm)  # nan or inf anywhere in f shows up in the norm
+        self.finite = self.finite and finite
+        negligible = norm <= NOISE_FLOOR * tol
+        if k == 0:
+            diverging, settled = not finite, negligible
+        else:
+            rate = divide(norm, self.last_norm)
+            remaining = divide(power(rate, self.max_iterations - k), 1 - rate) * norm
+            diverging = not finite or (not negligible and (rate >= 1 or remaining > tol))
+            settled = negligible or divide(rate, 1 - rate) * norm < tol
+        if diverging:
+            self.done = True
+            return False
+        if k > 0:
+            self.rate = rate
+        self.last_norm = norm
+        if settled:
+            self.converged = self.done = True
+        return True
+
+
 def newton_monitor(active: torch.Tensor, tol: float, dtype: torch.dtype, max_iterations: int = MAX_ITERATIONS):
     """A ``NewtonMonitor`` for the torch kernels: it takes ``(B,)`` norm tensors and answers in tensors (``observe``
     in a bool for one row: see ``masked_update``), its tests run where they are cheapest."""
@@ -153,7 +195,7 @@ class _TensorMonitor:
         self.device, self.dtype = active.device, dtype
         if active.shape[0] == 1:
             self.form = ONE_ROW
-            self.monitor = NewtonMonitor(FloatOps, not bool(active[0]), math.nan, tol, max_iterations)
+            self.monitor = OneRowMonitor(not bool(active[0]), tol, max_iterations)
         elif active.device.type == "cpu":
             self.form = CPU_ROWS
             nan_rates = np.full(active.shape[0], math.nan, dtype=torch.empty(0, dtype=dtype).numpy().dtype)

@@ -10,7 +10,7 @@ import numpy as np
 from ..adaptive import AdaptiveImplicitRun, StageSolution
 from ..esdirk_tableaux import predictor_weights
 from ..linear_solve import HostLU
-from ..newton import NewtonMonitor
+from ..newton import OneRowMonitor
 from ..row_ops import FloatOps
 
 error_scale, rms = FloatOps.error_scale, FloatOps.rms
@@ -66,7 +66,7 @@ class HostEsdirkRun(AdaptiveImplicitRun):
 
     def solve_stage(self, time, base, h_gamma, guess, lu, scale):
         """Simplified Newton for ``W = h gamma f(time, base + W)`` with the shared factorization."""
-        monitor = NewtonMonitor(FloatOps, False, math.nan, self.tol, self.max_newton_iterations)
+        monitor = OneRowMonitor(False, self.tol, self.max_newton_iterations)
         w = guess
         for k in range(self.max_newton_iterations):
             if monitor.done:

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..adaptive import AdaptiveImplicitRun, StageSolution
 from ..linear_solve import HostLU
-from ..newton import MAX_ITERATIONS, NewtonMonitor
+from ..newton import MAX_ITERATIONS, OneRowMonitor
 from ..radau_algebra import ALPHA_MINUS_I_BETA, GAMMA, TRANSFORM, lagrange_coefficients
 from ..row_ops import FloatOps
 from ..tableaux import RADAU_ERROR_WEIGHTS
@@ -53,7 +53,7 @@ class HostRadauRun(AdaptiveImplicitRun):
         times = self.problem.stage_times([self.t + offset * h for offset in self.stage_offsets])
         z = self.extrapolate(h)
         w = self.inverse_transform @ z
-        monitor = NewtonMonitor(FloatOps, singular, math.nan, self.tol)
+        monitor = OneRowMonitor(singular, self.tol)
         norm_divisor = math.sqrt(3 * self.dim)
         for k in range(MAX_ITERATIONS):
             if monitor.done:
