@@ -24,6 +24,7 @@ the paired ratios (after / before).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import subprocess
@@ -31,6 +32,7 @@ import sys
 import time
 
 METHODS = ("radau5", "radau5 + jac", "kvaerno5", "kvaerno3")
+MIN_SAMPLE = 0.3  # seconds of solves per timed sample
 EXPLICIT = ("(a) spiral, odeint float32 fwd+bwd", "(a) spiral, solve dopri5 backsolve fwd+bwd",
             "(b) odeint dopri5, MLP 64x16", "(c) odeint_adjoint dopri5, MLP 64x16 fwd+bwd",
             "(d) per-row dopri5, 256 rows", "(d) shared-step dopri5, 256 rows", "tsit5 float64, 1x2 tanh")
@@ -139,14 +141,22 @@ SUITES = {"stiff": stiff_cases, "explicit": explicit_cases}
 
 
 def serve(suite: str) -> None:
-    """The worker: reads case names, answers ``seconds count count ...``."""
+    """The worker: reads ``case <tab> repeats`` lines, answers ``seconds count count ...`` (seconds summed over the
+    repeats). Both workers run on the same core: on a virtual machine one core can be slower than the other for
+    minutes, which alternation does not cancel when each worker keeps to its own core."""
     import torch
     torch.set_num_threads(1)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     cases = SUITES[suite]()
     print("ready", flush=True)
     for line in sys.stdin:
-        seconds, counts = cases[line.strip()]()
-        print(seconds, *counts, flush=True)
+        name, repeats = line.rstrip("\n").split("\t")
+        total = 0.0
+        for _ in range(int(repeats)):
+            seconds, counts = cases[name]()
+            total += seconds
+        print(total, *counts, flush=True)
 
 
 class Worker:
@@ -158,8 +168,8 @@ class Worker:
         if self.process.stdout.readline().strip() != "ready":
             raise SystemExit(f"the worker for {checkout} did not start")
 
-    def solve(self, case: str) -> tuple[float, tuple]:
-        self.process.stdin.write(case + "\n")
+    def solve(self, case: str, repeats: int = 1) -> tuple[float, tuple]:
+        self.process.stdin.write(f"{case}\t{repeats}\n")
         self.process.stdin.flush()
         seconds, *counts = self.process.stdout.readline().split()
         return float(seconds), tuple(counts)
@@ -182,10 +192,13 @@ def main(argv=None) -> int:
     status = 0
     for case in [case for case in cases if args.only is None or args.only in case]:
         before.solve(case), after.solve(case)  # warm: the first solve of each pays for imports and caches
+        # Each timed sample is at least MIN_SAMPLE seconds of solves, so that the timer's and the machine's jitter
+        # is small beside it.
+        repeats = max(1, math.ceil(MIN_SAMPLE / max(before.solve(case)[0], 1e-6)))
         seconds = {before: [], after: []}
         for round_ in range(args.rounds):
             order = (before, after) if round_ % 2 == 0 else (after, before)
-            answers = {worker: worker.solve(case) for worker in order}
+            answers = {worker: worker.solve(case, repeats) for worker in order}
             if answers[before][1] != answers[after][1]:
                 print(f"{case}: the counts differ: before {answers[before][1]}, after {answers[after][1]}")
                 status = 1
@@ -194,8 +207,8 @@ def main(argv=None) -> int:
                 seconds[worker].append(elapsed)
         else:
             ratios = [a / b for a, b in zip(seconds[after], seconds[before])]
-            print(f"{case:47s} counts {' '.join(answers[before][1])} (the same) | median s before "
-                  f"{statistics.median(seconds[before]):.4f}, after {statistics.median(seconds[after]):.4f} | "
+            print(f"{case:47s} counts {' '.join(answers[before][1])} (the same) | {repeats} per sample, median s "
+                  f"before {statistics.median(seconds[before]):.4f}, after {statistics.median(seconds[after]):.4f} | "
                   f"after / before, median of {args.rounds} pairs {statistics.median(ratios):.3f} "
                   f"(from {min(ratios):.3f} to {max(ratios):.3f})", flush=True)
     return status
