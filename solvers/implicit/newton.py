@@ -131,10 +131,10 @@ class NewtonMonitor:
 
 class OneRowMonitor(NewtonMonitor):
     """``NewtonMonitor`` for one row on Python floats, its ``observe`` written as branches: the host path's faster
-    kernel behind the same loop. The generic ``observe`` on ``FloatOps`` evaluates every test and ``where`` of the
-    batch form, some twenty ops calls per iteration; this one returns at the first decisive test. Its answers are
-    the generic monitor's (tests/test_stiff_host.py holds them to it); what it saves is in the docstring of
-    ``docs/results/paired_ab.py``'s issue-40 figures (docs/solvers.md, "One loop per family")."""
+    kernel behind the same loop (issue 40's rule: a path that the shared form slows keeps its kernel). The shared
+    ``observe`` on ``FloatOps`` evaluates every test and ``where`` of the batch form, some twenty ops calls per
+    iteration; this one stops at the first decisive test: 1.8 against 3.0 us for a three-iteration solve, measured
+    in-process. Its answers are the shared monitor's (tests/test_stiff_host.py holds them to it on random norms)."""
 
     def __init__(self, done: bool, tol: float, max_iterations: int = MAX_ITERATIONS):  # NewtonMonitor's, on floats
         self.ops, self.tol, self.max_iterations, self.done = FloatOps, tol, max_iterations, done
