@@ -8,7 +8,8 @@ A loop or a controller written once over ``ops`` runs on either:
   steps: ``nan`` propagates through ``minimum`` and ``clamp``, ``0 ** -x`` is inf, a Python scalar
   over a tensor is the scalar times the reciprocal, and division by zero gives inf or nan rather
   than raising (both sides of a ``where`` are computed, as torch computes them).
-- ``TensorArithmetic``: ``(B,)`` tensors, every row with its own values; ``where`` picks per row.
+- ``TensorArithmetic``: ``(B,)`` tensors, every row with its own values; ``where`` picks per row
+  (its operators and reductions are ``ArrayArithmetic``'s, which NumPy arrays share).
 
 Each family extends them with what its loop needs besides (``implicit/row_ops``,
 ``explicit/step_control``).
@@ -98,17 +99,11 @@ class FloatArithmetic:
         return np.errstate(all="ignore")
 
 
-class TensorArithmetic:
-    """A batch: ``(B,)`` tensors per row."""
+class ArrayArithmetic:
+    """``(B,)`` arrays, torch's or NumPy's: the operators and reductions both have."""
 
-    where = staticmethod(torch.where)
-    isfinite = staticmethod(torch.isfinite)
-    isnan = staticmethod(torch.isnan)
     not_ = staticmethod(operator.invert)
-    minimum = staticmethod(torch.minimum)
-    maximum = staticmethod(torch.maximum)
-    abs = staticmethod(torch.abs)
-    divide = scalar_over = staticmethod(operator.truediv)  # torch's own rounding of a scalar over a tensor
+    divide = staticmethod(operator.truediv)
     power = staticmethod(operator.pow)
 
     @staticmethod
@@ -118,6 +113,18 @@ class TensorArithmetic:
     @staticmethod
     def all(mask) -> bool:
         return bool(mask.all())
+
+
+class TensorArithmetic(ArrayArithmetic):
+    """A batch: ``(B,)`` tensors per row."""
+
+    where = staticmethod(torch.where)
+    isfinite = staticmethod(torch.isfinite)
+    isnan = staticmethod(torch.isnan)
+    minimum = staticmethod(torch.minimum)
+    maximum = staticmethod(torch.maximum)
+    abs = staticmethod(torch.abs)
+    scalar_over = staticmethod(operator.truediv)  # torch's own rounding of a scalar over a tensor
 
     @staticmethod
     def clamp_max(value, bound):

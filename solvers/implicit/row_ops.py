@@ -20,12 +20,11 @@ torch's cost.
 from __future__ import annotations
 
 import math
-import operator
 
 import numpy as np
 import torch
 
-from ..row_arithmetic import FloatArithmetic, TensorArithmetic
+from ..row_arithmetic import ArrayArithmetic, FloatArithmetic, TensorArithmetic
 from .host_problem import HostProblem
 
 
@@ -136,22 +135,11 @@ class FloatOps(FloatArithmetic):
         return torch.tensor([value] if self.batched else value)
 
 
-class NumpyOps:
+class NumpyOps(ArrayArithmetic):
     """``(B,)`` NumPy arrays: what the Newton monitor needs of a CPU batch's rows."""
 
     where = staticmethod(np.where)
     isfinite = staticmethod(np.isfinite)
-    not_ = staticmethod(operator.invert)
-    divide = staticmethod(operator.truediv)
-    power = staticmethod(operator.pow)
-
-    @staticmethod
-    def any(mask) -> bool:
-        return bool(mask.any())
-
-    @staticmethod
-    def all(mask) -> bool:
-        return bool(mask.all())
 
     @staticmethod
     def like(mask, value):
