@@ -9,8 +9,6 @@ gives a trained run's policy for your own control loop.
 
 from .lazy_names import lazy_names
 
-__version__ = "0.1.0"
-
 # Each public name, and the module it comes from. Loaded on first use (PEP 562): torch, the solvers and
 # the RL side take seconds to import, and a command's --help (python -m node_rl.ppo --help) needs none of
 # them; the core still imports nothing from the RL side until Policy or load_policy is asked for.
@@ -27,4 +25,20 @@ __all__ = ["LatentODEBlock", "Policy", "SolverError", "load_policy", "odeint", "
 
 
 # ``import node_rl; node_rl.solvers.available()`` worked when the solvers loaded eagerly.
-__getattr__, __dir__ = lazy_names(__name__, _PUBLIC, globals(), modules=("solvers",))
+_public_name, __dir__ = lazy_names(__name__, _PUBLIC, globals(), modules=("solvers",))
+
+
+def __getattr__(name):
+    if name == "__version__":
+        return _version()
+    return _public_name(name)
+
+
+def _version() -> str:
+    """The installed distribution's version: written once, in pyproject.toml. Read when first asked for, since
+    importlib.metadata costs an import that ``from node_rl import odeint`` does not need."""
+    import importlib.metadata
+    try:
+        return importlib.metadata.version("node-rl")
+    except importlib.metadata.PackageNotFoundError:  # a checkout on sys.path that was never installed
+        return "0+unknown"

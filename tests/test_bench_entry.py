@@ -1,10 +1,8 @@
-"""``python -m node_rl.bench``: one entry point that lists every benchmark and runs one by name; the old
-commands of the last release still run theirs, with a one-line notice."""
+"""``python -m node_rl.bench``: one entry point that lists every benchmark and runs one by name."""
 
 import subprocess
 import sys
 
-import pytest
 
 from node_rl.bench.__main__ import BENCHES, main
 
@@ -33,13 +31,3 @@ def test_a_bench_runs_by_name_with_its_own_options_under_the_new_command():
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith("usage: python -m node_rl.bench stiff"), result.stdout
     assert "--no-latent" in result.stdout
-
-
-@pytest.mark.parametrize("old, new", [("node_rl.solvers.bench", "solvers"), ("node_rl.solvers.stiff_bench", "stiff"),
-                                      ("node_rl.ppo_bench", "ppo"), ("node_rl.compare_bench", "compare")])
-def test_the_old_commands_run_the_new_ones_with_a_one_line_notice(old, new):
-    result = run(old, "--help")
-    assert result.returncode == 0, result.stderr
-    assert result.stderr == (f"note: python -m {old} is now python -m node_rl.bench {new}; the old command goes in "
-                             "the next release\n"), result.stderr
-    assert result.stdout.startswith(f"usage: python -m node_rl.bench {new}"), result.stdout
