@@ -25,13 +25,17 @@ __all__ = ["LatentODEBlock", "Policy", "SolverError", "load_policy", "odeint", "
 
 
 # ``import node_rl; node_rl.solvers.available()`` worked when the solvers loaded eagerly.
-_public_name, __dir__ = lazy_names(__name__, _PUBLIC, globals(), modules=("solvers",))
+_public_name, _public_dir = lazy_names(__name__, _PUBLIC, globals(), modules=("solvers",))
 
 
 def __getattr__(name):
     if name == "__version__":
         return _version()
     return _public_name(name)
+
+
+def __dir__():
+    return sorted({*_public_dir(), "__version__"})
 
 
 def _version() -> str:

@@ -4,6 +4,7 @@
     ln -s ../solvers /tmp/base/node_rl/solvers && ln -s ../adapters /tmp/base/node_rl/adapters
     python docs/results/paired_ab.py /tmp/base .                    # the stiff bench's single problems
     python docs/results/paired_ab.py /tmp/base . --suite explicit   # the solver bench's adaptive explicit cases
+    python docs/results/paired_ab.py /tmp/base . --suite batched    # the stiff bench's batch and latent block
     # run it alone: no training or tests beside it
 
 The stiff suite solves each problem of ``node_rl.bench stiff`` with radau5 (with and without its
@@ -137,7 +138,54 @@ def explicit_cases() -> dict:
     return {name: timed(run) for name, run in zip(EXPLICIT, runs)}
 
 
-SUITES = {"stiff": stiff_cases, "explicit": explicit_cases}
+def batched_cases() -> dict:
+    """``name -> call``: the stiff bench's batched cases (the batch of 256 scaled Van der Pol problems, mu from 100 to
+    1000) and its stiff latent block, forward and backward."""
+    import numpy as np
+    import torch
+    import node_rl
+    from node_rl.bench import stiff, stiff_latent
+
+    make_field, _, end, atol = stiff.BATCHES["scaled"]
+    field = make_field(torch.tensor(np.linspace(100.0, 1000.0, 256), dtype=torch.float64))
+    y0 = torch.tensor([[2.0, 0.0]] * 256, dtype=torch.float64)
+    t = torch.tensor([0.0, end], dtype=torch.float64)
+    torch.manual_seed(1)
+    x = torch.randn(stiff_latent.BATCH, stiff_latent.IN_FEATURES)
+
+    def batch(method):
+        def call():
+            start = time.perf_counter()
+            with torch.no_grad():
+                _, stats = node_rl.solve(field, y0, t, method, rtol=stiff.RTOL, atol=atol, return_stats=True)
+            seconds = time.perf_counter() - start
+            return seconds, tuple(int(n.sum()) for n in (stats.steps, stats.rejected, stats.nfe))
+        return call
+
+    def latent(method):
+        block = stiff_latent.stiff_block(method)
+
+        def call():
+            start = time.perf_counter()
+            block(x).square().mean().backward()
+            seconds = time.perf_counter() - start
+            block.zero_grad(set_to_none=True)
+            stats = block.last_stats
+            return seconds, tuple(f"{float(torch.as_tensor(n).float().mean()):.1f}" for n in (stats.steps, stats.nfe))
+        return call
+
+    return {"radau5, batch of 256 scaled Van der Pol": batch("radau5"),
+            "kvaerno5, batch of 256 scaled Van der Pol": batch("kvaerno5"),
+            "radau5, stiff latent block fwd+bwd": latent("radau5"),
+            "kvaerno5, stiff latent block fwd+bwd": latent("kvaerno5")}
+
+
+SUITES = {"stiff": stiff_cases, "explicit": explicit_cases, "batched": batched_cases}
+
+
+def batched_cases_names() -> tuple:
+    return ("radau5, batch of 256 scaled Van der Pol", "kvaerno5, batch of 256 scaled Van der Pol",
+            "radau5, stiff latent block fwd+bwd", "kvaerno5, stiff latent block fwd+bwd")
 
 
 def serve(suite: str) -> None:
@@ -188,7 +236,7 @@ def main(argv=None) -> int:
         from node_rl.bench.stiff_problems import problems
         cases = [f"{problem.name} | {method}" for problem in problems() for method in METHODS]
     else:
-        cases = list(EXPLICIT)
+        cases = list(EXPLICIT) if args.suite == "explicit" else list(batched_cases_names())
     status = 0
     for case in [case for case in cases if args.only is None or args.only in case]:
         before.solve(case), after.solve(case)  # warm: the first solve of each pays for imports and caches
