@@ -37,6 +37,8 @@ MIN_SAMPLE = 0.3  # seconds of solves per timed sample
 EXPLICIT = ("(a) spiral, odeint float32 fwd+bwd", "(a) spiral, solve dopri5 backsolve fwd+bwd",
             "(b) odeint dopri5, MLP 64x16", "(c) odeint_adjoint dopri5, MLP 64x16 fwd+bwd",
             "(d) per-row dopri5, 256 rows", "(d) shared-step dopri5, 256 rows", "tsit5 float64, 1x2 tanh")
+BATCHED = ("radau5, batch of 256 scaled Van der Pol", "kvaerno5, batch of 256 scaled Van der Pol",
+           "radau5, stiff latent block fwd+bwd", "kvaerno5, stiff latent block fwd+bwd")
 
 
 def stiff_cases() -> dict:
@@ -174,18 +176,10 @@ def batched_cases() -> dict:
             return seconds, tuple(f"{float(torch.as_tensor(n).float().mean()):.1f}" for n in (stats.steps, stats.nfe))
         return call
 
-    return {"radau5, batch of 256 scaled Van der Pol": batch("radau5"),
-            "kvaerno5, batch of 256 scaled Van der Pol": batch("kvaerno5"),
-            "radau5, stiff latent block fwd+bwd": latent("radau5"),
-            "kvaerno5, stiff latent block fwd+bwd": latent("kvaerno5")}
+    return dict(zip(BATCHED, (batch("radau5"), batch("kvaerno5"), latent("radau5"), latent("kvaerno5"))))
 
 
 SUITES = {"stiff": stiff_cases, "explicit": explicit_cases, "batched": batched_cases}
-
-
-def batched_cases_names() -> tuple:
-    return ("radau5, batch of 256 scaled Van der Pol", "kvaerno5, batch of 256 scaled Van der Pol",
-            "radau5, stiff latent block fwd+bwd", "kvaerno5, stiff latent block fwd+bwd")
 
 
 def serve(suite: str) -> None:
@@ -236,7 +230,7 @@ def main(argv=None) -> int:
         from node_rl.bench.stiff_problems import problems
         cases = [f"{problem.name} | {method}" for problem in problems() for method in METHODS]
     else:
-        cases = list(EXPLICIT) if args.suite == "explicit" else list(batched_cases_names())
+        cases = list(EXPLICIT) if args.suite == "explicit" else list(BATCHED)
     status = 0
     for case in [case for case in cases if args.only is None or args.only in case]:
         before.solve(case), after.solve(case)  # warm: the first solve of each pays for imports and caches

@@ -45,9 +45,8 @@ import numpy as np
 import torch
 
 from ..row_arithmetic import FloatArithmetic, TensorArithmetic, power
+from .stage_sums import in_dtype
 
-# The host scalar of each state dtype the adaptive pairs take (float16 and bfloat16 are refused for them).
-_HOST_SCALARS = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 class HostScalars(FloatArithmetic):
@@ -76,7 +75,7 @@ class HostScalars(FloatArithmetic):
         """``norm(tensor)`` as a NumPy scalar of the dtype torch gives it (the user's norm may promote)."""
         value = control.norm(tensor) if control.norm is not None else _rms(tensor)
         if isinstance(value, torch.Tensor):
-            return _HOST_SCALARS.get(value.dtype, np.float64)(value.item())
+            return in_dtype(value.dtype, value.item())
         return np.float64(value)
 
     @staticmethod
