@@ -110,10 +110,18 @@ class ActorCritic(nn.Module):
         """Builds the networks for these spaces.
 
         Args:
+            observation_space: the environment's observation space (``SUPPORTED_OBSERVATIONS``).
+            action_space: the environment's action space (``SUPPORTED_ACTIONS``).
             torso: ``"mlp"`` (PPO baseline) or ``"node"`` (LatentODEBlock torso).
             hidden: width of the MLP layers, and the number of features the ODE block decodes to.
-            latent_dim, ode_hidden, method, steps, t1, adjoint, rtol, atol: the ``LatentODEBlock``'s
-                settings (``node`` torso only).
+            latent_dim: the ``LatentODEBlock``'s ``latent_dim`` (``node`` torso only, as are the seven below).
+            ode_hidden: the block's ``hidden``, the width of its vector field.
+            method: the block's solver.
+            steps: the block's fixed-step count.
+            t1: the block's integration time.
+            adjoint: the block's adjoint mode.
+            rtol: the block's relative tolerance (adaptive methods).
+            atol: the block's absolute tolerance (adaptive methods).
             shared: one block for actor and critic (the paper's Fig. 3) or one each.
             reconstruction: give the block(s) a reconstruction head for an autoencoder loss.
         """

@@ -7,7 +7,18 @@ layer the RL side (``node_rl.adapters``) builds its policies from; ``node_rl.loa
 gives a trained run's policy for your own control loop.
 """
 
+from typing import TYPE_CHECKING
+
 from .lazy_names import lazy_names
+
+if TYPE_CHECKING:  # what type checkers and the API reference read of the lazy names below: neither runs __getattr__
+    from .latent import LatentODEBlock
+    from .policy import Policy, load_policy
+    from .solvers import SolverError
+    from .solvers.solve import solve
+    from .solvers.torchdiffeq_api.odeint import odeint, odeint_adjoint, odeint_event
+
+    __version__: str
 
 # Each public name, and the module it comes from. Loaded on first use (PEP 562): torch, the solvers and
 # the RL side take seconds to import, and a command's --help (python -m node_rl.ppo --help) needs none of

@@ -17,12 +17,12 @@ the layers. Nothing here imports the RL side of node_rl (an import-linter contra
 from .builtin_methods import register_builtin_methods
 from .custom import register
 from .errors import SolverError
-from .events import Event, EventRecord
+from .events import Event
 from .explicit import tableaux
 from .explicit.tableaux import ButcherTableau
 from .registry import MethodInfo, SolveConfig, available, info, unregister
 from .solve import solve
-from .stats import SolveStats
+from .stats import EventRecord, SolveStats
 
 # The in-house explicit methods now; torchdiffeq's, torchode's, scipy's and the implicit ones when first asked
 # for (builtin_methods says why).

@@ -36,6 +36,7 @@ from .explicit.runge_kutta import budgeted_steps
 from .fields_with_autograd import first_evaluation
 from .registry import Method, SolveConfig
 from .run import run_checked
+from .stats import EventRecord
 from .torchdiffeq_api.grid import step_size_grid
 
 # Options measured in units of t, meaningless on the bracket's [0, 1]; and the user
@@ -68,28 +69,6 @@ class Event:
     terminal: bool = True
     scan: int = 128
     tol: Optional[float] = None
-
-
-@dataclass(frozen=True)
-class EventRecord:
-    """What ``stats.event`` reports. Per-row tensors of shape ``(B,)`` (``(1,)`` for an unbatched state).
-
-    Attributes:
-        times: each row's first event time (with gradients), nan where none fired.
-        fired: whether the row had an event in ``[t[0], t[-1]]``.
-        states: the state at the event (with gradients); the last state where none fired.
-        crossings: how many scan intervals had a crossing (for non-terminal events, all of them).
-        bracket: the width of the final bracket around each event time (0 where none fired,
-            or where ``g`` came out exactly zero).
-        nfe: evaluations of ``func`` spent locating the events.
-    """
-
-    times: torch.Tensor
-    fired: torch.Tensor
-    states: torch.Tensor
-    crossings: torch.Tensor
-    bracket: torch.Tensor
-    nfe: object
 
 
 def as_event(event) -> Event:

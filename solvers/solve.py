@@ -2,22 +2,53 @@
 
 from __future__ import annotations
 
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Literal, Mapping, Optional, Sequence, Union, overload
 
 import torch
 
 from . import registry
-from .events import as_event, check_event_request, solve_with_event
+from .events import Event, as_event, check_event_request, solve_with_event
 from .registry import SolveConfig
 from .run import run_checked
+from .stats import SolveStats
 from .validation import (as_time_tensor, check_adjoint, check_func, check_options, check_step_controls,
                          check_time_gradient, check_times, check_tolerances, check_y0)
 
 
+# What a user's type checker reads of ``solve``: the result's shape depends on ``return_stats``, so each value of
+# it has an overload of its own (the body is the last definition).
+VectorField = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+EventFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+TimeGrid = Union[torch.Tensor, Sequence[float]]
+
+
+@overload
+def solve(func: VectorField, y0: torch.Tensor, t: TimeGrid, method: str = ..., *, rtol: float = ..., atol: float = ...,
+          step_size: Optional[float] = ..., adjoint: Optional[str] = ...,
+          adjoint_params: Optional[Iterable[torch.Tensor]] = ..., options: Optional[Mapping[str, object]] = ...,
+          return_stats: Literal[False] = ..., event: Union[EventFunction, Event, None] = ...) -> torch.Tensor: ...
+
+
+@overload
+def solve(func: VectorField, y0: torch.Tensor, t: TimeGrid, method: str = ..., *, rtol: float = ..., atol: float = ...,
+          step_size: Optional[float] = ..., adjoint: Optional[str] = ...,
+          adjoint_params: Optional[Iterable[torch.Tensor]] = ..., options: Optional[Mapping[str, object]] = ...,
+          return_stats: Literal[True], event: Union[EventFunction, Event, None] = ...
+          ) -> tuple[torch.Tensor, SolveStats]: ...
+
+
+@overload
+def solve(func: VectorField, y0: torch.Tensor, t: TimeGrid, method: str = ..., *, rtol: float = ..., atol: float = ...,
+          step_size: Optional[float] = ..., adjoint: Optional[str] = ...,
+          adjoint_params: Optional[Iterable[torch.Tensor]] = ..., options: Optional[Mapping[str, object]] = ...,
+          return_stats: bool, event: Union[EventFunction, Event, None] = ...
+          ) -> Union[torch.Tensor, tuple[torch.Tensor, SolveStats]]: ...
+
+
 def solve(
-    func: Callable,
+    func: VectorField,
     y0: torch.Tensor,
-    t,
+    t: TimeGrid,
     method: str = "dopri5",
     *,
     rtol: float = 1e-7,
@@ -25,10 +56,10 @@ def solve(
     step_size: Optional[float] = None,
     adjoint: Optional[str] = None,
     adjoint_params: Optional[Iterable[torch.Tensor]] = None,
-    options: Optional[dict] = None,
+    options: Optional[Mapping[str, object]] = None,
     return_stats: bool = False,
-    event=None,
-):
+    event: Union[EventFunction, Event, None] = None,
+) -> Union[torch.Tensor, tuple[torch.Tensor, SolveStats]]:
     """Integrates ``dy/dt = func(t, y)`` from ``y(t[0]) = y0`` and returns ``y`` at every time in ``t``.
 
     Args:
@@ -38,8 +69,9 @@ def solve(
         t: 1-D tensor (or list) of strictly increasing or strictly decreasing times,
             same dtype and device as ``y0``.
         method: a name from ``node_rl.solvers.available()``.
-        rtol, atol: error tolerances of adaptive methods (and the Newton tolerance of
+        rtol: relative error tolerance of adaptive methods (and the Newton tolerance of
             the fixed-step implicit ones).
+        atol: absolute error tolerance, as ``rtol``.
         step_size: largest step of a fixed-step method (each output interval is cut
             into equal steps no longer than this).
         adjoint: ``None`` backpropagates through the solver; ``"backsolve"`` solves the

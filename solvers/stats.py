@@ -3,11 +3,33 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Any, Union
+from typing import Optional, Union
 
 import torch
 
 Count = Union[int, torch.Tensor, None]
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    """What ``stats.event`` reports. Per-row tensors of shape ``(B,)`` (``(1,)`` for an unbatched state).
+
+    Attributes:
+        times: each row's first event time (with gradients), nan where none fired.
+        fired: whether the row had an event in ``[t[0], t[-1]]``.
+        states: the state at the event (with gradients); the last state where none fired.
+        crossings: how many scan intervals had a crossing (for non-terminal events, all of them).
+        bracket: the width of the final bracket around each event time (0 where none fired,
+            or where ``g`` came out exactly zero).
+        nfe: evaluations of ``func`` spent locating the events.
+    """
+
+    times: torch.Tensor
+    fired: torch.Tensor
+    states: torch.Tensor
+    crossings: torch.Tensor
+    bracket: torch.Tensor
+    nfe: object
 
 
 @dataclass(frozen=True)
@@ -22,14 +44,14 @@ class SolveStats:
         nfe: evaluations of the vector field.
         steps: accepted steps.
         rejected: steps tried and rejected by the error control (0 for fixed-step).
-        event: with ``solve(..., event=...)``, an ``events.EventRecord`` (event times,
+        event: with ``solve(..., event=...)``, an ``EventRecord`` (event times,
             which rows fired, event states); None otherwise. Not one of the counts.
     """
 
     nfe: Count = 0
     steps: Count = 0
     rejected: Count = 0
-    event: Any = field(default=None, compare=False, repr=False)
+    event: Optional[EventRecord] = field(default=None, compare=False, repr=False)
 
     def __getitem__(self, key: str) -> Count:
         # Also readable as a mapping, for code that logs stats generically.

@@ -34,13 +34,16 @@ class LatentODEBlock(nn.Module):
     """Maps ``(B, in_features)`` to ``(B, out_features)`` through a neural ODE in a latent space.
 
     Args:
-        in_features, out_features: sizes of the input and output rows.
+        in_features: size of the input rows.
+        out_features: size of the output rows.
         latent_dim: size of the latent state ``h`` the ODE evolves.
         hidden: width of the vector field's hidden layer.
         method: any name from ``node_rl.solvers.available()``.
         t1: integration time (from 0).
         steps: steps of a fixed-step method over ``[0, t1]`` (default 4); not used by
             adaptive methods, which take ``rtol``/``atol``.
+        rtol: relative tolerance of an adaptive method.
+        atol: absolute tolerance of an adaptive method.
         adjoint: ``None``, ``"backsolve"`` or ``"checkpoint"`` (see ``node_rl.solve``).
         options: further method options, passed to ``node_rl.solve``.
         reconstruction: add a head mapping ``h(t1)`` back to the input, for an

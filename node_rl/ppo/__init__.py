@@ -8,9 +8,16 @@
     >>> summary = train(resumed_config("runs/cp", {"total_timesteps": 100_000}))   # continue it
 """
 
+from typing import TYPE_CHECKING
+
 from ..lazy_names import lazy_names
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
 from .outcomes import BadRequest, TrainingStopped
+
+if TYPE_CHECKING:  # what type checkers and the API reference read of the lazy names below
+    from .checks import resumed_config
+    from .session import TrainingCallback
+    from .trainer import train
 
 __all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingCallback", "TrainingStopped",
            "resumed_config", "train"]
