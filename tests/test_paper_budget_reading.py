@@ -61,3 +61,16 @@ def test_milestones_plots_and_the_papers_row(reading_module, tmp_path):
     for name in ("Humanoid-v5-seed1-return.png", "Humanoid-v5-seed1-ep_len.png"):
         assert (out / name).read_bytes().startswith(b"\x89PNG")
         assert f"plots/{name}" in text
+
+
+@pytest.mark.parametrize("node_run", ["not started", "no chunk yet"])
+def test_a_model_without_a_record_is_named_and_nothing_is_drawn(reading_module, tmp_path, node_run):
+    grid, out = tmp_path / "grid", tmp_path / "plots"
+    _run(grid, "ppo", 5_000_000, "interrupted", chunk_at=2_000_000)
+    if node_run == "no chunk yet":  # started this session: a summary, but its episodes are only in its events
+        folder = grid / "Humanoid-v5" / "node-rk4" / "seed-1"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"status": "interrupted", "total_timesteps": 307_200}))
+    with pytest.raises(reading_module.NothingToRead, match=r"no committed episode record for node-rk4 \("):
+        reading_module.reading("Humanoid-v5", 1, grid, out)
+    assert not out.exists()

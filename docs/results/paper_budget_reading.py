@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from node_rl.compare.curves import rolling_mean
-from node_rl.compare.curve_chunks import recorded
+from node_rl.compare.curve_chunks import recorded, recorded_until
 from node_rl.ppo.run_files import read_json_object, write_figure
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,6 +39,10 @@ PAPER = {
                        "node-rk4": (15_007_744, 5812.5371, 1000, 3.563)},
 }
 LENGTH_FIGURE = {"Humanoid-v5": "Figure 10", "HalfCheetah-v5": "Figure 9"}
+
+
+class NothingToRead(Exception):
+    """A run of the reading has not started, or has no record chunk yet."""
 
 
 def episodes(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -80,6 +84,12 @@ def _cell(value, digits: int) -> str:
 
 def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
     folders = {model: grid / env_id / model / f"seed-{seed}" for model in MODELS}
+    not_recorded = [f"{model} ({folder})" for model, folder in folders.items()
+                    if not (folder / "summary.json").is_file() or recorded_until(folder) < 0]
+    if not_recorded:
+        raise NothingToRead(f"{env_id} seed {seed} has no committed episode record for {' or '.join(not_recorded)}: "
+                            "a reading sets both models side by side, so it waits until both have trained and "
+                            "`bash docs/results/paper_budget.sh record` has written their chunks")
     runs = {model: episodes(folder) for model, folder in folders.items()}
     # What the record holds, not what the run has trained since (a run training now is ahead of its commit).
     finished = {model: read_json_object(folder / "summary.json")["status"] == "finished"
@@ -119,7 +129,11 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "paper-budget",
                         help="where the plots go [default: docs/results/paper-budget]")
     args = parser.parse_args(argv)
-    sys.stdout.write(reading(args.env_id, args.seed, args.grid, args.out))
+    try:
+        sys.stdout.write(reading(args.env_id, args.seed, args.grid, args.out))
+    except NothingToRead as error:
+        sys.stderr.write(f"{parser.prog}: {error}\n")
+        return 2
     return 0
 
 
