@@ -37,10 +37,12 @@ nav:
   - API reference: api.md
   - Changelog: changelog.md
 
-# docs/ also holds the scripts that made the results; the site publishes their outputs, not the scripts.
+# docs/ also holds the scripts that made the results; the site publishes their outputs, not the scripts, and not
+# the one-seed readings' Markdown, which docs/results.md copies (its plot links are relative to that page).
 exclude_docs: |
   *.py
   *.sh
+  /results/paper-budget/*.md
 # Pages reached by a link from another page rather than from the menu: the tables compare wrote.
 not_in_nav: |
   /results/**

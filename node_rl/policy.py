@@ -112,7 +112,7 @@ class Policy:
         with self._own_rng(save=False):
             seed_generators(seed, self.device)
 
-    def act(self, obs, deterministic: bool = True):
+    def act(self, obs: object, deterministic: bool = True) -> Union[np.ndarray, np.generic]:
         """The action for one raw observation, or an array of actions for a batch of them.
 
         ``deterministic=True`` takes the most likely action (what ``evaluate`` takes
@@ -145,7 +145,7 @@ class Policy:
             self._rng_state = torch.get_rng_state()
             self._cuda_rng_state = torch.cuda.get_rng_state(cuda[0]) if cuda else None
 
-    def value(self, obs, units: str = "training"):
+    def value(self, obs: object, units: str = "training") -> Union[float, np.ndarray]:
         """The critic's value, the discounted return (the run's ``gamma``) it expects from ``obs``: a float for
         one observation, an array of shape ``(B,)`` for a batch.
 

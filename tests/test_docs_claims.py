@@ -70,6 +70,7 @@ def test_every_training_flag_a_guide_names_exists(guide):
     known |= {"--help", "--index-url", "--extra-index-url", "--upgrade", "--quiet", "--no-deps"}  # pip
     known |= {"--logdir"}  # tensorboard
     known |= {"--dist"}  # pytest-xdist's, in the README's test command
+    known |= {"--strict"}  # mkdocs build's, in the README's documentation commands
     known |= CLUSTER_FLAGS if guide == "docs/scale-out.md" else set()
     unknown = _flags_in((REPO / guide).read_text()) - known
     assert not unknown, f"{guide} names flags no command has: {sorted(unknown)}"

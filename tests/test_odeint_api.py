@@ -18,11 +18,21 @@ from node_rl.solvers.torchdiffeq_api import grid as torchdiffeq_grid
 FIXED = ("euler", "midpoint", "rk4", "heun2", "heun3")
 
 
+def _unannotated(function) -> inspect.Signature:
+    """The signature's names, kinds and defaults: ours carry type annotations, torchdiffeq's none."""
+    signature = inspect.signature(function)
+    return signature.replace(parameters=[parameter.replace(annotation=parameter.empty)
+                                         for parameter in signature.parameters.values()],
+                             return_annotation=signature.empty)
+
+
 def test_signatures_are_torchdiffeqs():
-    assert inspect.signature(node_rl.odeint) == inspect.signature(torchdiffeq.odeint)
-    assert inspect.signature(node_rl.odeint_adjoint) == inspect.signature(torchdiffeq.odeint_adjoint)
-    ours, theirs = inspect.signature(node_rl.odeint_event), inspect.signature(torchdiffeq.odeint_event)
+    assert _unannotated(node_rl.odeint) == inspect.signature(torchdiffeq.odeint)
+    assert _unannotated(node_rl.odeint_adjoint) == inspect.signature(torchdiffeq.odeint_adjoint)
+    ours, theirs = _unannotated(node_rl.odeint_event), inspect.signature(torchdiffeq.odeint_event)
     assert list(ours.parameters) == list(theirs.parameters)
+    assert [parameter.kind for parameter in ours.parameters.values()] == [
+        parameter.kind for parameter in theirs.parameters.values()]
     assert ours.parameters["odeint_interface"].default is node_rl.odeint  # theirs defaults to their odeint
 
 

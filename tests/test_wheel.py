@@ -1,7 +1,7 @@
 """The wheel, checked from outside the repository: built with ``python -m build``, it holds every module of
 node_rl/, solvers/ and adapters/ under its installed name, and installed without ``-e`` into a fresh venv (torch
 first, as the README says) it imports, solves, trains, evaluates, tabulates and lists its benchmarks from a folder
-that is not the checkout.
+that is not the checkout, and ``mypy --strict`` finds the public API typed there (tests/typing/public_api.py).
 
 Marked ``wheel``: the default run leaves it out (it builds, makes a venv and installs the dependencies, some
 minutes); ``.ci/run`` runs it, and ``python -m pytest -m wheel`` runs it here.
@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 # Where each source tree installs: solvers/ and adapters/ live at the root and install inside node_rl.
 INSTALLED_AS = {"node_rl": "node_rl", "solvers": "node_rl/solvers", "adapters": "node_rl/adapters"}
 CHECKS = Path(__file__).with_name("wheel_checks.py")
+TYPING_CHECK = Path(__file__).parent / "typing" / "public_api.py"
 
 
 def expected_modules(repo: Path) -> set[str]:
@@ -79,8 +80,10 @@ def installed(built, tmp_path_factory) -> tuple[Path, Path]:
 
 def test_the_wheel_holds_every_module_under_its_installed_name(built):
     with zipfile.ZipFile(built) as archive:
-        missing = missing_from(archive.namelist(), REPO)
+        names = archive.namelist()
+    missing = missing_from(names, REPO)
     assert not missing, f"the wheel lacks {len(missing)} modules of the checkout: {', '.join(missing)}"
+    assert "node_rl/py.typed" in names, "the wheel lacks node_rl/py.typed: a type checker would not read its types"
 
 
 def test_the_installed_wheel_imports_solves_trains_evaluates_and_tabulates_outside_the_checkout(installed):
@@ -89,6 +92,18 @@ def test_the_installed_wheel_imports_solves_trains_evaluates_and_tabulates_outsi
                           timeout=900)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     assert "all checks passed" in done.stdout, done.stdout[-4000:]
+
+
+def test_the_public_api_type_checks_as_the_docs_use_it(installed):
+    """``mypy --strict`` on tests/typing/public_api.py, outside the checkout, against the installed wheel: what a
+    user's checker sees of node-rl (without py.typed it would refuse to read the package at all)."""
+    python, outside = installed
+    _run([str(python), "-m", "pip", "install", "--quiet", "mypy>=1.10"])
+    user_code = outside / "public_api.py"
+    shutil.copyfile(TYPING_CHECK, user_code)
+    done = subprocess.run([str(python), "-m", "mypy", "--strict", "--no-incremental", user_code.name], cwd=outside,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0 and "Success" in done.stdout, done.stdout[-4000:] + done.stderr[-2000:]
 
 
 def _run(command: list[str]) -> None:

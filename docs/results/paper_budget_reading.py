@@ -11,7 +11,8 @@ task, as the paper draws them (a rolling mean over 25 episodes against environme
 
 and prints, as Markdown, the mean return and length of the last 100 episodes finished by 1M, 3M, 5M, 10M and
 15M steps (the definition of summary.json's final_return, taken at each milestone), and the run's final
-figures beside the paper's Table 1 row. A milestone a run has not reached yet is shown as such.
+figures beside the paper's Table 1 row, also written to <out>/<env>-seed<s>.md (docs/results.md copies its rows
+from there). A milestone a run has not reached yet is shown as such.
 """
 
 from __future__ import annotations
@@ -130,10 +131,13 @@ def main(argv=None) -> int:
                         help="where the plots go [default: docs/results/paper-budget]")
     args = parser.parse_args(argv)
     try:
-        sys.stdout.write(reading(args.env_id, args.seed, args.grid, args.out))
+        text = reading(args.env_id, args.seed, args.grid, args.out)
     except NothingToRead as error:
         sys.stderr.write(f"{parser.prog}: {error}\n")
         return 2
+    # beside the plots, so that docs/results.md copies its rows from a written file (tests/test_docs_claims.py)
+    (args.out / f"{args.env_id}-seed{args.seed}.md").write_text(text)
+    sys.stdout.write(text)
     return 0
 
 

@@ -14,7 +14,7 @@ input checks in ``checks``; the package re-exports the public names.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import torch
 from torch import nn
@@ -94,6 +94,9 @@ class LatentODEBlock(nn.Module):
                 raise ValueError("LatentODEBlock got an input with nan or inf values; its rows must be "
                                  "finite") from error
             raise
+
+    if TYPE_CHECKING:  # torch types nn.Module.__call__ as returning Any; a checker learns the block's from here
+        def __call__(self, x: torch.Tensor) -> torch.Tensor: ...
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self._check_rows(x)

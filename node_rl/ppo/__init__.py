@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from ..lazy_names import lazy_names
 from .config import PAPER_BUDGETS, PRESETS, PPOConfig
-from .outcomes import BadRequest, TrainingStopped
+from .outcomes import BadRequest, TrainingStopped, TrainingSummary
 
 if TYPE_CHECKING:  # what type checkers and the API reference read of the lazy names below
     from .checks import resumed_config
@@ -20,6 +20,7 @@ if TYPE_CHECKING:  # what type checkers and the API reference read of the lazy n
     from .trainer import train
 
 __all__ = ["BadRequest", "PAPER_BUDGETS", "PRESETS", "PPOConfig", "TrainingCallback", "TrainingStopped",
+           "TrainingSummary",
            "resumed_config", "train"]
 
 # The trainer's names load on first use (PEP 562): they import torch and gymnasium, which the config and the

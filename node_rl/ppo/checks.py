@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
+from typing import Mapping
 
 import torch
 
@@ -191,7 +192,7 @@ def check_budget_covers(config: PPOConfig, state: dict) -> None:
                          "has already trained; a resume can only keep or extend the budget")
 
 
-def resumed_config(run_dir: str, overrides: dict) -> PPOConfig:
+def resumed_config(run_dir: str, overrides: Mapping[str, object]) -> PPOConfig:
     """The saved config of the run in ``run_dir``, with the few settings that may change on resuming."""
     folder = RunFolder(run_dir)
     saved = folder.saved_config()

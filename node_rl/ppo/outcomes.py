@@ -1,5 +1,6 @@
 """How a run ends: the word its ``summary.json`` says (``RunStatus``), and the two exceptions that end it early,
-a request that cannot be trained (``BadRequest``) or training that cannot go on (``TrainingStopped``).
+a request that cannot be trained (``BadRequest``) or training that cannot go on (``TrainingStopped``), and the
+summary it leaves (``TrainingSummary``).
 
 ``RunStatus`` is a ``str`` enum, so that the JSON holds the plain word, a summary read back from disk compares
 equal to the member, and a message prints the word."""
@@ -7,6 +8,7 @@ equal to the member, and a message prints the word."""
 from __future__ import annotations
 
 from enum import Enum
+from typing import Optional, TypedDict
 
 
 class RunStatus(str, Enum):
@@ -28,3 +30,34 @@ class BadRequest(ValueError):
 class TrainingStopped(RuntimeError):
     """Training could not go on (a non-finite loss, gradient or ODE state); the last good checkpoint is kept.
     The command line exits with status 1."""
+
+
+class TrainingSummary(TypedDict):
+    """What ``train`` returns and ``summary.json`` holds: the run's outcome in the words of its summary.
+
+    ``final_return`` and ``final_ep_len`` average the last 100 training episodes (nan before the first ends);
+    ``status`` is a ``RunStatus`` word and ``reason`` why it stopped early; ``resumes`` and ``ran_elsewhere_from``
+    are the steps at which a session resumed, and at which one ran on another machine or versions
+    (``provenance`` names the file that says which)."""
+
+    env_id: str
+    policy: str
+    solver: Optional[str]
+    seed: int
+    total_timesteps: int
+    planned_timesteps: int
+    final_return: float
+    final_ep_len: float
+    episodes: int
+    elapsed_s: float
+    sps: float
+    iterations: int
+    status: str
+    reason: Optional[str]
+    resumes: list[int]
+    ran_elsewhere_from: list[int]
+    provenance: str
+    preset: Optional[str]
+    device: str
+    ode_nfe: float
+    run_dir: str

@@ -21,7 +21,7 @@ from .run_files import read_json_object
 from .checks import check_budget_covers, check_checkpoint_fits, checked, resolve_device
 from .checkpoint_fields import check_resumable
 from .config import PPOConfig, is_finished, nothing_to_train_notice, rounding_notice
-from .outcomes import BadRequest, RunStatus, TrainingStopped
+from .outcomes import BadRequest, RunStatus, TrainingStopped, TrainingSummary
 from .run_folder import RunFolder, default_run_dir
 from .session import TrainingCallback, TrainingSession
 
@@ -29,7 +29,7 @@ __all__ = ["BadRequest", "TrainingCallback", "TrainingStopped", "train"]
 
 
 def train(config: PPOConfig, *, stop_after_iterations: Optional[int] = None, explicit=None,
-          callback: Optional[TrainingCallback] = None) -> dict:
+          callback: Optional[TrainingCallback] = None) -> TrainingSummary:
     """Trains as ``config`` says and returns the summary (also written to ``summary.json``).
 
     ``config.resume`` continues the run in that folder; build such a config with

@@ -14,14 +14,38 @@ kept exactly; torchdiffeq is imported when the first such call comes.
 
 from __future__ import annotations
 
+from typing import Any, Callable, Iterable, Mapping, Optional, TypeVar, Union, overload
+
 import torch
 
 from ..backends.real_torchdiffeq import real_torchdiffeq
 from ..fields_with_autograd import differentiates_inside
 from . import adaptive, event, grid
 
+# What a user's type checker reads (torchdiffeq itself is untyped). The state is a tensor or a tuple of them, and
+# the solution has the state's form; with an event, ``(event_t, solution)``. ``func`` takes the state's form too:
+# its state parameter is Any so that a field typed for its own tuple (``tuple[Tensor, Tensor]``) is accepted.
+State = TypeVar("State", torch.Tensor, tuple[torch.Tensor, ...])
+Field = Callable[[torch.Tensor, Any], object]
+EventFunction = Callable[[torch.Tensor, Any], torch.Tensor]
+Tolerance = Union[float, torch.Tensor]
+Options = Optional[Mapping[str, object]]
 
-def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None):
+
+@overload
+def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+           method: Optional[str] = ..., options: Options = ..., event_fn: None = ...) -> State: ...
+
+
+@overload
+def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+           method: Optional[str] = ..., options: Options = ..., event_fn: EventFunction
+           ) -> tuple[torch.Tensor, State]: ...
+
+
+def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = 1e-7, atol: Tolerance = 1e-9,
+           method: Optional[str] = None, options: Options = None, event_fn: Optional[EventFunction] = None
+           ) -> Union[State, tuple[torch.Tensor, State]]:
     """``torchdiffeq.odeint``: integrates ``dy/dt = func(t, y)`` and returns ``y`` at every ``t``.
 
     ``y0`` is a tensor or a tuple of tensors; ``t`` a 1-D tensor, increasing or decreasing.
@@ -46,9 +70,28 @@ def odeint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, even
                        "rk4, heun2, heun3 on a plain grid)") from error
 
 
-def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=None, event_fn=None,
-                   adjoint_rtol=None, adjoint_atol=None, adjoint_method=None, adjoint_options=None,
-                   adjoint_params=None):
+@overload
+def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+                   method: Optional[str] = ..., options: Options = ..., event_fn: None = ...,
+                   adjoint_rtol: Optional[Tolerance] = ..., adjoint_atol: Optional[Tolerance] = ...,
+                   adjoint_method: Optional[str] = ..., adjoint_options: Options = ...,
+                   adjoint_params: Optional[Iterable[torch.Tensor]] = ...) -> State: ...
+
+
+@overload
+def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+                   method: Optional[str] = ..., options: Options = ..., event_fn: EventFunction,
+                   adjoint_rtol: Optional[Tolerance] = ..., adjoint_atol: Optional[Tolerance] = ...,
+                   adjoint_method: Optional[str] = ..., adjoint_options: Options = ...,
+                   adjoint_params: Optional[Iterable[torch.Tensor]] = ...) -> tuple[torch.Tensor, State]: ...
+
+
+def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = 1e-7, atol: Tolerance = 1e-9,
+                   method: Optional[str] = None, options: Options = None, event_fn: Optional[EventFunction] = None,
+                   adjoint_rtol: Optional[Tolerance] = None, adjoint_atol: Optional[Tolerance] = None,
+                   adjoint_method: Optional[str] = None, adjoint_options: Options = None,
+                   adjoint_params: Optional[Iterable[torch.Tensor]] = None
+                   ) -> Union[State, tuple[torch.Tensor, State]]:
     """``torchdiffeq.odeint_adjoint``: ``odeint`` whose gradients come from the adjoint ODE solved
     backwards, in memory independent of the step count. dopri5, bosh3 and tsit5, forward and backward,
     are served in-house (``adaptive.plan_adjoint`` says when); everything else by torchdiffeq."""
@@ -70,7 +113,8 @@ def odeint_adjoint(func, y0, t, *, rtol=1e-7, atol=1e-9, method=None, options=No
                          "with the options served in-house, whose adjoint gives such a field gradients") from error
 
 
-def odeint_event(func, y0, t0, *, event_fn, reverse_time=False, odeint_interface=odeint, **kwargs):
+def odeint_event(func: Field, y0: State, t0: torch.Tensor, *, event_fn: EventFunction, reverse_time: bool = False,
+                 odeint_interface: Callable[..., object] = odeint, **kwargs: object) -> tuple[torch.Tensor, State]:
     """``torchdiffeq.odeint_event``: solves from ``t0`` until ``event_fn(t, y)`` crosses zero and
     returns ``(event_t, solution)``, with gradients through the event time (implicit function
     theorem). ``odeint_interface`` is ``odeint`` or ``odeint_adjoint``."""
