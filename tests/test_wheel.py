@@ -56,7 +56,7 @@ def built(tmp_path_factory) -> Path:
     copies into the wheel whatever an earlier build left in the tree's build/, a package since left off included."""
     source, dist = tmp_path_factory.mktemp("source") / "node-rl", tmp_path_factory.mktemp("dist")
     shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "results", "runs",
-                                                                 "*.egg-info", "__pycache__", ".pytest_cache",
+                                                                 "*.egg-info", "__pycache__", ".pytest_cache", ".cache",
                                                                  ".hypothesis"))
     _run([sys.executable, "-m", "build", "--wheel", "--sdist", "--outdir", str(dist), str(source)])
     (wheel,) = dist.glob("node_rl-*.whl")
