@@ -49,6 +49,13 @@ not_in_nav: |
 
 hooks:
   - docs/site/hooks.py
+# what mkdocs serve rebuilds on besides docs/: the home page, the changelog and the docstrings
+watch:
+  - README.md
+  - CHANGELOG.md
+  - node_rl
+  - solvers
+  - adapters
 extra_css:
   - site/extra.css
 

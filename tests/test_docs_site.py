@@ -19,11 +19,13 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# The public names the API reference must cover (docs/api.md lists them, and a few more).
-PUBLIC_NAMES = [
+# The packages whose __all__ the API reference covers, name by name.
+PUBLIC_PACKAGES = ["node_rl", "node_rl.solvers", "node_rl.adapters", "node_rl.ppo", "node_rl.compare"]
+# The names issue 41 listed; each must also be one of those packages' names.
+LISTED_NAMES = [
     "node_rl.solve", "node_rl.odeint", "node_rl.odeint_adjoint", "node_rl.odeint_event",
     "node_rl.solvers.register", "node_rl.solvers.info", "node_rl.solvers.available", "node_rl.solvers.Event",
-    "node_rl.solvers.SolverError",
+    "node_rl.SolverError",
     "node_rl.LatentODEBlock", "node_rl.adapters.ActorCritic", "node_rl.adapters.action_head",
     "node_rl.adapters.observation_size", "node_rl.adapters.sb3.LatentODEExtractor",
     "node_rl.load_policy", "node_rl.Policy",
@@ -55,12 +57,39 @@ def public_object(dotted: str):
     return getattr(importlib.import_module(module), name)
 
 
-@pytest.mark.parametrize("name", PUBLIC_NAMES)
+def _built_as_its_bases_are(target) -> bool:
+    """A class none of whose node-rl classes writes __init__ (an exception, a TypedDict, an abstract head): the
+    reference shows no signature for it, as there is none of node-rl's to show."""
+    return inspect.isclass(target) and not any("__init__" in vars(cls) for cls in target.__mro__
+                                               if cls.__module__.startswith("node_rl"))
+
+
+def public_names() -> list[str]:
+    """Each name of the public packages' __all__, under the name the reference gives it: the solvers' names that
+    node_rl re-exports (solve, SolverError) are entered once, as node_rl's."""
+    top = set(importlib.import_module("node_rl").__all__)
+    names = []
+    for package in PUBLIC_PACKAGES:
+        for name in importlib.import_module(package).__all__:
+            if name == "__version__":  # a string, read from the installed metadata: nothing to document
+                continue
+            names.append(f"node_rl.{name}" if package == "node_rl.solvers" and name in top else f"{package}.{name}")
+    return sorted(set(names))
+
+
+def test_the_listed_names_are_public_names():
+    assert set(LISTED_NAMES) <= set(public_names()) | {"node_rl.adapters.sb3.LatentODEExtractor"}
+
+
+@pytest.mark.parametrize("name", sorted(set(public_names()) | set(LISTED_NAMES)))
 def test_each_public_name_has_an_entry_with_its_signature(site, name):
     entries = api_entries(site)
     assert name in entries, f"docs/api.md has no entry {name} (the API page has {len(entries)} others)"
+    target = public_object(name)
+    if not callable(target) or inspect.ismodule(target) or _built_as_its_bases_are(target):
+        return  # a constant, a module, or a class without a constructor of its own: its entry is enough
     signature = entries[name]
-    parameters = [parameter for parameter in inspect.signature(public_object(name)).parameters.values()
+    parameters = [parameter for parameter in inspect.signature(target).parameters.values()
                   if parameter.kind not in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD)]
     short_name = name.rpartition(".")[2]
     assert signature.lstrip().startswith(short_name + "("), f"{name}'s entry shows no signature: {signature[:200]!r}"

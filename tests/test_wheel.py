@@ -94,16 +94,25 @@ def test_the_installed_wheel_imports_solves_trains_evaluates_and_tabulates_outsi
     assert "all checks passed" in done.stdout, done.stdout[-4000:]
 
 
+# The installed modules whose overloads and typed results a user's checker reads: mypy checks each overload
+# against its implementation only where it checks the module itself, which it never does for a user's imports.
+TYPED_RESULTS = ["node_rl.solvers.solve", "node_rl.solvers.torchdiffeq_api.odeint", "node_rl.ppo.outcomes"]
+
+
 def test_the_public_api_type_checks_as_the_docs_use_it(installed):
     """``mypy --strict`` on tests/typing/public_api.py, outside the checkout, against the installed wheel: what a
-    user's checker sees of node-rl (without py.typed it would refuse to read the package at all)."""
+    user's checker sees of node-rl (without py.typed it would refuse to read the package at all). First the
+    overloads themselves, checked against the bodies they describe."""
     python, outside = installed
     _run([str(python), "-m", "pip", "install", "--quiet", "mypy>=1.10"])
     user_code = outside / "public_api.py"
     shutil.copyfile(TYPING_CHECK, user_code)
-    done = subprocess.run([str(python), "-m", "mypy", "--strict", "--no-incremental", user_code.name], cwd=outside,
-                          capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0 and "Success" in done.stdout, done.stdout[-4000:] + done.stderr[-2000:]
+    for check in (["--follow-imports=silent", *[part for module in TYPED_RESULTS for part in ("-m", module)]],
+                  ["--strict", user_code.name]):
+        done = subprocess.run([str(python), "-m", "mypy", *check], cwd=outside, capture_output=True, text=True,
+                              timeout=900)
+        assert done.returncode == 0 and "Success" in done.stdout, (
+            f"mypy {' '.join(check)}:\n{done.stdout[-4000:]}{done.stderr[-2000:]}")
 
 
 def _run(command: list[str]) -> None:

@@ -135,8 +135,9 @@ def main(argv=None) -> int:
     except NothingToRead as error:
         sys.stderr.write(f"{parser.prog}: {error}\n")
         return 2
-    # beside the plots, so that docs/results.md copies its rows from a written file (tests/test_docs_claims.py)
-    (args.out / f"{args.env_id}-seed{args.seed}.md").write_text(text)
+    # beside the plots, so that docs/results.md copies its rows from a written file (tests/test_docs_claims.py); the
+    # printed links are relative to docs/results.md, the file's to the folder it sits in with the plots
+    (args.out / f"{args.env_id}-seed{args.seed}.md").write_text(text.replace(f"]({args.out.name}/", "]("))
     sys.stdout.write(text)
     return 0
 

@@ -13,8 +13,13 @@ linked file to its real folder, and would list that folder's subpackages), its s
 
 import re
 import shutil
-import tomllib
+import sys
 from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pyproject.toml's requires-python is 3.10; the docs extra brings tomli there
+    import tomli as tomllib
 
 from mkdocs.structure.files import File
 

@@ -5,6 +5,8 @@
     python -m node_rl.compare --runs runs/acrobot --out runs/acrobot     # tabulate runs that already exist
 """
 
+from typing import TYPE_CHECKING
+
 from ..lazy_names import lazy_names
 
 # The names load on first use (PEP 562): planning a grid imports torch and every solver backend, which
@@ -12,6 +14,13 @@ from ..lazy_names import lazy_names
 _WHERE = {"run_grid": ".scheduler", "train_grid": ".scheduler", "GridResult": ".plan", "GridRun": ".plan",
           "check_grid": ".plan", "plan_grid": ".plan", "run_dir": ".plan", "model_settings": "..ppo.model_names",
           "RunRecord": ".run_records", "find_runs": ".run_records", "read_run": ".run_records", "rows": ".table"}
+
+if TYPE_CHECKING:  # what type checkers and the API reference read of the lazy names below
+    from ..ppo.model_names import model_settings
+    from .plan import GridResult, GridRun, check_grid, plan_grid, run_dir
+    from .run_records import RunRecord, find_runs, read_run
+    from .scheduler import run_grid, train_grid
+    from .table import rows
 
 __all__ = ["GridResult", "GridRun", "RunRecord", "check_grid", "find_runs", "model_settings", "plan_grid", "read_run",
            "rows", "run_dir", "run_grid", "train_grid"]

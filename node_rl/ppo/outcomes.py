@@ -10,6 +10,8 @@ from __future__ import annotations
 from enum import Enum
 from typing import Optional, TypedDict
 
+from typing_extensions import NotRequired  # typing's from Python 3.11; requires-python is 3.10
+
 
 class RunStatus(str, Enum):
     RUNNING = "running"  # a session is training it now (or was killed without a word)
@@ -38,7 +40,9 @@ class TrainingSummary(TypedDict):
     ``final_return`` and ``final_ep_len`` average the last 100 training episodes (nan before the first ends);
     ``status`` is a ``RunStatus`` word and ``reason`` why it stopped early; ``resumes`` and ``ran_elsewhere_from``
     are the steps at which a session resumed, and at which one ran on another machine or versions
-    (``provenance`` names the file that says which)."""
+    (``provenance`` names the file that says which). Those two are missing from the summary of a run trained
+    before runs recorded their provenance, which ``train`` returns as it is when such a run has nothing left to
+    train (results/table1's runs are such)."""
 
     env_id: str
     policy: str
@@ -55,8 +59,8 @@ class TrainingSummary(TypedDict):
     status: str
     reason: Optional[str]
     resumes: list[int]
-    ran_elsewhere_from: list[int]
-    provenance: str
+    ran_elsewhere_from: NotRequired[list[int]]
+    provenance: NotRequired[str]
     preset: Optional[str]
     device: str
     ode_nfe: float

@@ -23,7 +23,8 @@ from ..fields_with_autograd import differentiates_inside
 from . import adaptive, event, grid
 
 # What a user's type checker reads (torchdiffeq itself is untyped). The state is a tensor or a tuple of them, and
-# the solution has the state's form; with an event, ``(event_t, solution)``. ``func`` takes the state's form too:
+# the solution has the state's form; with an event, ``(event_t, solution)``; with an event_fn that may be None,
+# either. ``func`` takes the state's form too:
 # its state parameter is Any so that a field typed for its own tuple (``tuple[Tensor, Tensor]``) is accepted.
 State = TypeVar("State", torch.Tensor, tuple[torch.Tensor, ...])
 Field = Callable[[torch.Tensor, Any], object]
@@ -41,6 +42,12 @@ def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., at
 def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
            method: Optional[str] = ..., options: Options = ..., event_fn: EventFunction
            ) -> tuple[torch.Tensor, State]: ...
+
+
+@overload
+def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+           method: Optional[str] = ..., options: Options = ..., event_fn: Optional[EventFunction]
+           ) -> Union[State, tuple[torch.Tensor, State]]: ...
 
 
 def odeint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = 1e-7, atol: Tolerance = 1e-9,
@@ -84,6 +91,15 @@ def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance =
                    adjoint_rtol: Optional[Tolerance] = ..., adjoint_atol: Optional[Tolerance] = ...,
                    adjoint_method: Optional[str] = ..., adjoint_options: Options = ...,
                    adjoint_params: Optional[Iterable[torch.Tensor]] = ...) -> tuple[torch.Tensor, State]: ...
+
+
+@overload
+def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = ..., atol: Tolerance = ...,
+                   method: Optional[str] = ..., options: Options = ..., event_fn: Optional[EventFunction],
+                   adjoint_rtol: Optional[Tolerance] = ..., adjoint_atol: Optional[Tolerance] = ...,
+                   adjoint_method: Optional[str] = ..., adjoint_options: Options = ...,
+                   adjoint_params: Optional[Iterable[torch.Tensor]] = ...
+                   ) -> Union[State, tuple[torch.Tensor, State]]: ...
 
 
 def odeint_adjoint(func: Field, y0: State, t: torch.Tensor, *, rtol: Tolerance = 1e-7, atol: Tolerance = 1e-9,

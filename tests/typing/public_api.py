@@ -1,20 +1,22 @@
-"""node-rl's public API used as its docs show it, for ``mypy --strict`` (with ``--disallow-any-expr``).
+"""node-rl's public API used as its docs show it, for ``mypy --strict``.
 
 Never run, only checked: the wheel test (tests/test_wheel.py) checks it against the installed wheel, as a user's
-type checker sees node-rl. It must find no error in this code, and no expression here may be ``Any``: every
-public signature it reaches is typed, and a result whose shape depends on the arguments (``solve(...,
-return_stats=True)``, ``odeint`` with a tuple state or an event) has the type the call gives. ``assert_type``
-pins the types that matter.
+type checker sees node-rl. It must find no error in this code: every public function it calls is typed (strict
+mode refuses a call to an untyped one), and ``assert_type`` pins what each call gives, so that no result of
+node-rl's is ``Any`` (an ``Any`` fails ``assert_type``), and a result whose shape depends on the arguments
+(``solve(..., return_stats=True)``, ``odeint`` with a tuple state or an event) has the type that call gives.
+What gymnasium gives (``env.reset``) is gymnasium's ``Any``, not ours.
 """
 
 from __future__ import annotations
 
-from typing import Union, assert_type
+from typing import Union
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
+from typing_extensions import assert_type  # typing's from Python 3.11; requires-python is 3.10
 
 import node_rl
 from node_rl import LatentODEBlock, Policy, SolverError, load_policy, odeint, odeint_adjoint, odeint_event, solve
