@@ -21,6 +21,7 @@ if sys.version_info >= (3, 11):
 else:  # pyproject.toml's requires-python is 3.10; the docs extra brings tomli there
     import tomli as tomllib
 
+from mkdocs.plugins import event_priority
 from mkdocs.structure.files import File
 
 REPOSITORY = Path(__file__).resolve().parents[2]
@@ -30,6 +31,7 @@ API_SOURCES = REPOSITORY / "build" / "api-sources"  # mkdocs.yml's mkdocstrings 
 _INTO_DOCS = re.compile(r"\]\(docs/")
 
 
+@event_priority(100)  # before mkdocstrings' own on_config, which keeps only the search paths that exist then
 def on_config(config):
     lay_out_installed_tree(API_SOURCES)
     return config
