@@ -46,8 +46,10 @@ def site(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
 def api_entries(site: Path) -> dict[str, str]:
-    """Each entry of the API page: its anchor -> the text of its signature ('' where it shows none)."""
+    """Each entry of the API page: its anchor -> the text of its signature ('' where it shows none). Read once for
+    the module, not once per name."""
     page = (site / "api" / "index.html").read_text()
     return {match["name"]: html.unescape(_TAG.sub("", match["signature"] or "")) for match in _ENTRY.finditer(page)}
 
@@ -82,8 +84,8 @@ def test_the_listed_names_are_public_names():
 
 
 @pytest.mark.parametrize("name", sorted(set(public_names()) | set(LISTED_NAMES)))
-def test_each_public_name_has_an_entry_with_its_signature(site, name):
-    entries = api_entries(site)
+def test_each_public_name_has_an_entry_with_its_signature(api_entries, name):
+    entries = api_entries
     assert name in entries, f"docs/api.md has no entry {name} (the API page has {len(entries)} others)"
     target = public_object(name)
     if not callable(target) or inspect.ismodule(target) or _built_as_its_bases_are(target):
