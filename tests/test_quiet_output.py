@@ -19,7 +19,7 @@ def output_of(*args) -> str:
 
 
 def test_the_bench_prints_no_profiler_notices():
-    # No spiral training (the profiler never runs in it; even two iterations take 90 s): every profiled row runs.
+    # No spiral training (the profiler never runs in it): every profiled row runs.
     out = output_of("-m", "node_rl.bench.solvers", "--repeats", "1", "--inner", "1", "--spiral-iterations", "0")
     assert "backsolve gradient peak memory" in out  # the profiled rows ran
     assert "USDT" not in out and "profiler_start" not in out and "profiler_stop" not in out

@@ -49,12 +49,16 @@ class SpiralField(torch.nn.Module):
 
 
 def spiral_data():
+    """``(y0, t, target)`` in float32, the target the true dynamics' trajectory. The reference is solved in float64
+    and then rounded: at rtol 1e-10, below float32's 1.2e-7, a float32 solve cannot meet its tolerance and steps
+    at its smallest size (147 s against 0.2 s here), to a target no nearer the true one than rounding."""
     t = torch.linspace(0.0, SPIRAL_T1, SPIRAL_POINTS)
     y0 = torch.tensor([[2.0, 0.0]])
-    true_a = torch.tensor(TRUE_A)
+    true_a = torch.tensor(TRUE_A, dtype=torch.float64)
     with torch.no_grad():
-        ys = torchdiffeq.odeint(lambda t, y: (y ** 3) @ true_a, y0, t, rtol=1e-10, atol=1e-12, method="dopri8")
-    return y0, t, ys
+        ys = torchdiffeq.odeint(lambda t, y: (y ** 3) @ true_a, y0.double(), t.double(), rtol=1e-10, atol=1e-12,
+                                method="dopri8")
+    return y0, t, ys.float()
 
 
 def spiral_contenders() -> dict:
