@@ -13,7 +13,8 @@ from node_rl.ppo import PPOConfig, resumed_config, train
 
 from ppo_helpers import TINY_CONFIG, event_files
 
-TAGS = ("charts/episodic_return", "charts/episodic_length", "ode/nfe")
+TAGS = ("charts/episodic_return", "charts/episodic_length", "ode/nfe", "losses/approx_kl", "losses/clipfrac",
+        "losses/entropy")
 
 
 def series(folder) -> dict:
@@ -40,14 +41,15 @@ def two_sessions(tmp_path_factory):
 
 def test_each_session_adds_chunks_and_none_is_rewritten(two_sessions):
     folder, first = two_sessions
-    assert sorted(p.name.split("-")[0] for p in first) == ["episodes", "nfe"]
+    assert sorted(p.name.split("-")[0] for p in first) == ["episodes", "nfe", "updates"]
     contents = {path: path.read_text() for path in first}
     second = export(folder)
-    assert len(second) == 2 and not set(second) & set(first)
+    assert len(second) == 3 and not set(second) & set(first)
     assert all(path.read_text() == text for path, text in contents.items())
     assert export(folder) == []  # nothing new since
-    ranges = [(first, last) for first, last, _ in curve_chunks._chunks(folder, "nfe")]
-    assert ranges == [(32, 128), (160, 256)]  # an update every 32 steps; the stop after update 4
+    for kind in ("nfe", "updates"):
+        ranges = [(first, last) for first, last, _ in curve_chunks._chunks(folder, kind)]
+        assert ranges == [(32, 128), (160, 256)], kind  # an update every 32 steps; the stop after update 4
 
 
 def test_the_record_alone_gives_what_the_events_gave(two_sessions, tmp_path):
@@ -72,6 +74,17 @@ def test_events_after_the_record_are_read_on_top(two_sessions, tmp_path):
     same(series(partial), series(folder))
 
 
+def test_the_updates_chunks_hold_each_updates_diagnostics_as_logged(two_sessions):
+    folder, _ = two_sessions
+    table = curve_chunks.recorded(folder, "updates")
+    assert table.shape == (8, 4)  # 256 steps, an update every 32, and step,approx_kl,clipfrac,entropy
+    for column, tag in enumerate(("losses/approx_kl", "losses/clipfrac", "losses/entropy"), start=1):
+        steps, values = curve_chunks.event_series(folder, tag)
+        np.testing.assert_array_equal(table[:, 0], steps, err_msg=tag)
+        np.testing.assert_array_equal(table[:, column], values, err_msg=tag)  # repr-exact, as the events hold them
+    assert (table[:, 2] >= 0).all() and (table[:, 2] <= 1).all()  # clip fractions
+
+
 def test_a_damaged_chunk_is_named(two_sessions, tmp_path):
     folder, _ = two_sessions
     damaged = tmp_path / "run"
@@ -89,4 +102,4 @@ def test_the_command_exports_every_run_of_a_grid(two_sessions, tmp_path, capsys)
     shutil.rmtree(grid / "a" / "seed-1" / "record")
     assert record.main([str(grid)]) == 0
     printed = capsys.readouterr().out.split()
-    assert len(printed) == 2 and all("record" in line for line in printed)
+    assert len(printed) == 3 and all("record" in line for line in printed)

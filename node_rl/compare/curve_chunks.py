@@ -6,6 +6,10 @@ tables and plots read, each chunk the rows logged since the previous one and nam
 
     record/episodes-<first step>-<last step>.csv   step,return,length   (one row per finished episode)
     record/nfe-<first step>-<last step>.csv        step,nfe             (one row per update; NODE runs)
+    record/updates-<first step>-<last step>.csv    step,approx_kl,clipfrac,entropy   (one row per update)
+
+The updates' diagnostics are kept because a reading of a long run asks why its curve bends (a policy whose
+entropy collapses makes each update's KL large), and the events that held them go with their machine.
 
 ``export`` (``python -m node_rl.compare.record RUN_OR_GRID...``) adds a chunk with what the
 events hold after the last chunk, up to the run's last checkpoint, and never rewrites one.
@@ -27,8 +31,9 @@ from ..ppo.outcomes import BadRequest
 RECORD = "record"
 # tag -> (chunk kind, column); the kinds' columns after "step"
 TAGS = {"charts/episodic_return": ("episodes", "return"), "charts/episodic_length": ("episodes", "length"),
-        "ode/nfe": ("nfe", "nfe")}
-COLUMNS = {"episodes": ("return", "length"), "nfe": ("nfe",)}
+        "ode/nfe": ("nfe", "nfe"), "losses/approx_kl": ("updates", "approx_kl"),
+        "losses/clipfrac": ("updates", "clipfrac"), "losses/entropy": ("updates", "entropy")}
+COLUMNS = {"episodes": ("return", "length"), "nfe": ("nfe",), "updates": ("approx_kl", "clipfrac", "entropy")}
 
 
 def _chunks(folder: Path, kind: str) -> list[tuple[int, int, Path]]:
