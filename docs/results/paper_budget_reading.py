@@ -12,7 +12,9 @@ task, as the paper draws them (a rolling mean over 25 episodes against environme
 and prints, as Markdown, the mean return and length of the last 100 episodes finished by 1M, 3M, 5M, 10M and
 15M steps (the definition of summary.json's final_return, taken at each milestone), and the run's final
 figures beside the paper's Table 1 row, also written to <out>/<env>-seed<s>.md (docs/results.md copies its rows
-from there). A milestone a run has not reached yet is shown as such.
+from there). A milestone a run has not reached yet is shown as such. Where the record holds the updates'
+diagnostics (record/updates chunks), it adds their means between milestones: PPO's approximate KL between the
+policy before and after each update, the fraction of ratios clipped, and the policy's entropy.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ PAPER = {
 }
 LENGTH_FIGURE = {"Humanoid-v5": "Figure 10", "HalfCheetah-v5": "Figure 9"}
 EPISODE_LIMIT = 1_000  # both tasks' registered time limit: a run's last episode ends within it of the run's end
+INTERVALS = tuple(zip((0,) + MILESTONES[:-1], MILESTONES))  # the diagnostics' intervals of steps, between milestones
+DIAGNOSTICS = {"approx_kl": ".3f", "clipfrac": ".2f", "entropy": ".1f"}  # the updates chunks' columns, their digits
 
 
 class NothingToRead(Exception):
@@ -69,6 +73,25 @@ def at_milestone(steps: np.ndarray, values: np.ndarray, milestone: int, finished
         return None
     finished = values[steps <= milestone]
     return float(finished[-LAST_EPISODES:].mean()) if len(finished) else None
+
+
+def diagnostics_rows(model: str, folder: Path, summary: dict, finished: bool) -> list[str]:
+    """The table rows of the run's update diagnostics: the mean over the updates in each interval, or "not recorded"
+    where the record does not hold the whole interval (its earlier segments' events were not on the machine that
+    wrote the chunks, or it has not got there)."""
+    table = recorded(folder, "updates")
+    steps = table[:, 0]
+    per_update = float(np.diff(steps).min()) if len(steps) > 1 else np.inf  # the first update logs at this step
+    rows = []
+    for column, (name, digits) in enumerate(DIAGNOSTICS.items(), start=1):
+        cells = []
+        for start, end in INTERVALS:
+            end = min(end, summary["total_timesteps"]) if finished else end  # a finished run's budget is whole updates
+            held = len(steps) and steps[0] <= start + per_update and steps[-1] >= end
+            cells.append(format(table[(steps > start) & (steps <= end), column].mean(), digits) if held
+                         else "not recorded")
+        rows.append(f"| {model} | {name} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def plot(runs: dict, column: int, ylabel: str, title: str, path: Path) -> None:
@@ -135,6 +158,12 @@ def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
             lines.append(f"| {model} | {int(steps[-1]):,} | {returns[-LAST_EPISODES:].mean():,.1f} | "
                          f"{lengths[-LAST_EPISODES:].mean():,.1f} | {paper_steps:,} | {paper_return:,.1f} | "
                          f"{paper_length:,.1f} |")
+    if any(recorded_until(folder, "updates") >= 0 for folder in folders.values()):
+        lines += ["", "Each update's diagnostics, the mean over the updates in each interval of steps:", "",
+                  "| model | diagnostic | " + " | ".join(f"{a // 1_000_000}-{b // 1_000_000}M" for a, b in INTERVALS)
+                  + " |", "|---|---|" + "---:|" * len(INTERVALS)]
+        for model, folder in folders.items():
+            lines += diagnostics_rows(model, folder, summaries[model], finished[model])
     lines += ["", f"![{env_id} seed {seed}: return]({link_prefix(out)}/{name}-return.png) "
                   f"![{env_id} seed {seed}: episode length]({link_prefix(out)}/{name}-ep_len.png)"]
     return "\n".join(lines) + "\n"
