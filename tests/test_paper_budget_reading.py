@@ -90,10 +90,10 @@ def test_a_finished_run_whose_record_stops_short_reaches_only_the_milestones_it_
 
 
 def _updates(grid: Path, model: str, first: int, last: int) -> None:
-    """An updates chunk, an update every 1,000 steps from ``first`` to ``last``: approx_kl step / 1e6, clipfrac
-    0.25 and entropy -step / 1e6."""
+    """An updates chunk, an update every 1,000 steps from ``first`` to ``last``: approx_kl step / 1,000, clipfrac
+    0.25 and entropy -step / 1,000 (an interval's mean moves by 0.5 when its first or last update is wrong)."""
     steps = range(first, last + 1, EPISODE_STEPS)
-    lines = ["step,approx_kl,clipfrac,entropy"] + [f"{s},{s / 1e6!r},0.25,{-s / 1e6!r}" for s in steps]
+    lines = ["step,approx_kl,clipfrac,entropy"] + [f"{s},{s / 1e3!r},0.25,{-s / 1e3!r}" for s in steps]
     (grid / "Humanoid-v5" / model / "seed-1" / "record" / f"updates-{first}-{last}.csv").write_text(
         "\n".join(lines) + "\n")
 
@@ -104,22 +104,23 @@ def test_the_update_diagnostics_are_the_means_between_milestones_where_the_recor
     _run(grid, "ppo", 14_999_000, "finished", chunk_at=4_000_000)
     _run(grid, "node-rk4", 6_000_000, "interrupted", chunk_at=2_500_000)
     assert "diagnostic" not in reading_module.reading("Humanoid-v5", 1, grid, out)  # no updates chunks: no table
-    _updates(grid, "ppo", 1_000, 14_999_000)
-    _updates(grid, "node-rk4", 3_001_000, 6_000_000)  # its events before 3M were not on the recording machine
+    _updates(grid, "ppo", 1_000, 6_000_000)
+    _updates(grid, "ppo", 6_500_000, 14_999_000)  # a segment's events missing in between
+    _updates(grid, "node-rk4", 2_001_000, 6_000_000)  # its events before 2M were not on the recording machine
     text = reading_module.reading("Humanoid-v5", 1, grid, out)
     rows = {tuple(cell.strip() for cell in line.strip("|").split("|")[:2]): line
             for line in text.splitlines() if "| approx_kl |" in line or "| clipfrac |" in line or "| entropy |" in line}
 
-    def mean_step(start, end):  # the updates at start + 1,000, ..., end, in millions
-        return (start + EPISODE_STEPS + end) / 2 / 1e6
+    def mean_step(start, end):  # the updates at start + 1,000, ..., end, in thousands
+        return (start + EPISODE_STEPS + end) / 2 / 1e3
 
-    intervals = ((0, 1_000_000), (1_000_000, 3_000_000), (3_000_000, 5_000_000), (5_000_000, 10_000_000),
-                 (10_000_000, 14_999_000))  # the finished run's last interval ends at its budget
-    assert rows["ppo", "approx_kl"] == "| ppo | approx_kl | " + " | ".join(
-        f"{mean_step(a, b):.3f}" for a, b in intervals) + " |"
-    assert rows["ppo", "entropy"] == "| ppo | entropy | " + " | ".join(
-        f"{-mean_step(a, b):.1f}" for a, b in intervals) + " |"
-    assert rows["ppo", "clipfrac"] == "| ppo | clipfrac | " + " | ".join(["0.25"] * 5) + " |"
-    missing = "not recorded"
+    missing, ahead = "not recorded", "not reached"
+    held = ((0, 1_000_000), (1_000_000, 3_000_000), (3_000_000, 5_000_000))
+    last = f"{mean_step(10_000_000, 14_999_000):.3f}"  # the finished run's last interval ends at its budget
+    assert rows["ppo", "approx_kl"] == ("| ppo | approx_kl | " + " | ".join(f"{mean_step(a, b):.3f}" for a, b in held)
+                                        + f" | {missing} | {last} |")
+    assert rows["ppo", "entropy"] == ("| ppo | entropy | " + " | ".join(f"{-mean_step(a, b):.1f}" for a, b in held)
+                                      + f" | {missing} | -{mean_step(10_000_000, 14_999_000):.1f} |")
+    assert rows["ppo", "clipfrac"] == f"| ppo | clipfrac | 0.25 | 0.25 | 0.25 | {missing} | 0.25 |"
     assert rows["node-rk4", "approx_kl"] == (f"| node-rk4 | approx_kl | {missing} | {missing} | "
-                                             f"{mean_step(3_000_000, 5_000_000):.3f} | {missing} | {missing} |")
+                                             f"{mean_step(3_000_000, 5_000_000):.3f} | {ahead} | {ahead} |")

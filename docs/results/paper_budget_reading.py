@@ -76,20 +76,27 @@ def at_milestone(steps: np.ndarray, values: np.ndarray, milestone: int, finished
 
 
 def diagnostics_rows(model: str, folder: Path, summary: dict, finished: bool) -> list[str]:
-    """The table rows of the run's update diagnostics: the mean over the updates in each interval, or "not recorded"
-    where the record does not hold the whole interval (its earlier segments' events were not on the machine that
-    wrote the chunks, or it has not got there)."""
+    """The table rows of the run's update diagnostics: the mean over the updates in each interval; "not reached"
+    where the record has not got to the interval's end (as the milestones' table says), and "not recorded" where
+    it holds only part of the interval: an earlier segment's events were not on the machine that wrote the chunks."""
     table = recorded(folder, "updates")
     steps = table[:, 0]
-    per_update = float(np.diff(steps).min()) if len(steps) > 1 else np.inf  # the first update logs at this step
+    per_update = float(np.diff(steps).min()) if len(steps) > 1 else None  # the steps of one update's rollout
     rows = []
     for column, (name, digits) in enumerate(DIAGNOSTICS.items(), start=1):
         cells = []
         for start, end in INTERVALS:
-            end = min(end, summary["total_timesteps"]) if finished else end  # a finished run's budget is whole updates
-            held = len(steps) and steps[0] <= start + per_update and steps[-1] >= end
-            cells.append(format(table[(steps > start) & (steps <= end), column].mean(), digits) if held
-                         else "not recorded")
+            if finished:  # a finished run's budget is whole updates, short of 15M
+                end = min(end, summary["total_timesteps"])
+            inside = (steps > start) & (steps <= end)
+            window = steps[inside]
+            if (finished and start >= end) or not len(steps) or steps[-1] < end:
+                cells.append("not reached")
+            elif (per_update is None or not len(window) or window[0] > start + per_update
+                  or window[-1] <= end - per_update or np.diff(window).max(initial=0) > per_update):
+                cells.append("not recorded")
+            else:
+                cells.append(format(table[inside, column].mean(), digits))
         rows.append(f"| {model} | {name} | " + " | ".join(cells) + " |")
     return rows
 

@@ -51,7 +51,8 @@ class SpiralField(torch.nn.Module):
 def spiral_data():
     """``(y0, t, target)`` in float32, the target the true dynamics' trajectory. The reference is solved in float64
     and then rounded: at rtol 1e-10, below float32's 1.2e-7, a float32 solve cannot meet its tolerance and steps
-    at its smallest size (147 s against 0.2 s here), to a target no nearer the true one than rounding."""
+    at its smallest size (147 s against 0.2 s here); the float64 solve, rounded, is as near as a float32 target
+    can be."""
     t = torch.linspace(0.0, SPIRAL_T1, SPIRAL_POINTS)
     y0 = torch.tensor([[2.0, 0.0]])
     true_a = torch.tensor(TRUE_A, dtype=torch.float64)
