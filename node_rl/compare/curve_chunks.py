@@ -73,14 +73,15 @@ def episode_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
 def run_series(folder: Path, tags) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``{tag: (steps, values)}`` of several tags, as ``episode_series`` reads each, with each kind's chunks
     read once for all its tags (a paper-budget run's chunks are megabytes)."""
-    series = {tag: event_series(folder, tag) for tag in tags if tag not in TAGS}
+    logged = events_of(folder, tags)  # one pass over the event files for every tag: they are tens of megabytes
+    series = {tag: logged[tag] for tag in tags if tag not in TAGS}
     for kind, columns in COLUMNS.items():
         wanted = [tag for tag in tags if TAGS.get(tag, (None,))[0] == kind]
         if not wanted:
             continue
         table, until = _recorded(folder, kind)
         for tag in wanted:
-            steps, values = event_series(folder, tag)
+            steps, values = logged[tag]
             later = steps > until
             index = 1 + columns.index(TAGS[tag][1])
             series[tag] = (np.concatenate([table[:, 0], steps[later]]),
@@ -116,10 +117,10 @@ def export(folder: Path) -> list[Path]:
     folder = Path(folder)
     stop = _checkpointed_step(folder)
     written = []
+    by_tag = run_series(folder, tuple(TAGS))
     for kind, columns in COLUMNS.items():
         until = recorded_until(folder, kind)
         kind_tags = [tag for tag, (k, _) in TAGS.items() if k == kind]  # in the order of the kind's columns
-        by_tag = run_series(folder, kind_tags)
         series = [by_tag[tag] for tag in kind_tags]
         steps = series[0][0]
         new = (steps > until) & (steps <= stop)
@@ -163,15 +164,24 @@ def _opening(path: Path) -> tuple[Optional[float], Optional[int]]:
 
 def event_series(folder: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """``(steps, values)`` of one scalar tag of a run, from its current run's event files only."""
+    return events_of(folder, (tag,))[tag]
+
+
+def events_of(folder: Path, tags) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{tag: (steps, values)}`` of several scalar tags, as ``event_series`` reads each, in one pass over the
+    files."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     files = [(*_opening(path), path) for path in Path(folder).glob(EVENT_FILES)
              if regular_file_at(path)]  # a link or a FIFO refused: TensorBoard's reader would follow or block
     files = sorted((f for f in files if f[0] is not None), key=lambda f: (f[0], f[2].name))  # empty files: none
-    events: list = []
+    events: dict[str, list] = {tag: [] for tag in tags}
     for _, resumed_from, path in files:
         accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})
         accumulator.Reload()
-        logged = accumulator.Scalars(tag) if tag in accumulator.Tags()["scalars"] else []
-        # A fresh start drops everything before it; a resumed session what came after its checkpoint.
-        events = logged if resumed_from is None else [e for e in events if e.step < resumed_from] + logged
-    return np.array([e.step for e in events], np.float64), np.array([e.value for e in events], np.float64)
+        held = accumulator.Tags()["scalars"]
+        for tag in events:
+            logged = accumulator.Scalars(tag) if tag in held else []
+            # A fresh start drops everything before it; a resumed session what came after its checkpoint.
+            events[tag] = logged if resumed_from is None else [e for e in events[tag] if e.step < resumed_from] + logged
+    return {tag: (np.array([e.step for e in found], np.float64), np.array([e.value for e in found], np.float64))
+            for tag, found in events.items()}
