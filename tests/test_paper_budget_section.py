@@ -229,3 +229,23 @@ def test_measurements_that_are_missing_are_named_not_tabulated_as_blanks(section
     sps.write_text("# no measurement yet\n")
     with pytest.raises(section_module.NotFinished, match=r"sps.md holds no measurement of all four cells"):
         section_module.alone_rates(sps)
+
+
+def test_the_update_diagnostics_are_tabulated_per_seed_where_the_record_holds_them(section_module, grid, tmp_path):
+    assert "| Diagnostic |" not in section_module.section(grid, tmp_path / "without", partial=True,
+                                                          sps_file=grid / "sps.md")  # no updates chunks yet
+    folder = tmp_path / "grid"
+    import shutil
+    shutil.copytree(grid, folder)
+    # Humanoid-v5 ppo seed 2: an update every 2,048 steps to the budget, approx_kl step / 1,000, entropy -1
+    steps = range(2_048, BUDGET + 1, 2_048)
+    lines = ["step,approx_kl,clipfrac,entropy"] + [f"{s},{s / 1e3!r},0.5,-1.0" for s in steps]
+    (folder / "Humanoid-v5" / "ppo" / "seed-2" / "record" / f"updates-2048-{BUDGET}.csv").write_text(
+        "\n".join(lines) + "\n")
+    text = section_module.section(folder, tmp_path / "with", sps_file=folder / "sps.md")
+    intervals = ((0, 1_000_000), (1_000_000, 3_000_000), (3_000_000, 5_000_000), (5_000_000, 10_000_000),
+                 (10_000_000, BUDGET))
+    expected = [f"{np.mean([s / 1e3 for s in steps if a < s <= b]):.3f}" for a, b in intervals]
+    assert _row(text, "Humanoid-v5 | ppo | 2 | approx_kl")[4:] == expected
+    assert _row(text, "Humanoid-v5 | ppo | 2 | entropy")[4:] == ["-1.0"] * 5
+    assert _row(text, "HalfCheetah-v5 | node-rk4 | 3 | clipfrac")[4:] == ["not recorded"] * 5  # no chunk of its own

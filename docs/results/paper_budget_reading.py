@@ -75,10 +75,11 @@ def at_milestone(steps: np.ndarray, values: np.ndarray, milestone: int, finished
     return float(finished[-LAST_EPISODES:].mean()) if len(finished) else None
 
 
-def diagnostics_rows(model: str, folder: Path, summary: dict, finished: bool) -> list[str]:
-    """The table rows of the run's update diagnostics: the mean over the updates in each interval; "not reached"
-    where the record has not got to the interval's end (as the milestones' table says), and "not recorded" where
-    it holds only part of the interval: an earlier segment's events were not on the machine that wrote the chunks."""
+def diagnostics_rows(label: str, folder: Path, summary: dict, finished: bool) -> list[str]:
+    """The table rows of the run's update diagnostics, each opening with ``label`` (the row's first cells): the mean
+    over the updates in each interval; "not reached" where the record has not got to the interval's end (as the
+    milestones' table says), and "not recorded" where it holds none or only part of the interval: an earlier
+    segment's events were not on the machine that wrote the chunks."""
     table = recorded(folder, "updates")
     steps = table[:, 0]
     per_update = float(np.diff(steps).min()) if len(steps) > 1 else None  # the steps of one update's rollout
@@ -90,14 +91,14 @@ def diagnostics_rows(model: str, folder: Path, summary: dict, finished: bool) ->
                 end = min(end, summary["total_timesteps"])
             inside = (steps > start) & (steps <= end)
             window = steps[inside]
-            if (finished and start >= end) or not len(steps) or steps[-1] < end:
+            if (finished and start >= end) or (len(steps) and steps[-1] < end):
                 cells.append("not reached")
             elif (per_update is None or not len(window) or window[0] > start + per_update
                   or window[-1] <= end - per_update or np.diff(window).max(initial=0) > per_update):
                 cells.append("not recorded")
             else:
                 cells.append(format(table[inside, column].mean(), digits))
-        rows.append(f"| {model} | {name} | " + " | ".join(cells) + " |")
+        rows.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
     return rows
 
 

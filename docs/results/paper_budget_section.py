@@ -19,7 +19,9 @@ The tables give the mean over seeds with its 95% bootstrap interval, then each s
   over the measurements (the machine's speed changed twofold between days, which an unpaired resampling would
   count as spread);
 - rliable's IQM of the final return and P(node-rk4 > ppo), by compare's statistics;
-- the return and length at 1M, 3M, 5M, 10M and 15M steps (the last 100 episodes finished by each).
+- the return and length at 1M, 3M, 5M, 10M and 15M steps (the last 100 episodes finished by each);
+- where the record holds them (record/updates chunks), each seed's update diagnostics between those milestones:
+  approx_kl, clipfrac and entropy, as the one-seed reading gives them.
 
 It refuses (exit 2, naming them) while any of the 12 runs has not finished; ``--partial`` tabulates the finished
 ones, and says which are missing, for a look before the end.
@@ -74,7 +76,7 @@ def finished_runs(grid: Path) -> tuple[dict, list[str]]:
                     continue
                 steps, returns, lengths = one_seed.episodes(folder)
                 runs.setdefault((env_id, model), {})[seed] = {
-                    "summary": summary, "steps": steps, "returns": returns, "lengths": lengths}
+                    "summary": summary, "steps": steps, "returns": returns, "lengths": lengths, "folder": folder}
     return runs, missing
 
 
@@ -192,6 +194,23 @@ def milestones_table(runs: dict) -> list[str]:
     return lines
 
 
+def diagnostics_table(runs: dict) -> list[str]:
+    """Each run's update diagnostics between milestones (the one-seed reading's table, a row per seed and
+    diagnostic); nothing where no run's record holds any."""
+    if not any(recorded_until(run["folder"], "updates") >= 0 for seeds in runs.values() for run in seeds.values()):
+        return []
+    lines = ["| Environment | Model | Seed | Diagnostic | "
+             + " | ".join(f"{a // 1_000_000}-{b // 1_000_000}M" for a, b in one_seed.INTERVALS) + " |",
+             "|---|---|---|---|" + "---:|" * len(one_seed.INTERVALS)]
+    for (env_id, model), seeds in runs.items():
+        for seed, run in sorted(seeds.items()):
+            lines += one_seed.diagnostics_rows(f"{env_id} | {model} | {seed}", run["folder"], run["summary"], True)
+    return lines + ["", "Each update's diagnostics (the runs' record/updates chunks): the mean over the updates in "
+                        "each interval of steps of PPO's approximate KL between the policy before and after an update, "
+                        "the fraction of probability ratios clipped, and the policy's entropy; \"not recorded\" where "
+                        "the record holds none or only part of the interval.", ""]
+
+
 def plot(runs: dict, env_id: str, column: str, ylabel: str, title: str, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -251,7 +270,7 @@ def section(grid: Path, out: Path, partial: bool = False, sps_file: Path = SPS_F
                       *reliable_table(runs), "", *milestones_table(runs), "",
                       "Return / episode length at each milestone: the mean of the last "
                       f"{one_seed.LAST_EPISODES} training episodes finished by it (its interval is the return's).",
-                      "", " ".join(images)]) + "\n"
+                      "", *diagnostics_table(runs), " ".join(images)]) + "\n"
 
 
 def main(argv=None) -> int:
