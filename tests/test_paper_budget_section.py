@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -235,7 +236,6 @@ def test_the_update_diagnostics_are_tabulated_per_seed_where_the_record_holds_th
     assert "| Diagnostic |" not in section_module.section(grid, tmp_path / "without", partial=True,
                                                           sps_file=grid / "sps.md")  # no updates chunks yet
     folder = tmp_path / "grid"
-    import shutil
     shutil.copytree(grid, folder)
     # Humanoid-v5 ppo seed 2: an update every 2,048 steps to the budget, approx_kl step / 1,000, entropy -1
     steps = range(2_048, BUDGET + 1, 2_048)
