@@ -83,23 +83,30 @@ def diagnostics_rows(label: str, folder: Path, summary: dict, finished: bool) ->
     table = recorded(folder, "updates")
     steps = table[:, 0]
     per_update = float(np.diff(steps).min()) if len(steps) > 1 else None  # the steps of one update's rollout
-    rows = []
+    # per interval, the rows it averages, or why it has no mean: the same for every diagnostic
+    coverage = []
+    for start, end in INTERVALS:
+        if finished:  # a finished run's budget is whole updates, short of 15M
+            end = min(end, summary["total_timesteps"])
+        inside = (steps > start) & (steps <= end)
+        window = steps[inside]
+        if (finished and start >= end) or (len(steps) and steps[-1] < end):
+            coverage.append("not reached")
+        elif (per_update is None or not len(window) or window[0] > start + per_update
+              or window[-1] <= end - per_update or np.diff(window).max(initial=0) > per_update):
+            coverage.append("not recorded")
+        else:
+            coverage.append(inside)
+    lines = []
     for column, (name, digits) in enumerate(DIAGNOSTICS.items(), start=1):
-        cells = []
-        for start, end in INTERVALS:
-            if finished:  # a finished run's budget is whole updates, short of 15M
-                end = min(end, summary["total_timesteps"])
-            inside = (steps > start) & (steps <= end)
-            window = steps[inside]
-            if (finished and start >= end) or (len(steps) and steps[-1] < end):
-                cells.append("not reached")
-            elif (per_update is None or not len(window) or window[0] > start + per_update
-                  or window[-1] <= end - per_update or np.diff(window).max(initial=0) > per_update):
-                cells.append("not recorded")
-            else:
-                cells.append(format(table[inside, column].mean(), digits))
-        rows.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
-    return rows
+        cells = [rows if isinstance(rows, str) else format(table[rows, column].mean(), digits) for rows in coverage]
+        lines.append(f"| {label} | {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def interval_headers() -> str:
+    """The diagnostics tables' interval columns, as both the reading and the whole section head them."""
+    return " | ".join(f"{a // 1_000_000}-{b // 1_000_000}M" for a, b in INTERVALS)
 
 
 def plot(runs: dict, column: int, ylabel: str, title: str, path: Path) -> None:
@@ -168,8 +175,7 @@ def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
                          f"{paper_length:,.1f} |")
     if any(recorded_until(folder, "updates") >= 0 for folder in folders.values()):
         lines += ["", "Each update's diagnostics, the mean over the updates in each interval of steps:", "",
-                  "| model | diagnostic | " + " | ".join(f"{a // 1_000_000}-{b // 1_000_000}M" for a, b in INTERVALS)
-                  + " |", "|---|---|" + "---:|" * len(INTERVALS)]
+                  f"| model | diagnostic | {interval_headers()} |", "|---|---|" + "---:|" * len(INTERVALS)]
         for model, folder in folders.items():
             lines += diagnostics_rows(model, folder, summaries[model], finished[model])
     lines += ["", f"![{env_id} seed {seed}: return]({link_prefix(out)}/{name}-return.png) "

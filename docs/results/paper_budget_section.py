@@ -199,8 +199,7 @@ def diagnostics_table(runs: dict) -> list[str]:
     diagnostic); nothing where no run's record holds any."""
     if not any(recorded_until(run["folder"], "updates") >= 0 for seeds in runs.values() for run in seeds.values()):
         return []
-    lines = ["| Environment | Model | Seed | Diagnostic | "
-             + " | ".join(f"{a // 1_000_000}-{b // 1_000_000}M" for a, b in one_seed.INTERVALS) + " |",
+    lines = [f"| Environment | Model | Seed | Diagnostic | {one_seed.interval_headers()} |",
              "|---|---|---|---|" + "---:|" * len(one_seed.INTERVALS)]
     for (env_id, model), seeds in runs.items():
         for seed, run in sorted(seeds.items()):
