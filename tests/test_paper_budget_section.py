@@ -115,7 +115,7 @@ def test_final_returns_lengths_and_delta_norm_are_the_seeds_own(text, env_id):
     node = _row(text.split("\n\n")[1], f"{env_id} | node-rk4")
     assert ppo[2] == node[2] == "3"
     assert _mean(ppo[3]) == pytest.approx(np.mean(finals["ppo"]), abs=0.005)
-    assert node[4] == "; ".join(f"{s}: {value:.1f}" for s, value in zip(SEEDS, finals["node-rk4"]))
+    assert node[4] == "; ".join(f"{s}: {value:,.1f}" for s, value in zip(SEEDS, finals["node-rk4"]))
     # ep_len is 2 k: twice the return less its offset, the same for every seed
     assert _mean(node[5]) == pytest.approx(2 * (BUDGET // EPISODE_STEPS - 49.5), abs=0.05)
     expected_norm = (np.mean(finals["node-rk4"]) - np.mean(finals["ppo"])) / abs(np.mean(finals["ppo"]))
@@ -123,9 +123,9 @@ def test_final_returns_lengths_and_delta_norm_are_the_seeds_own(text, env_id):
     low, high = map(float, re.search(r"\[(\S+), (\S+)\]", node[7]).groups())
     assert low <= expected_norm <= high
     per_seed = [(finals["node-rk4"][i] - finals["ppo"][i]) / finals["ppo"][i] for i in range(3)]
-    assert node[8] == "; ".join(f"{s}: {value:.3f}" for s, value in zip(SEEDS, per_seed))
+    assert node[8] == "; ".join(f"{s}: {value:+.3f}" for s, value in zip(SEEDS, per_seed))
     assert ppo[7] == ppo[8] == "—"
-    paper = {"Humanoid-v5": ("3,468.8", "617.4", "5.54"), "HalfCheetah-v5": ("5,812.5", "1,000.0", "1.92")}
+    paper = {"Humanoid-v5": ("3,468.8", "617.4", "+5.54"), "HalfCheetah-v5": ("5,812.5", "1,000.0", "+1.92")}
     assert tuple(node[9:12]) == paper[env_id]
 
 
@@ -133,16 +133,16 @@ def test_time_is_the_grids_and_delta_time_the_measurements_alone(text):
     table = text.split("\n\n")[2]
     ppo, node = _row(table, "Humanoid-v5 | ppo"), _row(table, "Humanoid-v5 | node-rk4")
     assert ppo[2].startswith("2.000 hr [")  # the mean of 1, 2 and 3 hours
-    assert ppo[3] == "1: 60.00 min; 2: 2.000 hr; 3: 3.000 hr"
+    assert ppo[3] == "1: 1.000 hr; 2: 2.000 hr; 3: 3.000 hr"  # one unit in the table
     assert node[2] == "10.000 hr [10.000 hr, 10.000 hr]"
     # alone: 14,999,552 steps at 1,200 and 600 SPS (ppo), 1,000 and 400 (node-rk4); paired deltas 0.2 and 0.5
     assert _mean(ppo[4]) == pytest.approx(np.mean([BUDGET / 1_200, BUDGET / 600]) / 3600, abs=0.0005)
     assert _mean(node[4]) == pytest.approx(np.mean([BUDGET / 1_000, BUDGET / 400]) / 3600, abs=0.0005)
     assert node[5].startswith("+0.35 [") and node[6] == "+0.20; +0.50"
     assert ppo[5] == ppo[6] == "—"
-    assert (node[7], node[8]) == ("13.440 hr", "4.74")
+    assert (node[7], node[8]) == ("13.440 hr", "+4.74")
     cheetah = _row(table, "HalfCheetah-v5 | node-rk4")
-    assert cheetah[6] == "+1.00; +0.50" and cheetah[8] == "10.61"
+    assert cheetah[6] == "+1.00; +0.50" and cheetah[8] == "+10.61"
 
 
 def test_rliable_iqm_and_the_probability_of_improvement(text):
@@ -188,7 +188,7 @@ def test_it_refuses_until_all_12_have_finished_and_partial_names_the_rest(sectio
     assert not (tmp_path / "out").exists()
     with using_resamples(100):
         text = section_module.section(unfinished, tmp_path / "out", partial=True, sps_file=grid / "sps.md")
-    assert text.startswith("**Partial: 10 of 12 runs have finished.** Not yet: HalfCheetah-v5 ppo seed 3, "
+    assert text.startswith("**Partial: 10 of 12 runs have finished.** Not tabulated: HalfCheetah-v5 ppo seed 3, "
                            "HalfCheetah-v5 node-rk4 seed 3.")
     assert _row(text.split("\n\n")[1], "HalfCheetah-v5 | ppo")[2] == "2"
 
@@ -249,3 +249,49 @@ def test_the_update_diagnostics_are_tabulated_per_seed_where_the_record_holds_th
     assert _row(text, "Humanoid-v5 | ppo | 2 | approx_kl")[4:] == expected
     assert _row(text, "Humanoid-v5 | ppo | 2 | entropy")[4:] == ["-1.0"] * 5
     assert _row(text, "HalfCheetah-v5 | node-rk4 | 3 | clipfrac")[4:] == ["not recorded"] * 5  # no chunk of its own
+
+
+def _finals(returns: dict) -> dict:
+    """A results_table input: ``{(env, model): {seed: run}}`` of runs that hold only their summary's finals."""
+    return {("Humanoid-v5", model): {seed: {"summary": {"final_return": value, "final_ep_len": 100.0}}
+                                     for seed, value in zip(SEEDS, values)} for model, values in returns.items()}
+
+
+def test_delta_norm_is_the_ratio_of_the_seeds_means_and_by_seed_pairs_seed_numbers(section_module):
+    """The page says so: (mean node - mean ppo) / |mean ppo|, as compare's tables, not the mean of the three
+    ratios beside it (here -0.400 against -0.289)."""
+    with using_resamples(2_000):
+        table = section_module.results_table(_finals({"ppo": (100.0, 200.0, 300.0), "node-rk4": (110.0, 120.0, 130.0)}))
+    node = _row("\n".join(table), "Humanoid-v5 | node-rk4")
+    assert node[7].startswith("-0.400 [")
+    assert node[8] == "1: +0.100; 2: -0.400; 3: -0.567"
+    # three seeds: the mean's percentile interval is their range, as the page's head says
+    assert node[3] == "120.0 [110.0, 130.0]"
+
+
+def test_a_diverged_run_is_named_with_its_reason_not_as_one_to_wait_for(section_module, grid, tmp_path):
+    folder = tmp_path / "grid"
+    shutil.copytree(grid, folder)
+    summary_path = folder / "HalfCheetah-v5" / "node-rk4" / "seed-2" / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    summary_path.write_text(json.dumps({**summary, "status": "diverged", "reason": "a non-finite loss at update 9"}))
+    named = (r"HalfCheetah-v5 node-rk4 seed 2 \(diverged: a non-finite loss at update 9; the grid does not train it "
+             r"again until its folder is deleted\)")
+    with pytest.raises(section_module.NotFinished, match=r"1 of 12 runs .*: " + named):
+        section_module.section(folder, tmp_path / "out", sps_file=folder / "sps.md")
+    with using_resamples(100):
+        text = section_module.section(folder, tmp_path / "out", partial=True, sps_file=folder / "sps.md")
+    assert re.match(r"\*\*Partial: 11 of 12 runs have finished\.\*\* Not tabulated: " + named + r"\. ", text)
+    assert _row(text.split("\n\n")[1], "HalfCheetah-v5 | node-rk4")[2] == "2"
+
+
+def test_the_bold_curve_is_the_seeds_mean_per_bin_over_the_steps_all_cover(section_module):
+    """Seeds whose episodes end at other steps: one every 1,000 steps to 10,000 (value: the step), one every 2,500
+    to 7,500 (value: twice the step). Per bin of 5,000 steps, each seed's mean first, then theirs."""
+    first = (np.arange(1_000, 10_001, 1_000, dtype=float), np.arange(1_000, 10_001, 1_000, dtype=float))
+    second = (np.array([2_500.0, 5_000.0, 7_500.0]), np.array([5_000.0, 10_000.0, 15_000.0]))
+    centres, mean = section_module.binned_mean([first, second], 5_000)
+    # the steps both cover end at 7,500: bins (0, 5,000] and (5,000, 10,000], the first seed's to 7,000 in the latter
+    np.testing.assert_allclose(centres, [2_500.0, 7_500.0])
+    np.testing.assert_allclose(mean, [(np.mean([1e3, 2e3, 3e3, 4e3, 5e3]) + np.mean([5e3, 1e4])) / 2,
+                                      (np.mean([6e3, 7e3]) + 15e3) / 2])

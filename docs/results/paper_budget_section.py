@@ -6,7 +6,8 @@ From committed files alone (each run's summary.json and record chunks, and docs/
 trains nothing and needs no TensorBoard events) it writes, for docs/results.md to copy from:
 
     <out>/section.md            the tables, below
-    <out>/<env>-return.png      Figure 4's panel: return against steps, each seed faint, the seeds' mean bold
+    <out>/<env>-return.png      Figure 4's panel: return against steps, each seed faint (the paper's rolling mean
+                                of 25 episodes), the seeds' mean per 100k steps bold
     <out>/<env>-ep_len.png      Figure 10 (Humanoid-v5) or 9 (HalfCheetah-v5): episode length, the same way
 
 The tables give the mean over seeds with its 95% bootstrap interval, then each seed's own value:
@@ -23,8 +24,9 @@ The tables give the mean over seeds with its 95% bootstrap interval, then each s
 - where the record holds them (record/updates chunks), each seed's update diagnostics between those milestones:
   approx_kl, clipfrac and entropy, as the one-seed reading gives them.
 
-It refuses (exit 2, naming them) while any of the 12 runs has not finished; ``--partial`` tabulates the finished
-ones, and says which are missing, for a look before the end.
+It refuses (exit 2, naming them) while any of the 12 runs has not finished, a diverged one included (compare
+does not train that again until its folder is deleted); ``--partial`` tabulates the finished ones, and says which
+are missing, for a look before the end.
 """
 
 from __future__ import annotations
@@ -35,14 +37,16 @@ import statistics
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the one-seed reading beside it, however this is loaded
 import paper_budget_reading as one_seed  # noqa: E402
 
 from node_rl.compare import reliable  # noqa: E402
-from node_rl.compare.curves import rolling_mean, seed_band  # noqa: E402
+from node_rl.compare.curves import rolling_mean  # noqa: E402
 from node_rl.compare.curve_chunks import recorded_until  # noqa: E402
 from node_rl.compare.stats import bootstrap_mean, delta_norm  # noqa: E402
-from node_rl.compare.table import cell, duration  # noqa: E402
+from node_rl.compare.table import cell  # noqa: E402
 from node_rl.ppo.run_files import read_json_object, write_figure, write_text  # noqa: E402
 
 ENVS = ("Humanoid-v5", "HalfCheetah-v5")
@@ -50,6 +54,10 @@ SEEDS = (1, 2, 3)
 BUDGET = 14_999_552  # 15M steps as whole updates of 2,048
 SPS_FILE = Path(__file__).resolve().parent / "paper_budget_sps.md"
 TORSO = {"ppo": "mlp", "node-rk4": "node"}  # the model's torso, as paper_budget_sps.sh names its runs
+# The bold curve is the seeds' mean per bin of this many steps, each seed's episodes in the bin averaged first.
+# Bins, not the faint curves' rolling mean of 25: on Humanoid-v5 (25 episodes are about 2,700 steps) that curve
+# sampled at a few hundred points is a sample of its noise, and drawn at every episode it is a solid band.
+MEAN_BIN_STEPS = 100_000
 
 
 class NotFinished(Exception):
@@ -65,6 +73,11 @@ def finished_runs(grid: Path) -> tuple[dict, list[str]]:
                 folder = grid / env_id / model / f"seed-{seed}"
                 name = f"{env_id} {model} seed {seed}"
                 summary = read_json_object(folder / "summary.json") if (folder / "summary.json").is_file() else {}
+                if summary.get("status") == "diverged":  # compare leaves it so: training it again would diverge
+                    reason = summary.get("reason") if isinstance(summary.get("reason"), str) else "no reason given"
+                    missing.append(f"{name} (diverged: {reason}; the grid does not train it again until its folder "
+                                   "is deleted)")
+                    continue
                 if summary.get("status") != "finished":
                     missing.append(name)
                     continue
@@ -97,6 +110,14 @@ def alone_rates(path: Path = SPS_FILE) -> list[dict]:
     return complete
 
 
+def _hours(seconds: float) -> str:  # one unit in the time table: the paper's times run from 18 minutes to 13 hours
+    return f"{seconds / 3600:.3f} hr"
+
+
+def _one_decimal(value: float) -> str:  # a return or an episode length, as the paper's columns beside it
+    return f"{value:,.1f}"
+
+
 def _seed_cells(values: dict, show) -> str:
     return "; ".join(f"{seed}: {show(value)}" for seed, value in values.items())
 
@@ -122,17 +143,18 @@ def results_table(runs: dict) -> list[str]:
             ppo_returns = {s: run["summary"]["final_return"] for s, run in baseline.items()}
             norm, norm_by_seed = "—", "—"
             if model != "ppo":
-                norm = cell(delta_norm(list(returns.values()), list(ppo_returns.values())), lambda v: f"{v:.3f}")
+                norm = cell(delta_norm(list(returns.values()), list(ppo_returns.values())), lambda v: f"{v:+.3f}")
                 # the same seed number of each model: the seeds are not paired in any other sense
                 norm_by_seed = _seed_cells({s: (r - ppo_returns[s]) / abs(ppo_returns[s]) for s, r in returns.items()
-                                            if s in ppo_returns}, lambda v: f"{v:.3f}")
+                                            if s in ppo_returns}, lambda v: f"{v:+.3f}")
             paper = _paper(env_id)[model]
-            lines.append(f"| {env_id} | {model} | {len(seeds)} | {cell(bootstrap_mean(list(returns.values())))} | "
-                         f"{_seed_cells(returns, lambda v: f'{v:.1f}')} | "
-                         f"{cell(bootstrap_mean(list(lengths.values())), lambda v: f'{v:.1f}')} | "
-                         f"{_seed_cells(lengths, lambda v: f'{v:.1f}')} | {norm} | {norm_by_seed} | "
+            mean_return = cell(bootstrap_mean(list(returns.values())), _one_decimal)
+            lines.append(f"| {env_id} | {model} | {len(seeds)} | {mean_return} | "
+                         f"{_seed_cells(returns, _one_decimal)} | "
+                         f"{cell(bootstrap_mean(list(lengths.values())), _one_decimal)} | "
+                         f"{_seed_cells(lengths, _one_decimal)} | {norm} | {norm_by_seed} | "
                          f"{paper['return']:,.1f} | {paper['ep_len']:,.1f} | "
-                         + ("—" if model == "ppo" else f"{paper['delta_norm']:.2f}") + " |")
+                         + ("—" if model == "ppo" else f"{paper['delta_norm']:+.2f}") + " |")
     return lines
 
 
@@ -152,10 +174,10 @@ def time_table(runs: dict, measurements: list[dict]) -> list[str]:
                 delta = cell(bootstrap_mean(deltas), lambda v: f"{v:+.2f}")
                 by_measurement = "; ".join(f"{d:+.2f}" for d in deltas)
             paper = _paper(env_id)[model]
-            lines.append(f"| {env_id} | {model} | {cell(bootstrap_mean(list(grid_times.values())), duration)} | "
-                         f"{_seed_cells(grid_times, duration)} | {cell(bootstrap_mean(alone), duration)} | {delta} | "
-                         f"{by_measurement} | {duration(paper['hours'] * 3600)} | "
-                         + ("—" if model == "ppo" else f"{paper['delta_time']:.2f}") + " |")
+            lines.append(f"| {env_id} | {model} | {cell(bootstrap_mean(list(grid_times.values())), _hours)} | "
+                         f"{_seed_cells(grid_times, _hours)} | {cell(bootstrap_mean(alone), _hours)} | {delta} | "
+                         f"{by_measurement} | {_hours(paper['hours'] * 3600)} | "
+                         + ("—" if model == "ppo" else f"{paper['delta_time']:+.2f}") + " |")
     return lines
 
 
@@ -167,7 +189,8 @@ def reliable_table(runs: dict) -> list[str]:
             continue
         returns = {model: [run["summary"]["final_return"] for run in runs[env_id, model].values()]
                    for model in one_seed.MODELS}
-        lines.append(f"| {env_id} | {cell(reliable.iqm(returns['ppo']))} | {cell(reliable.iqm(returns['node-rk4']))} "
+        lines.append(f"| {env_id} | {cell(reliable.iqm(returns['ppo']), _one_decimal)} | "
+                     f"{cell(reliable.iqm(returns['node-rk4']), _one_decimal)} "
                      f"| {cell(reliable.probability_of_improvement(returns['node-rk4'], returns['ppo']))} |")
     return lines
 
@@ -210,6 +233,23 @@ def diagnostics_table(runs: dict) -> list[str]:
                         "the record holds none or only part of the interval.", ""]
 
 
+def binned_mean(series: list[tuple[np.ndarray, np.ndarray]], bin_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(bin centres, mean)``: per bin of ``bin_steps`` steps over the steps every seed covers, the mean over
+    seeds of each seed's mean episode value in the bin (a bin some seed has no episode in is left out)."""
+    stop = min(steps[-1] for steps, _ in series)
+    edges = np.arange(0, stop + bin_steps, bin_steps)
+    per_seed = []
+    for steps, values in series:
+        index = np.digitize(steps[steps <= stop], edges[1:], right=True)
+        sums = np.bincount(index, values[steps <= stop], minlength=len(edges) - 1)
+        counts = np.bincount(index, minlength=len(edges) - 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            per_seed.append(sums / counts)
+    means = np.stack(per_seed).mean(axis=0)
+    kept = np.isfinite(means)
+    return ((edges[:-1] + edges[1:]) / 2)[kept], means[kept]
+
+
 def plot(runs: dict, env_id: str, column: str, ylabel: str, title: str, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -220,11 +260,11 @@ def plot(runs: dict, env_id: str, column: str, ylabel: str, title: str, path: Pa
         for index, run in enumerate(seeds.values()):
             axis.plot(run["steps"] / 1e6, rolling_mean(run[column], one_seed.WINDOW), color=color, alpha=0.25,
                       linewidth=0.6, label=f"{model}, each seed" if index == 0 else None)
-        band = seed_band([(run["steps"], run[column]) for run in seeds.values()])
-        if band is not None:
-            grid, mean, _, _ = band
+        if seeds:
+            centres, mean = binned_mean([(run["steps"], run[column]) for run in seeds.values()], MEAN_BIN_STEPS)
             seed_count = f"{len(seeds)} seed" + "s" * (len(seeds) != 1)
-            axis.plot(grid / 1e6, mean, color=color, linewidth=2, label=f"{model}, mean of {seed_count}")
+            axis.plot(centres / 1e6, mean, color=color, linewidth=2,
+                      label=f"{model}, mean of {seed_count} per {MEAN_BIN_STEPS // 1000}k steps")
     axis.set_xlabel("environment steps (millions)")
     axis.set_ylabel(f"{ylabel} (rolling mean of {one_seed.WINDOW} episodes)")
     axis.set_title(title)
@@ -255,9 +295,15 @@ def section(grid: Path, out: Path, partial: bool = False, sps_file: Path = SPS_F
             images.append(f"![{env_id}: {label}]({one_seed.link_prefix(out)}/{name})")
     head = (f"Mean over seeds [95% bootstrap interval]; (n=1) where there is a single seed; then each seed's own "
             f"value (seed: value). Final return and ep_len: the last {one_seed.LAST_EPISODES} training episodes of "
-            f"{BUDGET:,} steps.")
+            f"{BUDGET:,} steps. delta_norm = (R_node-rk4 - R_ppo) / |R_ppo| on the seeds' mean returns, as compare's "
+            "tables compute it (its interval resamples each model's seeds apart: they are not paired); by seed, "
+            "each seed's run against ppo's run of the same seed number. With three seeds, a percentile bootstrap "
+            "interval of a mean is the range of the three values (all three draws are the lowest in 1 of 27 "
+            "resamples, more than 2.5%), the IQM of three runs is their mean, and P(node-rk4 > ppo) compares 3 x 3 "
+            "runs: the intervals say how far three seeds spread, no more.")
     if missing:
-        head = f"**Partial: {12 - len(missing)} of 12 runs have finished.** Not yet: {', '.join(missing)}. " + head
+        head = (f"**Partial: {12 - len(missing)} of 12 runs have finished.** Not tabulated: {', '.join(missing)}. "
+                + head)
     time_note = (f"Grid training time: each run's elapsed_s, two runs at a time on 2 cores, beside other work, "
                  "segments trained on another machine included (docs/results.md names them). 15M "
                  f"steps alone: {BUDGET:,} steps at the steady SPS measured alone by "
