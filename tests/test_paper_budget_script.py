@@ -132,3 +132,49 @@ def test_progress_gives_each_runs_steps_and_its_records_last_100_episodes(repo):
            "episodes: return 150.5, length 301.0" in lines
     assert "Humanoid-v5     ppo       seed 1:          0 of 14,999,552 steps" in lines  # no run folder yet
     assert lines[-1] == "grid: 0 of 179,994,624 steps (0.0%)"
+
+
+def _stopped_members(repo: Path) -> list[str]:
+    """The states of the lanes' processes (each lane's process group) that are stopped (SIGSTOP: state T)."""
+    states = []
+    for pid in (repo / "results" / "paper-budget" / "grid.pid").read_text().split():
+        members = subprocess.run(["pgrep", "-g", pid], capture_output=True, text=True).stdout.split()
+        states += [subprocess.run(["ps", "-o", "stat=", "-p", m], capture_output=True, text=True).stdout.strip()
+                   for m in members]
+    return [state for state in states if state.startswith("T")]
+
+
+def test_snapshot_stages_the_grid_while_it_trains_and_leaves_it_training(repo):
+    assert _sh(repo, "start").returncode == 0
+    _log_lines(repo, 2)
+    snapshot = _sh(repo, "snapshot")
+    assert snapshot.returncode == 0, snapshot.stdout + snapshot.stderr
+    assert "commit them; the grid trains on" in snapshot.stdout
+    staged = subprocess.run(["git", "-C", str(repo), "diff", "--cached", "--name-only"], capture_output=True,
+                            text=True).stdout.split()
+    assert {"results/paper-budget/Humanoid-v5/ppo/seed-1/summary.json",
+            "results/paper-budget/Humanoid-v5/node-rk4/seed-1/summary.json"} <= set(staged)
+    assert _lanes_alive(repo) and not _stopped_members(repo)  # paused for the snapshot only
+    assert len(_log_lines(repo, 2)) == 2  # neither run was stopped or started again
+    assert _sh(repo, "stop").returncode == 0
+
+
+def test_snapshot_never_stages_a_checkpoint_ahead_of_its_summary_and_resumes_the_lanes(repo):
+    """A running run whose summary.json names a step its checkpoint is not at (a worker paused between the two
+    writes; here at every pause, as the stand-in has no checkpoint) is not staged: the lanes go on."""
+    assert _sh(repo, "start").returncode == 0
+    _log_lines(repo, 2)
+    summary = repo / "results" / "paper-budget" / "Humanoid-v5" / "ppo" / "seed-1" / "summary.json"
+    summary.write_text(json.dumps({"status": "running", "total_timesteps": 20_480}))
+    snapshot = _sh(repo, "snapshot")
+    assert snapshot.returncode == 1
+    assert "a run was between its checkpoint and its summary.json at each of 5 pauses" in snapshot.stdout
+    assert not subprocess.run(["git", "-C", str(repo), "diff", "--cached", "--name-only"], capture_output=True,
+                              text=True).stdout
+    assert _lanes_alive(repo) and not _stopped_members(repo)
+    assert _sh(repo, "stop").returncode == 0
+
+
+def test_snapshot_says_so_when_nothing_is_running(repo):
+    snapshot = _sh(repo, "snapshot")
+    assert snapshot.returncode == 1 and "the grid is not running" in snapshot.stdout

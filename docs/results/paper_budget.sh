@@ -6,6 +6,7 @@
 #   bash docs/results/paper_budget.sh start    # make the worktree and its venv if missing; train in the background
 #   bash docs/results/paper_budget.sh stop     # SIGTERM: every run checkpoints after its current update
 #   bash docs/results/paper_budget.sh record   # add each run's episode-record chunk (commit these, not events)
+#   bash docs/results/paper_budget.sh snapshot # while it trains: pause it, record, stage its files, go on; then commit
 #   bash docs/results/paper_budget.sh status   # the grid's last progress lines
 #   bash docs/results/paper_budget.sh progress # each run's steps (its checkpoint's), its record's last 100 episodes, the total
 #   bash docs/results/paper_budget.sh reading ENV [SEED]  # one seed's milestones and plots, from the record
@@ -102,6 +103,54 @@ case "${1:-}" in
     ;;
   record)
     python -m node_rl.compare.record "$OUT"
+    ;;
+  snapshot)
+    # What a session has trained survives only once committed, and stop-record-start costs each run its restart.
+    # So the lanes are paused instead (SIGSTOP to each lane's process group: its lane, driver and worker), for the
+    # few seconds that recording the runs that are behind their record, and staging the grid's files, take; then
+    # they go on (SIGCONT) from where they were. Files are written atomically, but a worker paused between its
+    # checkpoint and its summary.json (written in that order) would stage a checkpoint ahead of the summary and
+    # record: then the lanes go on for a moment and are paused again.
+    running || { echo "the grid is not running: record, then git add $OUT"; exit 1; }
+    lanes() { while read -r pid; do kill "-$1" -- "-$pid" 2>/dev/null || true; done < "$PID_FILE"; }
+    trap 'lanes CONT' EXIT  # whatever happens below, the lanes go on
+    for attempt in 1 2 3 4 5; do
+      lanes STOP
+      checked=0
+      behind=$(python - "$OUT" <<'PY'
+import sys
+from pathlib import Path
+from node_rl.compare.curve_chunks import recorded_until
+from node_rl.compare.worker import checkpoint_step
+from node_rl.ppo.run_files import read_json_object
+
+torn = False
+for summary_path in sorted(Path(sys.argv[1]).glob("*/*/seed-*/summary.json")):
+    folder, summary = summary_path.parent, read_json_object(summary_path)
+    steps = summary.get("total_timesteps")
+    if summary.get("status") == "running" and checkpoint_step(folder) != steps:
+        torn = True  # paused between its checkpoint and its summary.json
+    elif isinstance(steps, int) and recorded_until(folder, "updates") < steps:
+        print(folder)  # trained past its record
+sys.exit(3 if torn else 0)
+PY
+      ) || checked=$?
+      [ "$checked" -eq 3 ] || break
+      lanes CONT
+      [ "$attempt" -lt 5 ] || { echo "a run was between its checkpoint and its summary.json at each of 5 pauses"; exit 1; }
+      sleep 3
+    done
+    [ "$checked" -eq 0 ] || exit "$checked"  # the check failed for a reason of its own, on stderr
+    if [ -n "$behind" ]; then
+      mapfile -t folders <<< "$behind"
+      python -m node_rl.compare.record "${folders[@]}"
+    fi
+    git add -- "$OUT"
+    lanes CONT
+    trap - EXIT
+    # A running run's record can stop short of its checkpoint by what TensorBoard has not yet written out (it
+    # writes its events every two minutes); the next record adds it, from this machine's events.
+    echo "staged $OUT ($(git diff --cached --name-only -- "$OUT" | wc -l) files): commit them; the grid trains on"
     ;;
   status)  # the runs' last events, then each lane's last progress line (one run each; progress gives the grid's total)
     grep -E ": (started|resumed|finished|failed|stopped)" "$LOG" | tail -n 6
