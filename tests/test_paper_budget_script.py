@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -41,9 +42,9 @@ time.sleep(120)
 """
 
 
-def _sh(repo: Path, *args: str) -> subprocess.CompletedProcess:
+def _sh(repo: Path, *args: str, path: str = os.environ["PATH"]) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "docs/results/paper_budget.sh", *args], cwd=repo, capture_output=True, text=True,
-                          timeout=60, env={**os.environ, "PAPER_BUDGET_WORKTREE": str(repo),
+                          timeout=60, env={**os.environ, "PAPER_BUDGET_WORKTREE": str(repo), "PATH": path,
                                            # a narrow terminal: ps cuts its lines at $COLUMNS unless told not to, and
                                            # the made-up checkout's lane path is longer than this (the clean-clone CI
                                            # at f0bcf69 failed here: a second start was not refused)
@@ -58,6 +59,7 @@ def repo(tmp_path):
     (repo / "docs" / "results").mkdir(parents=True)
     for script in ("paper_budget.sh", "paper_budget_lane.sh"):
         shutil.copy(RESULTS / script, repo / "docs" / "results" / script)
+    shutil.copy(RESULTS.parents[1] / ".gitignore", repo / ".gitignore")  # what snapshot must not stage
     git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
     subprocess.run(["git", "init", "-q", str(repo)], check=True)
     subprocess.run([*git, "add", "."], check=True)
@@ -144,18 +146,50 @@ def _stopped_members(repo: Path) -> list[str]:
     return [state for state in states if state.startswith("T")]
 
 
-def test_snapshot_stages_the_grid_while_it_trains_and_leaves_it_training(repo):
+def _staged(repo: Path) -> set[str]:
+    return set(subprocess.run(["git", "-C", str(repo), "diff", "--cached", "--name-only"], capture_output=True,
+                              text=True, check=True).stdout.split())
+
+
+def test_snapshot_stages_the_grid_while_it_is_paused_and_leaves_it_training(repo, tmp_path):
+    """The python snapshot runs is a wrapper that writes down the lanes' process states when it is called: each
+    lane, driver and worker is stopped (T) while the runs are checked, recorded and staged, and none after."""
+    wrapper, states = tmp_path / "bin" / "python", tmp_path / "states"
+    wrapper.parent.mkdir()
+    wrapper.write_text(f"""#!/bin/bash
+for group in $(cat {repo}/results/paper-budget/grid.pid); do
+  for member in $(pgrep -g "$group"); do ps -o stat= -p "$member"; done
+done >> {states}
+exec {sys.executable} "$@"
+""")
+    wrapper.chmod(0o755)
     assert _sh(repo, "start").returncode == 0
     _log_lines(repo, 2)
-    snapshot = _sh(repo, "snapshot")
+    leftovers = repo / "results" / "paper-budget" / "Humanoid-v5" / "ppo" / "seed-1" / ".checkpoint.pt.x1.tmp"
+    leftovers.write_bytes(b"half a checkpoint")  # as a worker paused in the middle of writing one leaves it
+    snapshot = _sh(repo, "snapshot", path=f"{wrapper.parent}:{os.environ['PATH']}")
     assert snapshot.returncode == 0, snapshot.stdout + snapshot.stderr
     assert "commit them; the grid trains on" in snapshot.stdout
-    staged = subprocess.run(["git", "-C", str(repo), "diff", "--cached", "--name-only"], capture_output=True,
-                            text=True).stdout.split()
+    paused = states.read_text().split()
+    # 2 lanes x (the lane's bash, the stand-in driver), at each call
+    assert len(paused) >= 4 and all(state.startswith("T") for state in paused), paused
+    staged = _staged(repo)
     assert {"results/paper-budget/Humanoid-v5/ppo/seed-1/summary.json",
-            "results/paper-budget/Humanoid-v5/node-rk4/seed-1/summary.json"} <= set(staged)
+            "results/paper-budget/Humanoid-v5/node-rk4/seed-1/summary.json"} <= staged
+    assert not [name for name in staged if name.endswith((".tmp", "grid.pid", "grid.log")) or "grid.claims" in name]
     assert _lanes_alive(repo) and not _stopped_members(repo)  # paused for the snapshot only
     assert len(_log_lines(repo, 2)) == 2  # neither run was stopped or started again
+    assert _sh(repo, "stop").returncode == 0
+
+
+def test_a_snapshot_that_fails_resumes_the_lanes(repo):
+    assert _sh(repo, "start").returncode == 0
+    _log_lines(repo, 2)
+    (repo / "results" / "paper-budget" / "Humanoid-v5" / "ppo" / "seed-1" / "summary.json").write_text("{not json")
+    snapshot = _sh(repo, "snapshot")
+    assert snapshot.returncode == 1 and "summary.json" in snapshot.stderr
+    assert not _staged(repo)
+    assert _lanes_alive(repo) and not _stopped_members(repo)
     assert _sh(repo, "stop").returncode == 0
 
 
@@ -169,8 +203,9 @@ def test_snapshot_never_stages_a_checkpoint_ahead_of_its_summary_and_resumes_the
     snapshot = _sh(repo, "snapshot")
     assert snapshot.returncode == 1
     assert "a run was between its checkpoint and its summary.json at each of 5 pauses" in snapshot.stdout
-    assert not subprocess.run(["git", "-C", str(repo), "diff", "--cached", "--name-only"], capture_output=True,
-                              text=True).stdout
+    assert "paused between its checkpoint and its summary.json: " in snapshot.stderr
+    assert str(summary.parent) in snapshot.stderr
+    assert not _staged(repo)
     assert _lanes_alive(repo) and not _stopped_members(repo)
     assert _sh(repo, "stop").returncode == 0
 

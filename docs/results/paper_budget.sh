@@ -108,30 +108,43 @@ case "${1:-}" in
     # What a session has trained survives only once committed, and stop-record-start costs each run its restart.
     # So the lanes are paused instead (SIGSTOP to each lane's process group: its lane, driver and worker), for the
     # few seconds that recording the runs that are behind their record, and staging the grid's files, take; then
-    # they go on (SIGCONT) from where they were. Files are written atomically, but a worker paused between its
-    # checkpoint and its summary.json (written in that order) would stage a checkpoint ahead of the summary and
-    # record: then the lanes go on for a moment and are paused again.
+    # they go on (SIGCONT) from where they were. Files are written atomically (a temporary file, which git ignores,
+    # renamed into place), but a worker paused between its checkpoint and its summary.json (written in that order)
+    # would stage a checkpoint ahead of the summary and record: then the lanes go on a moment and are paused again.
     running || { echo "the grid is not running: record, then git add $OUT"; exit 1; }
-    lanes() { while read -r pid; do kill "-$1" -- "-$pid" 2>/dev/null || true; done < "$PID_FILE"; }
+    lanes() {  # signal each lane's process group; a pid of grid.pid reused since by another process is left alone
+      while read -r pid; do
+        if ps -ww -o args= -p "$pid" 2>/dev/null | grep -q paper_budget_lane.sh; then
+          kill "-$1" -- "-$pid" 2>/dev/null || true
+        fi
+      done < "$PID_FILE"
+      return 0
+    }
     trap 'lanes CONT' EXIT  # whatever happens below, the lanes go on
+    trap 'exit 130' INT TERM HUP  # by way of the EXIT trap
     for attempt in 1 2 3 4 5; do
       lanes STOP
       checked=0
-      behind=$(python - "$OUT" <<'PY'
+      behind=$(python - "$OUT" "$CLAIMS" <<'PY'
 import sys
 from pathlib import Path
 from node_rl.compare.curve_chunks import recorded_until
 from node_rl.compare.worker import checkpoint_step
 from node_rl.ppo.run_files import read_json_object
 
-torn = False
-for summary_path in sorted(Path(sys.argv[1]).glob("*/*/seed-*/summary.json")):
+out, claims = Path(sys.argv[1]), Path(sys.argv[2])
+training = {claim.name for claim in claims.iterdir()}  # the runs the lanes took since the last start
+torn = []
+for summary_path in sorted(out.glob("*/*/seed-*/summary.json")):
     folder, summary = summary_path.parent, read_json_object(summary_path)
     steps = summary.get("total_timesteps")
-    if summary.get("status") == "running" and checkpoint_step(folder) != steps:
-        torn = True  # paused between its checkpoint and its summary.json
+    claim = f"{folder.parent.parent.name}-{folder.parent.name}-{folder.name}"
+    if claim in training and summary.get("status") == "running" and checkpoint_step(folder) != steps:
+        torn.append(str(folder))  # paused between its checkpoint and its summary.json
     elif isinstance(steps, int) and recorded_until(folder, "updates") < steps:
         print(folder)  # trained past its record
+if torn:
+    sys.stderr.write(f"paused between its checkpoint and its summary.json: {', '.join(torn)}\n")
 sys.exit(3 if torn else 0)
 PY
       ) || checked=$?

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -75,6 +76,18 @@ def at_milestone(steps: np.ndarray, values: np.ndarray, milestone: int, finished
     return float(finished[-LAST_EPISODES:].mean()) if len(finished) else None
 
 
+def whole_interval(steps: np.ndarray, start: int, end: int, per_update: Optional[float]) -> Optional[np.ndarray]:
+    """The mask of the updates logged in ``(start, end]`` when the record holds every one of them (its first
+    within one update's steps of ``start``, its last within one of ``end``, no gap wider than one update); None
+    where it holds none or only part of the interval."""
+    inside = (steps > start) & (steps <= end)
+    window = steps[inside]
+    if (per_update is None or not len(window) or window[0] > start + per_update or window[-1] <= end - per_update
+            or np.diff(window).max(initial=0) > per_update):
+        return None
+    return inside
+
+
 def diagnostics_rows(label: str, folder: Path, summary: dict, finished: bool) -> list[str]:
     """The table rows of the run's update diagnostics, each opening with ``label`` (the row's first cells): the mean
     over the updates in each interval; "not reached" where the record has not got to the interval's end (as the
@@ -88,15 +101,11 @@ def diagnostics_rows(label: str, folder: Path, summary: dict, finished: bool) ->
     for start, end in INTERVALS:
         if finished:  # a finished run's budget is whole updates, short of 15M
             end = min(end, summary["total_timesteps"])
-        inside = (steps > start) & (steps <= end)
-        window = steps[inside]
         if (finished and start >= end) or (len(steps) and steps[-1] < end):
             coverage.append("not reached")
-        elif (per_update is None or not len(window) or window[0] > start + per_update
-              or window[-1] <= end - per_update or np.diff(window).max(initial=0) > per_update):
-            coverage.append("not recorded")
         else:
-            coverage.append(inside)
+            inside = whole_interval(steps, start, end, per_update)
+            coverage.append("not recorded" if inside is None else inside)
     lines = []
     for column, (name, digits) in enumerate(DIAGNOSTICS.items(), start=1):
         cells = [rows if isinstance(rows, str) else format(table[rows, column].mean(), digits) for rows in coverage]
@@ -133,8 +142,8 @@ def link_prefix(out: Path) -> str:
         return out.name
 
 
-def _cell(value, digits: int) -> str:
-    return "not reached" if value is None else f"{value:,.{digits}f}"
+def number_cell(value, digits: int, missing: str = "not reached") -> str:
+    return missing if value is None else f"{value:,.{digits}f}"
 
 
 def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
@@ -161,8 +170,8 @@ def reading(env_id: str, seed: int, grid: Path, out: Path) -> str:
              "| model | recorded to step | " + " | ".join(f"{m // 1_000_000}M" for m in MILESTONES) + " |",
              "|---|---:|" + "---:|" * len(MILESTONES)]
     for model, (steps, returns, lengths) in runs.items():
-        cells = [f"{_cell(at_milestone(steps, returns, m, finished[model]), 0)} / "
-                 f"{_cell(at_milestone(steps, lengths, m, finished[model]), 0)}" for m in MILESTONES]
+        cells = [f"{number_cell(at_milestone(steps, returns, m, finished[model]), 0)} / "
+                 f"{number_cell(at_milestone(steps, lengths, m, finished[model]), 0)}" for m in MILESTONES]
         cells = [cell if "not reached" not in cell else "not reached" for cell in cells]
         lines.append(f"| {model} | {int(steps[-1]):,} | " + " | ".join(cells) + " |")
     if env_id in PAPER:

@@ -223,6 +223,13 @@ class PPOConfig:
     def num_iterations(self) -> int:
         return self.total_timesteps // self.batch_size
 
+    def learning_rate_at(self, iteration: int) -> float:
+        """The learning rate of update ``iteration`` (0 for the first): with ``anneal_lr``, CleanRL's linear decay
+        to zero over the budget's updates."""
+        if not self.anneal_lr:
+            return self.learning_rate
+        return (1.0 - iteration / self.num_iterations) * self.learning_rate
+
     @property
     def steps_to_train(self) -> int:
         """The budget in whole updates, the steps training takes: 15,000,000 is 14,999,552 at 2,048 a batch."""

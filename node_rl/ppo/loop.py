@@ -31,7 +31,7 @@ def iteration(session: TrainingSession) -> None:
     """One PPO iteration: a rollout, its advantages, the update, the log."""
     config, agent, buffer = session.config, session.agent, session.buffer
     if config.anneal_lr:  # over the run's current budget (extending a run stretches the schedule)
-        session.learning_rate = (1.0 - session.iteration / config.num_iterations) * config.learning_rate
+        session.learning_rate = config.learning_rate_at(session.iteration)
 
     rollout_nfe = session.collect_rollout()
     with torch.no_grad():
