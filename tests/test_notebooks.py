@@ -5,23 +5,17 @@ NODE_RL_NOTEBOOK_SMALL=1; a cell that raises fails the test. The committed .ipyn
 hold the same cells as build_notebooks.py (with their full-size outputs).
 """
 
-import importlib.util
 from pathlib import Path
 
 import nbformat
 import pytest
 
+from docs_scripts import load_script
+
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "docs" / "notebooks"
 
 
-def _builder():
-    spec = importlib.util.spec_from_file_location("build_notebooks", NOTEBOOKS / "build_notebooks.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-builder = _builder()
+builder = load_script(NOTEBOOKS / "build_notebooks.py")
 
 
 @pytest.mark.parametrize("name", sorted(builder.NOTEBOOKS))

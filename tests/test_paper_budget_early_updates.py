@@ -4,12 +4,13 @@ are known in closed form."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from docs_scripts import load_script
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "docs" / "results" / "paper_budget_early_updates.py"
@@ -18,10 +19,7 @@ BATCH = 2_048  # the mujoco preset's one env x 2,048 steps, as the committed con
 
 @pytest.fixture(scope="module")
 def early_updates():
-    spec = importlib.util.spec_from_file_location("paper_budget_early_updates", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCRIPT)
 
 
 def test_the_learning_rate_schedule_is_the_one_a_committed_1m_run_logged(early_updates):

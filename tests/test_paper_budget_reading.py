@@ -3,12 +3,13 @@ made up here, whose milestone means are known in closed form."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from docs_scripts import load_script
 
 SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper_budget_reading.py"
 EPISODE_STEPS = 1_000  # one episode finishes every 1,000 steps
@@ -16,10 +17,7 @@ EPISODE_STEPS = 1_000  # one episode finishes every 1,000 steps
 
 @pytest.fixture(scope="module")
 def reading_module():
-    spec = importlib.util.spec_from_file_location("paper_budget_reading", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCRIPT)
 
 
 def _run(grid: Path, model: str, last_step: int, status: str, chunk_at: int) -> None:

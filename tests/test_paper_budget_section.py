@@ -3,7 +3,6 @@ means, deltas and milestones are known in closed form, and on the committed SPS 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
@@ -11,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from docs_scripts import load_script
 
 from node_rl.compare.stats import using_resamples
 
@@ -44,10 +45,7 @@ SPS_MEASUREMENTS = """# two measurements
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, RESULTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(RESULTS / f"{name}.py")
 
 
 @pytest.fixture(scope="module")
