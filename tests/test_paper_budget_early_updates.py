@@ -5,6 +5,7 @@ are known in closed form."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -100,3 +101,16 @@ def test_a_missing_run_is_named(early_updates, tmp_path):
     _one_m_run(tmp_path / "table1" / "HalfCheetah-v5" / "ppo" / "seed-1", 1)
     with pytest.raises(SystemExit, match="grid/HalfCheetah-v5/ppo/seed-1"):
         early_updates.comparison("HalfCheetah-v5", 1, 100_000, tmp_path / "grid", tmp_path / "table1")
+
+
+def test_every_figure_docs_results_quotes_from_it_is_one_it_prints(early_updates):
+    """docs/results.md's paragraph on these comparisons (HalfCheetah-v5 seed 1, Humanoid-v5 seed 2) quotes
+    figures from the committed runs: each must be one the script prints for them now, not typed or stale."""
+    page = (REPO / "docs" / "results.md").read_text()
+    paragraph = page[page.index("Do these runs train as the 1M-step runs"):page.index("### Published PPO figures")]
+    printed = "".join(early_updates.comparison(env_id, seed, 100_000)
+                      for env_id, seed in (("HalfCheetah-v5", 1), ("Humanoid-v5", 2)))
+    figures = re.compile(r"-?\d+\.\d+")
+    quoted = set(figures.findall(paragraph))
+    assert len(quoted) > 30  # the paragraph's figures, the windows' bounds among them
+    assert quoted <= set(figures.findall(printed)), sorted(quoted - set(figures.findall(printed)))
