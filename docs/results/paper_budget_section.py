@@ -32,6 +32,7 @@ are missing, for a look before the end.
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import statistics
 import sys
@@ -114,8 +115,7 @@ def _hours(seconds: float) -> str:  # one unit in the time table: the paper's ti
     return f"{seconds / 3600:.3f} hr"
 
 
-def _one_decimal(value: float) -> str:  # a return or an episode length, as the paper's columns beside it
-    return f"{value:,.1f}"
+_one_decimal = functools.partial(one_seed.number_cell, digits=1)  # a return or length, as the paper's columns
 
 
 def _seed_cells(values: dict, show) -> str:
@@ -240,8 +240,9 @@ def binned_mean(series: list[tuple[np.ndarray, np.ndarray]], bin_steps: int) -> 
     edges = np.arange(0, stop + bin_steps, bin_steps)
     per_seed = []
     for steps, values in series:
-        index = np.digitize(steps[steps <= stop], edges[1:], right=True)
-        sums = np.bincount(index, values[steps <= stop], minlength=len(edges) - 1)
+        covered = steps <= stop
+        index = np.digitize(steps[covered], edges[1:], right=True)
+        sums = np.bincount(index, values[covered], minlength=len(edges) - 1)
         counts = np.bincount(index, minlength=len(edges) - 1)
         with np.errstate(invalid="ignore", divide="ignore"):
             per_seed.append(sums / counts)
