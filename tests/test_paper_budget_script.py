@@ -127,12 +127,25 @@ def test_progress_gives_each_runs_steps_and_its_records_last_100_episodes(repo):
     record.mkdir(parents=True)
     rows = [f"{1_000 * k},{float(k)!r},{2 * k}" for k in range(1, 201)]
     (record / "episodes-1000-200000.csv").write_text("\n".join(["step,return,length", *rows]) + "\n")
+    # its second segment ran on a CPU with other kernels (the record's own words for it)
+    machine = {"cpu": "AMD EPYC", "cpu_capability": "AVX2", "torch": "2.13.0+cpu", "commit": "f31eca7"}
+    segments = [{"from_step": 0, "machine": machine, "differs": []},
+                {"from_step": 100_352, "machine": {**machine, "cpu_capability": "AVX512"},
+                 "differs": ["CPU capability AVX2 -> AVX512"]}]
+    (record.parent / "provenance.json").write_text(json.dumps({"format": 1, "segments": segments}))
     progress = _sh(repo, "progress")
     assert progress.returncode == 0, progress.stderr
     lines = progress.stdout.splitlines()
     assert "HalfCheetah-v5  node-rk4  seed 2:          0 of 14,999,552 steps; its record to step 200,000, last 100 " \
            "episodes: return 150.5, length 301.0" in lines
     assert "Humanoid-v5     ppo       seed 1:          0 of 14,999,552 steps" in lines  # no run folder yet
+    # the machines, as compare's tables give them: only the one run that has started is read
+    machine_lines = [line for line in lines if line.startswith("- Machine ")]
+    assert len(machine_lines) == 2, lines
+    assert machine_lines[0].startswith("- Machine A (1 run; node-rl commit f31eca7): CPU AMD EPYC (AVX2), device")
+    assert machine_lines[1].startswith("- Machine B (1 run; node-rl commit f31eca7): CPU AMD EPYC (AVX512), device")
+    assert "- **Resumed elsewhere:** HalfCheetah-v5 node-rk4 seed 2 ran on another machine or versions from step " \
+           "100,352." in lines
     assert lines[-1] == "grid: 0 of 179,994,624 steps (0.0%)"
 
 

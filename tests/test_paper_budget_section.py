@@ -249,6 +249,40 @@ def test_the_update_diagnostics_are_tabulated_per_seed_where_the_record_holds_th
     assert _row(text, "HalfCheetah-v5 | node-rk4 | 3 | clipfrac")[4:] == ["not recorded"] * 5  # no chunk of its own
 
 
+def _segment(from_step: int, cpu_capability: str, differs: tuple = ()) -> dict:
+    """A provenance.json segment on a machine that differs from another only in torch's CPU capability;
+    ``differs``: what the trainer wrote down on resuming, as it differs from the segment before."""
+    machine = {"python": "3.11.7", "torch": "2.13.0+cpu", "torch_build": "cpu", "cpu_capability": cpu_capability,
+               "cpu": "AMD EPYC", "device": "cpu", "mujoco": "4.2.0", "commit": "f31eca7" + "0" * 33}
+    return {"from_step": from_step, "machine": machine, "differs": list(differs)}
+
+
+def test_the_provenance_says_which_machine_trained_which_steps_of_each_run(section_module, grid, tmp_path):
+    """The grid spans sessions on machines whose CPUs differ: compare's provenance lines name each machine and
+    each run resumed on another, and a row per run says from which step each machine trained it."""
+    folder = tmp_path / "grid"
+    shutil.copytree(grid, folder)
+    records = {("Humanoid-v5", "ppo", 1): [_segment(0, "AVX512"),
+                                           _segment(626_688, "AVX2", ("CPU capability AVX512 -> AVX2",)),
+                                           _segment(1_249_280, "AVX2")],  # a resume on the same machine
+               ("HalfCheetah-v5", "ppo", 2): [_segment(0, "AVX2"), _segment(4_000_000, "AVX2")]}
+    for (env_id, model, seed), segments in records.items():
+        (folder / env_id / model / f"seed-{seed}" / "provenance.json").write_text(
+            json.dumps({"format": 1, "segments": segments}))
+    with using_resamples(100):
+        text = section_module.section(folder, tmp_path / "out", sps_file=folder / "sps.md")
+    provenance = text[text.index("Provenance:"):]
+    assert "- Machine A (1 run; node-rl commit f31eca7): CPU AMD EPYC (AVX512)" in provenance
+    assert "- Machine B (2 runs; node-rl commit f31eca7): CPU AMD EPYC (AVX2)" in provenance
+    assert "- Not recorded: 10 of 12 runs" in provenance
+    assert ("**Resumed elsewhere:** Humanoid-v5 ppo seed 1 ran on another machine or versions from step 626,688"
+            in provenance) and provenance.count("Resumed elsewhere") == 1
+    assert _row(provenance, "Humanoid-v5 | ppo | 1") == ["Humanoid-v5", "ppo", "1",
+                                                         "A from step 0, B from step 626,688"]
+    assert _row(provenance, "HalfCheetah-v5 | ppo | 2")[3] == "B from step 0"
+    assert _row(provenance, "HalfCheetah-v5 | node-rk4 | 3")[3] == "not recorded"
+
+
 def _finals(returns: dict) -> dict:
     """A results_table input: ``{(env, model): {seed: run}}`` of runs that hold only their summary's finals."""
     return {("Humanoid-v5", model): {seed: {"summary": {"final_return": value, "final_ep_len": 100.0}}

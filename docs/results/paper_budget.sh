@@ -169,18 +169,22 @@ PY
     grep -E ": (started|resumed|finished|failed|stopped)" "$LOG" | tail -n 6
     grep -E "^grid:" "$LOG" | tail -n "$LANES"
     ;;
-  progress)  # each run's steps, and the last 100 episodes its record holds: the figures of docs/results.md's status line
+  progress)  # each run's steps, the last 100 episodes its record holds, and the machines that trained it: the
+    # figures of docs/results.md's status line
     python - "$OUT" <<'PY'
 import sys
 from pathlib import Path
+from node_rl.compare import machines
 from node_rl.compare.curve_chunks import recorded
 from node_rl.compare.worker import checkpoint_step
 
-out, budget, done = Path(sys.argv[1]), 14_999_552, 0  # 15M steps as whole updates of 2,048
+out, budget, done, started = Path(sys.argv[1]), 14_999_552, 0, []  # 15M steps as whole updates of 2,048
 for env in ("Humanoid-v5", "HalfCheetah-v5"):
     for model in ("ppo", "node-rk4"):
         for seed in (1, 2, 3):
             folder = out / env / model / f"seed-{seed}"
+            if folder.is_dir():
+                started.append(machines.RunMachines.of(folder, f"{env} {model} seed {seed}"))
             steps = checkpoint_step(folder) or 0
             done += steps
             line = f"{env:<15} {model:<9} seed {seed}: {steps:>10,} of {budget:,} steps"
@@ -190,6 +194,8 @@ for env in ("Humanoid-v5", "HalfCheetah-v5"):
                 line += (f"; its record to step {int(last[-1, 0]):,}, last 100 episodes: return "
                          f"{last[:, 1].mean():,.1f}, length {last[:, 2].mean():,.1f}")
             print(line)
+if started:  # the same seed gives other bits on another CPU: which machines trained the runs, as compare says it
+    print(machines.markdown(started), end="")
 print(f"grid: {done:,} of {12 * budget:,} steps ({100 * done / (12 * budget):.1f}%)")
 PY
     ;;

@@ -22,7 +22,9 @@ The tables give the mean over seeds with its 95% bootstrap interval, then each s
 - rliable's IQM of the final return and P(node-rk4 > ppo), by compare's statistics;
 - the return and length at 1M, 3M, 5M, 10M and 15M steps (the last 100 episodes finished by each);
 - where the record holds them (record/updates chunks), each seed's update diagnostics between those milestones:
-  approx_kl, clipfrac and entropy, as the one-seed reading gives them.
+  approx_kl, clipfrac and entropy, as the one-seed reading gives them;
+- what trained each run (its provenance.json), as compare's tables give it, and which machine trained which steps:
+  the grid spans sessions on machines that need not share a CPU, and the same seed gives other bits on another.
 
 It refuses (exit 2, naming them) while any of the 12 runs has not finished, a diverged one included (compare
 does not train that again until its folder is deleted); ``--partial`` tabulates the finished ones, and says which
@@ -43,7 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the one-seed reading beside it, however this is loaded
 import paper_budget_reading as one_seed  # noqa: E402
 
-from node_rl.compare import reliable  # noqa: E402
+from node_rl.compare import machines, reliable  # noqa: E402
 from node_rl.compare.curves import rolling_mean  # noqa: E402
 from node_rl.compare.curve_chunks import recorded_until  # noqa: E402
 from node_rl.compare.stats import bootstrap_mean, delta_norm  # noqa: E402
@@ -233,6 +235,18 @@ def diagnostics_table(runs: dict) -> list[str]:
                         "the record holds none or only part of the interval.", ""]
 
 
+def machines_part(runs: dict) -> list[str]:
+    """compare's provenance section for the runs, then a row per run: which machine trained which of its steps."""
+    named = {(env_id, model, seed): machines.RunMachines.of(run["folder"], f"{env_id} {model} seed {seed}")
+             for (env_id, model), seeds in runs.items() for seed, run in sorted(seeds.items())}
+    names = machines.letters(machines.machines_of(list(named.values())))
+    lines = [machines.markdown(list(named.values())).rstrip("\n"), "",
+             "| Environment | Model | Seed | Trained on |", "|---|---|---|---|"]
+    for (env_id, model, seed), record in named.items():
+        lines.append(f"| {env_id} | {model} | {seed} | {machines.by_step(record, names)} |")
+    return lines
+
+
 def binned_mean(series: list[tuple[np.ndarray, np.ndarray]], bin_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """``(bin centres, mean)``: per bin of ``bin_steps`` steps over the steps every seed covers, the mean over
     seeds of each seed's mean episode value in the bin (a bin some seed has no episode in is left out)."""
@@ -306,7 +320,7 @@ def section(grid: Path, out: Path, partial: bool = False, sps_file: Path = SPS_F
         head = (f"**Partial: {12 - len(missing)} of 12 runs have finished.** Not tabulated: {', '.join(missing)}. "
                 + head)
     time_note = (f"Grid training time: each run's elapsed_s, two runs at a time on 2 cores, beside other work, "
-                 "segments trained on another machine included (docs/results.md names them). 15M "
+                 "segments trained on another machine included (the provenance table below names them). 15M "
                  f"steps alone: {BUDGET:,} steps at the steady SPS measured alone by "
                  f"docs/results/paper_budget_sps.sh, over its {len(measurements)} measurements "
                  "(docs/results/paper_budget_sps.md); delta_time alone = SPS_ppo / SPS_node-rk4 - 1 within each "
@@ -316,7 +330,7 @@ def section(grid: Path, out: Path, partial: bool = False, sps_file: Path = SPS_F
                       *reliable_table(runs), "", *milestones_table(runs), "",
                       "Return / episode length at each milestone: the mean of the last "
                       f"{one_seed.LAST_EPISODES} training episodes finished by it (its interval is the return's).",
-                      "", *diagnostics_table(runs), " ".join(images)]) + "\n"
+                      "", *diagnostics_table(runs), *machines_part(runs), "", " ".join(images)]) + "\n"
 
 
 def main(argv=None) -> int:

@@ -3,19 +3,37 @@
 The same seed gives other numbers on another CPU or with another MuJoCo (docs/results.md,
 "Same seed, other bits"), so a table says where its runs came from: ``markdown`` lists each
 machine (the values that change bits, ``provenance.BIT_KEYS``) with its runs, and flags a
-grid that mixes machines, code or runs resumed elsewhere; ``elsewhere_line`` is ``compare
---runs``'s one warning when this machine is not the runs' own.
+grid that mixes machines, code or runs resumed elsewhere; ``by_step`` says which machine
+trained which steps of one run; ``elsewhere_line`` is ``compare --runs``'s one warning when
+this machine is not the runs' own.
+
+A run here is anything with a ``name`` and provenance ``segments``: a ``RunRecord``, or a
+``RunMachines`` for a run that has not finished (docs/results/paper_budget.sh reads its grid
+so while it trains).
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional
 
 from ..ppo import provenance
 from .run_records import RunRecord
 
 SHOWN_RUNS = 3  # runs named in a line before "and N more"
+
+
+@dataclass(frozen=True)
+class RunMachines:
+    """What this module reads of a run: its name and its provenance.json's segments (None: not recorded)."""
+    name: str
+    segments: Optional[list]
+
+    @classmethod
+    def of(cls, folder: Path, name: str) -> "RunMachines":
+        return cls(name, provenance.read(folder))
 
 
 def _names(records) -> str:
@@ -53,6 +71,23 @@ def machines_of(records: list[RunRecord]) -> "OrderedDict[tuple, dict]":
     return found
 
 
+def letters(machines: "OrderedDict[tuple, dict]") -> dict:
+    """A short name per machine of ``machines_of``, in its order: A, B, ... (M27 and on past Z)."""
+    return {key: chr(ord("A") + i) if i < 26 else f"M{i + 1}" for i, key in enumerate(machines)}
+
+
+def by_step(record: RunRecord, names: dict) -> str:
+    """Which machine (``names``: ``letters``) trained which steps of the run, as "A from step 0, B from step
+    552,960"; a resume on the same machine is no change."""
+    parts, last = [], None
+    for segment in record.segments or ():
+        key = provenance.machine_key(segment["machine"])
+        if key != last:
+            parts.append(f"{names[key]} from step {segment['from_step']:,}")
+            last = key
+    return ", ".join(parts) if parts else "not recorded"
+
+
 def _resumed_elsewhere(record: RunRecord) -> list[int]:
     return [step for step in provenance.ran_elsewhere(record.segments) if step > 0]
 
@@ -60,12 +95,12 @@ def _resumed_elsewhere(record: RunRecord) -> list[int]:
 def markdown(records: list[RunRecord]) -> str:
     """The provenance section of table.md."""
     machines = machines_of(records)
-    letters = {key: chr(ord("A") + i) if i < 26 else f"M{i + 1}" for i, key in enumerate(machines)}
+    names = letters(machines)
     lines = ["Provenance: what trained the runs (each run's provenance.json, a segment for its start and one "
              "for each resume).", ""]
     for key, entry in machines.items():
         runs = len(entry["runs"])
-        lines.append(f"- Machine {letters[key]} ({runs} run{'s' if runs != 1 else ''}; node-rl commit "
+        lines.append(f"- Machine {names[key]} ({runs} run{'s' if runs != 1 else ''}; node-rl commit "
                      f"{', '.join(entry['commits'])}): {_describe(entry['machine'])}.")
     unrecorded = [record for record in records if record.segments is None]
     if unrecorded:
@@ -74,7 +109,7 @@ def markdown(records: list[RunRecord]) -> str:
                      "that reports them.")
     if len(machines) > 1:
         lines.append(f"- **Mixed:** the runs come from {len(machines)} machines or version sets "
-                     f"({', '.join(letters.values())}); the same seed gives other numbers on each.")
+                     f"({', '.join(names.values())}); the same seed gives other numbers on each.")
     commits = {commit for entry in machines.values() for commit in entry["commits"]}
     if len(commits) > 1:
         lines.append(f"- **Mixed code:** the runs trained from {len(commits)} commits ({', '.join(sorted(commits))}).")
