@@ -269,7 +269,7 @@ def plot(runs: dict, env_id: str, column: str, ylabel: str, title: str, path: Pa
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    figure, axis = plt.subplots(figsize=(6, 4))
+    figure, axis = plt.subplots(figsize=(6, 4.6))
     for model, color in zip(one_seed.MODELS, ("tab:blue", "tab:orange")):
         seeds = runs.get((env_id, model), {})
         for index, run in enumerate(seeds.values()):
@@ -283,7 +283,8 @@ def plot(runs: dict, env_id: str, column: str, ylabel: str, title: str, path: Pa
     axis.set_xlabel("environment steps (millions)")
     axis.set_ylabel(f"{ylabel} (rolling mean of {one_seed.WINDOW} episodes)")
     axis.set_title(title)
-    axis.legend()
+    # below the axes: inside them, wherever it goes, it hides one of the seeds' curves
+    axis.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize="small", frameon=False)
     figure.tight_layout()
     write_figure(path, figure, dpi=110)
     plt.close(figure)
